@@ -1,0 +1,25 @@
+# capillary: one-command set-up, tests and demo.
+#   make install   create .venv with the FEniCSx stack (ADIOS2 build cached in ~/.cache/capillary)
+#   make test      serial tests, then the MPI tests under the venv's `mpirun -n 2`
+VENV    ?= .venv
+PY      := $(VENV)/bin/python
+MPIRUN  := $(VENV)/bin/mpirun
+PYTEST  := $(PY) -m pytest -p no:cacheprovider
+
+.PHONY: install test test-serial test-mpi clean
+
+install:
+	@bash scripts/install.sh
+
+test: install
+	$(MAKE) --no-print-directory test-serial
+	$(MAKE) --no-print-directory test-mpi
+
+test-serial:
+	$(PYTEST) -m "not mpi" tests
+
+test-mpi:
+	$(MPIRUN) -n 2 $(PYTEST) -m mpi tests
+
+clean:
+	rm -rf results .pytest_cache

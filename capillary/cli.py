@@ -1,0 +1,75 @@
+"""The ``capillary`` command line: subcommands only.
+
+Each subcommand lives in :mod:`capillary.commands` as a module with
+``register(subparsers)`` that adds its parser and sets ``func``; ``func(args)``
+returns the exit code.  Errors that are the user's (bad configuration, bad
+geometry, bad mesh, a solver that does not converge) print one clear message
+and exit non-zero; anything else is a bug and shows its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from capillary import __version__
+
+#: subcommand modules, in the order ``capillary --help`` lists them
+COMMAND_MODULES = (
+    "capillary.commands.info",
+    "capillary.commands.config",
+)
+
+#: exit code for user errors (bad input, non-convergence)
+EXIT_USER_ERROR = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="capillary",
+        description="Blood flow and oxygen transfer in feto-placental capillaries (Pearce et al. 2016) "
+        "with FEniCSx. Units: um, s, Pa. Run under `mpirun -n N` for parallel runs.",
+    )
+    parser.add_argument("--version", action="version", version=f"capillary {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more output (-v: debug log and PETSc convergence monitors)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Exception types that are the user's input (message only, no traceback)."""
+    from capillary.config import ConfigError
+    from capillary.geometry.model import GeometryError
+
+    errs: list[type[BaseException]] = [ConfigError, GeometryError, FileNotFoundError]
+    for mod, name in (("capillary.mesh", "MeshError"), ("capillary.solvers", "SolverError")):
+        try:
+            errs.append(getattr(importlib.import_module(mod), name))
+        except ImportError:  # pragma: no cover - stack not installed
+            pass
+    return tuple(errs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USER_ERROR
+    from capillary.log import setup_logging
+
+    log = setup_logging(-1 if args.quiet else args.verbose)
+    try:
+        return int(args.func(args) or 0)
+    except user_errors() as exc:
+        log.error("error: %s", exc)
+        return EXIT_USER_ERROR
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

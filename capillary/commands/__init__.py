@@ -1,0 +1,1 @@
+"""Subcommands of the ``capillary`` CLI (one module each, ``register(subparsers)``)."""

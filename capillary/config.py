@@ -1,0 +1,328 @@
+"""Run configuration: TOML -> frozen dataclasses, validated with messages that
+name the offending key.
+
+A configuration file has one table per stage of the pipeline::
+
+    [physics]    Table 2 parameters (PhysicalParams)
+    [geometry]   which villus (a generator or user surfaces) and its shape
+    [mesh]       element sizes
+    [flow]       Stokes discretisation and solver
+    [transport]  O2 discretisation and solver
+    [sweep]      the pressure drops dP
+    [output]     where results go
+
+Every key is optional (defaults reproduce the paper's Table 2 and a modest
+branched synthetic villus).  An unknown key, a value of the wrong type, or a
+non-physical value (negative, zero, NaN, out of range) raises
+:class:`ConfigError` whose message names the key (``flow.ksp_rtol``) and what
+is allowed.
+
+The schema is the dataclasses themselves: field metadata ``check``
+(``positive``, ``nonnegative``, ``fraction``, ``positive_int``, ``nonnegative_int``), ``choices``,
+``unit`` and ``help`` drive both validation and :func:`example_toml`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from capillary.geometry.villi import GENERATORS, GeneratorParams  # noqa: F401  (re-exported)
+from capillary.geometry import villi
+from capillary.params import PhysicalParams
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message names the key and what is allowed."""
+
+
+def _f(default, help: str, unit: str = "", check: str | None = None, choices: tuple | None = None):
+    md: dict[str, Any] = {"help": help}
+    if unit:
+        md["unit"] = unit
+    if check:
+        md["check"] = check
+    if choices:
+        md["choices"] = choices
+    if isinstance(default, (dict, list)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=md)
+    if dataclasses.is_dataclass(default):
+        return field(default_factory=lambda d=default: d, metadata=md)
+    return field(default=default, metadata=md)
+
+
+# ----------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class GeometryConfig:
+    """Which villus: a synthetic generator, or user surfaces, or a ready .msh."""
+
+    kind: str = _f("straight", "geometry source", choices=tuple(GENERATORS) + ("surfaces", "msh"))
+    seed: int = _f(0, "random seed for synthetic villi (families of look-alikes)", check="nonnegative_int")
+    msh: str = _f("", "path of a Gmsh .msh with capillary's physical groups (kind = 'msh')")
+    straight: villi.StraightParams = _f(villi.StraightParams(), "shape of the 'straight' villus")
+
+
+@dataclass(frozen=True)
+class MeshSettings:
+    """Element sizes (um).  The O2 boundary layer near the wall is thin at
+    Pe_eff ~ 1e3: refine toward WALL with ``wall_size``."""
+
+    size: float = _f(4.0, "global target element size", "um", "positive")
+    wall_size: float = _f(1.5, "element size on the capillary wall", "um", "positive")
+    wall_distance: float = _f(6.0, "distance over which the size grows from wall_size to size", "um", "positive")
+    order: int = _f(1, "geometry order of the mesh (1: straight-sided tetrahedra)", choices=(1, 2))
+
+
+@dataclass(frozen=True)
+class FlowSettings:
+    """Stokes (Eq 1, 7) discretisation and solver."""
+
+    solver: str = _f("fieldsplit", "block-preconditioned MINRES, or the direct MUMPS solve for comparison",
+                     choices=("fieldsplit", "mumps"))
+    ksp_rtol: float = _f(1e-8, "relative residual tolerance of the Krylov solver", check="positive")
+    ksp_max_it: int = _f(1000, "maximum Krylov iterations", check="positive_int")
+    petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value)")
+
+
+@dataclass(frozen=True)
+class TransportSettings:
+    """O2 advection-diffusion (Eq 6, 7d) discretisation and solver."""
+
+    degree: int = _f(1, "Lagrange degree of the concentration", choices=(1, 2))
+    supg: bool = _f(True, "SUPG stabilisation of the lumen advection")
+    solver: str = _f("iterative", "preconditioned GMRES, or MUMPS for comparison", choices=("iterative", "mumps"))
+    ksp_rtol: float = _f(1e-10, "relative residual tolerance of the Krylov solver", check="positive")
+    ksp_max_it: int = _f(2000, "maximum Krylov iterations", check="positive_int")
+    nonlinear: bool = _f(False, "use the nonlinear haemoglobin law (Eq 4) instead of the linear B (Eq 6)")
+    petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value)")
+
+
+@dataclass(frozen=True)
+class SweepSettings:
+    """Pressure drops dP (Pa): log-spaced from dP_min to dP_max, or an explicit list."""
+
+    dP_min: float = _f(0.5, "smallest pressure drop", "Pa", "positive")
+    dP_max: float = _f(20.0, "largest pressure drop", "Pa", "positive")
+    n_points: int = _f(6, "number of log-spaced points", check="positive_int")
+    values: list = _f([], "explicit pressure drops (Pa); overrides dP_min/dP_max/n_points when given")
+
+    def __post_init__(self):
+        if self.dP_max < self.dP_min:
+            raise ConfigError(f"sweep.dP_max ({self.dP_max}) must be >= sweep.dP_min ({self.dP_min})")
+        for i, v in enumerate(self.values):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"sweep.values[{i}]: expected a finite number > 0 (Pa), got {v!r}")
+
+    def pressures(self) -> tuple[float, ...]:
+        """The swept dP values, ascending."""
+        if self.values:
+            return tuple(sorted(float(v) for v in self.values))
+        if self.n_points == 1:
+            return (float(self.dP_min),)
+        a, b = math.log(self.dP_min), math.log(self.dP_max)
+        return tuple(math.exp(a + (b - a) * i / (self.n_points - 1)) for i in range(self.n_points))
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    directory: str = _f("results/run", "run directory (checkpoints, VTX fields, summary.json)")
+    vtx: bool = _f(True, "write VTX (.bp) fields for ParaView")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A whole run: one table per pipeline stage."""
+
+    physics: PhysicalParams = _f(PhysicalParams(), "Table 2 parameters")
+    geometry: GeometryConfig = _f(GeometryConfig(), "the villus")
+    mesh: MeshSettings = _f(MeshSettings(), "element sizes")
+    flow: FlowSettings = _f(FlowSettings(), "Stokes solver")
+    transport: TransportSettings = _f(TransportSettings(), "O2 solver")
+    sweep: SweepSettings = _f(SweepSettings(), "pressure drops")
+    output: OutputSettings = _f(OutputSettings(), "outputs")
+
+
+# ------------------------------------------------------------ validation
+
+
+def _describe(md: dict, tp) -> str:
+    if "choices" in md:
+        return "one of " + ", ".join(repr(c) for c in md["choices"])
+    check = md.get("check")
+    unit = f" ({md['unit']})" if md.get("unit") else ""
+    return {
+        "positive": "a finite number > 0",
+        "nonnegative": "a finite number >= 0",
+        "fraction": "a number in [0, 1]",
+        "positive_int": "an integer > 0",
+        "nonnegative_int": "an integer >= 0",
+    }.get(check, {float: "a number", int: "an integer", bool: "true or false", str: "a string",
+                  dict: "a table", list: "a list"}.get(tp, str(tp))) + unit
+
+
+def _coerce(key: str, value: Any, tp, md: dict) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table [{key}], got {value!r}")
+        return from_dict(tp, value, prefix=key)
+    if origin in (tuple, list) or tp in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        args = typing.get_args(tp)
+        if args and args[0] is not Ellipsis:
+            inner = args[0]
+            value = [_coerce(f"{key}[{i}]", v, inner, {}) for i, v in enumerate(value)]
+        return tuple(value) if (origin is tuple or tp is tuple) else list(value)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(key, value, args[0], md)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected {_describe(md, tp)}, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: expected {_describe(md, tp)}, got {value!r} (not finite)")
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected {_describe(md, tp)}, got {value!r}")
+    elif tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+    elif tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table, got {value!r}")
+        for k, v in value.items():
+            if not isinstance(v, (str, int, float, bool)):
+                raise ConfigError(f"{key}.{k}: expected a string, number or boolean, got {v!r}")
+        return dict(value)
+    check = md.get("check")
+    bad = (
+        (check == "positive" and not value > 0)
+        or (check == "nonnegative" and not value >= 0)
+        or (check == "fraction" and not 0 <= value <= 1)
+        or (check == "positive_int" and not value > 0)
+        or (check == "nonnegative_int" and not value >= 0)
+    )
+    if bad:
+        raise ConfigError(f"{key}: expected {_describe(md, tp)}, got {value!r}")
+    if "choices" in md and value not in md["choices"]:
+        raise ConfigError(f"{key}: expected {_describe(md, tp)}, got {value!r}")
+    return value
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """Build the frozen dataclass ``cls`` from a (TOML) dict, strictly."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    where = f" in [{prefix}]" if prefix else " at the top level"
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        key = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        raise ConfigError(f"{key}: unknown key{where}; allowed keys: {', '.join(sorted(fields))}")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        kwargs[name] = _coerce(key, value, hints[name], dict(fields[name].metadata))
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as exc:  # __post_init__ checks of lower-level dataclasses
+        msg = str(exc)
+        if prefix and not msg.startswith(prefix):
+            msg = f"{prefix}: {msg}"
+        raise ConfigError(msg) from None
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read and validate a TOML run configuration."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"configuration file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return from_dict(RunConfig, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def parse_config(text: str) -> RunConfig:
+    """Validate a TOML string (used by tests and ``config --check``)."""
+    return from_dict(RunConfig, tomllib.loads(text))
+
+
+def to_dict(obj) -> dict:
+    """Plain dict of a (nested) config dataclass, for manifests and hashing."""
+    return dataclasses.asdict(obj)
+
+
+# ---------------------------------------------------------------- example
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        r = repr(v)
+        return r if ("e" in r or "." in r or "inf" in r or "nan" in r) else r + ".0"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    return str(v)
+
+
+def _example_table(obj, prefix: str, out: list[str]) -> None:
+    nested = []
+    out.append(f"[{prefix}]")
+    if obj.__doc__ and not obj.__doc__.startswith(type(obj).__name__ + "("):
+        for line in obj.__doc__.strip().split("\n\n")[0].splitlines():
+            out.append(f"# {line.strip()}".rstrip())
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        md = f.metadata
+        if dataclasses.is_dataclass(v):
+            nested.append((f.name, v))
+            continue
+        comment = md.get("help", "")
+        if md.get("unit"):
+            comment += f" [{md['unit']}]"
+        if "choices" in md:
+            comment += f"; one of {', '.join(map(str, md['choices']))}"
+        out.append(f"{f.name} = {_toml_value(v)}" + (f"  # {comment}" if comment else ""))
+    out.append("")
+    for name, v in nested:
+        _example_table(v, f"{prefix}.{name}", out)
+
+
+def example_toml(config: RunConfig | None = None) -> str:
+    """A complete, commented configuration with every key at its default."""
+    config = config or RunConfig()
+    out = [
+        "# capillary run configuration (TOML).  Units: um, s, Pa; c_mat in mol/m^3.",
+        "# Every key is optional; the values shown are the defaults.",
+        "",
+    ]
+    for f in dataclasses.fields(config):
+        _example_table(getattr(config, f.name), f.name, out)
+    return "\n".join(out).rstrip() + "\n"

@@ -1,0 +1,1 @@
+"""Geometry sources: synthetic villi (Gmsh OCC) and user surfaces, one set of tags."""

@@ -1,0 +1,177 @@
+"""Gmsh model helpers shared by every geometry source.
+
+A source (a synthetic generator, or the user-surface path) builds two OCC or
+discrete volumes, the lumen and the tissue, that share the capillary wall and
+are cut by one or two planes normal to z.  :func:`tag_model` then assigns the
+physical groups of :mod:`capillary.geometry.tags` by topology alone:
+
+* a surface bounding both volumes is ``WALL`` (Gamma_cap);
+* a surface bounding only the lumen lies on a cut plane: it is an opening,
+  ``INLET`` (the one nearest ``inlet_point``) or ``OUTLET_k``;
+* a surface bounding only the tissue is ``CUT`` (Gamma_0) when it lies in a
+  cut plane, otherwise ``VILLUS`` (Gamma_vil).
+
+:func:`set_mesh_size` refines toward the wall (Distance + Threshold fields),
+:func:`generate` meshes, :func:`write_msh` saves.  All functions act on the
+current ``gmsh`` model and run on the rank that builds it (rank 0); the mesh
+is then distributed by :mod:`capillary.mesh`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gmsh
+import numpy as np
+
+from capillary.geometry import tags
+
+
+class GeometryError(ValueError):
+    """A geometry that cannot be built or tagged; the message says why."""
+
+
+@dataclass(frozen=True)
+class Opening:
+    """An opening of the lumen on a cut plane (one Gmsh surface)."""
+
+    surface: int
+    centre: tuple[float, float, float]
+    area: float
+
+
+def _boundary_surfaces(vol: int) -> set[int]:
+    return {abs(t) for d, t in gmsh.model.getBoundary([(3, vol)], oriented=False, combined=False) if d == 2}
+
+
+def _on_plane(surface: int, z_planes: tuple[float, ...], tol: float) -> bool:
+    xmin, ymin, zmin, xmax, ymax, zmax = gmsh.model.getBoundingBox(2, surface)
+    return any(abs(zmin - z) < tol and abs(zmax - z) < tol for z in z_planes)
+
+
+def openings(lumen: list[int], tissue: list[int], z_planes: tuple[float, ...], tol: float = 1e-6) -> list[Opening]:
+    """Surfaces bounding only the lumen and lying in a cut plane."""
+    lum = set().union(*(_boundary_surfaces(v) for v in lumen))
+    tis = set().union(*(_boundary_surfaces(v) for v in tissue))
+    result = []
+    for s in sorted(lum - tis):
+        if not _on_plane(s, z_planes, tol):
+            raise GeometryError(f"lumen surface {s} is neither the capillary wall nor on a cut plane: "
+                                "the capillary must lie inside the villus and open only on the cut plane(s)")
+        c = gmsh.model.occ.getCenterOfMass(2, s) if _is_occ(s) else _discrete_centre(s)
+        area = gmsh.model.occ.getMass(2, s) if _is_occ(s) else _discrete_area(s)
+        result.append(Opening(s, tuple(float(x) for x in c), float(area)))
+    return result
+
+
+def _is_occ(surface: int) -> bool:
+    try:
+        gmsh.model.occ.getMass(2, surface)
+        return True
+    except Exception:
+        return False
+
+
+def _discrete_nodes(surface: int):
+    types, _, node_tags = gmsh.model.mesh.getElements(2, surface)
+    tri = np.asarray(node_tags[0], dtype=np.int64).reshape(-1, 3)
+    nodes, coords, _ = gmsh.model.mesh.getNodes(2, surface, includeBoundary=True)
+    xyz = np.asarray(coords).reshape(-1, 3)
+    index = {int(n): i for i, n in enumerate(nodes)}
+    pts = xyz[np.vectorize(index.__getitem__)(tri)]
+    return pts
+
+
+def _discrete_area(surface: int) -> float:
+    p = _discrete_nodes(surface)
+    return float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
+
+
+def _discrete_centre(surface: int):
+    p = _discrete_nodes(surface)
+    a = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    return (p.mean(axis=1) * a[:, None]).sum(axis=0) / a.sum()
+
+
+def tag_model(lumen: list[int], tissue: list[int], z_planes: tuple[float, ...],
+              inlet_point: tuple[float, float, float], tol: float = 1e-6) -> dict[str, list[int]]:
+    """Create the physical groups of :mod:`tags` on the current model.
+
+    ``inlet_point``: the opening whose centre is nearest to it is the inlet;
+    the others are outlets numbered by increasing distance from it.
+    Returns {group name: [surface or volume tags]}.
+    """
+    lum = set().union(*(_boundary_surfaces(v) for v in lumen))
+    tis = set().union(*(_boundary_surfaces(v) for v in tissue))
+    wall = sorted(lum & tis)
+    if not wall:
+        raise GeometryError("lumen and tissue share no surface: the capillary wall is missing "
+                            "(is the capillary inside the villus, and were the volumes fragmented?)")
+    ops = openings(lumen, tissue, z_planes, tol)
+    if len(ops) < 2:
+        raise GeometryError(f"found {len(ops)} lumen opening(s) on the cut plane(s); a capillary needs an inlet "
+                            "and at least one outlet")
+    if len(ops) - 1 > tags.MAX_OUTLETS:
+        raise GeometryError(f"{len(ops) - 1} outlets; at most {tags.MAX_OUTLETS} are supported")
+    p = np.asarray(inlet_point, dtype=float)
+    ops.sort(key=lambda o: float(np.linalg.norm(np.asarray(o.centre) - p)))
+    inlet, outlets = ops[0], ops[1:]
+    cut, villus = [], []
+    for s in sorted(tis - lum):
+        (cut if _on_plane(s, z_planes, tol) else villus).append(s)
+    if not villus:
+        raise GeometryError("the tissue has no villous surface (Gamma_vil)")
+    groups: dict[str, list[int]] = {"LUMEN": list(lumen), "TISSUE": list(tissue), "INLET": [inlet.surface],
+                                    "WALL": wall, "VILLUS": villus, "CUT": cut}
+    gmsh.model.addPhysicalGroup(3, list(lumen), tags.LUMEN, "LUMEN")
+    gmsh.model.addPhysicalGroup(3, list(tissue), tags.TISSUE, "TISSUE")
+    gmsh.model.addPhysicalGroup(2, [inlet.surface], tags.INLET, "INLET")
+    gmsh.model.addPhysicalGroup(2, wall, tags.WALL, "WALL")
+    gmsh.model.addPhysicalGroup(2, villus, tags.VILLUS, "VILLUS")
+    if cut:
+        gmsh.model.addPhysicalGroup(2, cut, tags.CUT, "CUT")
+    for k, o in enumerate(outlets, start=1):
+        gmsh.model.addPhysicalGroup(2, [o.surface], tags.outlet_id(k), tags.outlet_name(k))
+        groups[tags.outlet_name(k)] = [o.surface]
+    return groups
+
+
+def set_mesh_size(size: float, wall_size: float, wall_distance: float, wall_surfaces: list[int]) -> None:
+    """Target size ``size`` far from the wall, ``wall_size`` on it, growing
+    linearly over ``wall_distance`` (Gmsh Distance + Threshold fields)."""
+    if not (size > 0 and wall_size > 0 and wall_distance > 0):
+        raise GeometryError(f"mesh sizes must be > 0 (size={size}, wall_size={wall_size}, "
+                            f"wall_distance={wall_distance})")
+    f = gmsh.model.mesh.field
+    dist = f.add("Distance")
+    f.setNumbers(dist, "SurfacesList", wall_surfaces)
+    f.setNumber(dist, "Sampling", 40)
+    thr = f.add("Threshold")
+    f.setNumber(thr, "InField", dist)
+    f.setNumber(thr, "SizeMin", min(wall_size, size))
+    f.setNumber(thr, "SizeMax", size)
+    f.setNumber(thr, "DistMin", 0.0)
+    f.setNumber(thr, "DistMax", wall_distance)
+    f.setAsBackgroundMesh(thr)
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeMax", size)
+
+
+def generate(order: int = 1, algorithm3d: int = 1) -> int:
+    """Mesh the current model (dim 3); returns the number of tetrahedra."""
+    gmsh.option.setNumber("Mesh.Algorithm3D", algorithm3d)
+    gmsh.option.setNumber("General.NumThreads", 0)
+    gmsh.model.mesh.generate(3)
+    if order > 1:
+        gmsh.model.mesh.setOrder(order)
+    types, elems, _ = gmsh.model.mesh.getElements(3)
+    return int(sum(len(e) for e in elems))
+
+
+def write_msh(path) -> None:
+    """Save the mesh (MSH 4.1, physical groups only)."""
+    gmsh.option.setNumber("Mesh.SaveAll", 0)
+    gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+    gmsh.write(str(path))

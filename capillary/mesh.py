@@ -1,0 +1,173 @@
+"""Gmsh .msh -> distributed DOLFINx mesh with tags, and the lumen submesh.
+
+The .msh is read on rank 0 and distributed with a shared-facet ghosting
+partitioner (so interior-facet integrals, e.g. over ``WALL``, are correct in
+parallel).  :class:`VillusMesh` holds the parent mesh (``LUMEN`` and
+``TISSUE`` cells) with its cell and facet tags; :func:`extract` makes a
+submesh of one volume (the Stokes domain is the ``LUMEN`` submesh) with the
+facet tags transferred, and the entity maps that mixed-domain forms need.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import gmsh
+import numpy as np
+import ufl
+from mpi4py import MPI
+
+import dolfinx
+from dolfinx import fem, mesh as dmesh
+from dolfinx.io import gmsh as dgmsh
+
+from capillary.geometry import tags
+from capillary.log import get_logger
+
+_log = get_logger("mesh")
+
+
+class MeshError(ValueError):
+    """A mesh file that cannot be used; the message says why."""
+
+
+@dataclass
+class SubDomain:
+    """A submesh of the villus (e.g. the lumen) with transferred facet tags.
+
+    ``cell_map`` maps submesh cells to parent cells and ``vertex_map``
+    submesh vertices to parent vertices (pass ``entity_maps=[cell_map]`` to
+    forms that mix the submesh and the parent mesh).
+    """
+
+    mesh: dmesh.Mesh
+    facet_tags: dmesh.MeshTags
+    cell_map: dmesh.EntityMap
+    vertex_map: dmesh.EntityMap
+    geom_map: np.ndarray
+
+
+@dataclass
+class VillusMesh:
+    """The distributed villus mesh with cell and facet tags."""
+
+    mesh: dmesh.Mesh
+    cell_tags: dmesh.MeshTags
+    facet_tags: dmesh.MeshTags
+
+    @property
+    def comm(self) -> MPI.Comm:
+        return self.mesh.comm
+
+    def outlet_ids(self) -> tuple[int, ...]:
+        """Ids of every OUTLET_k present (collective)."""
+        local = set(np.unique(self.facet_tags.values).tolist())
+        return tags.outlet_ids(set().union(*self.comm.allgather(local)))
+
+    def measure(self, kind: str) -> ufl.Measure:
+        """``dx`` (cells) or ``ds`` (exterior facets) or ``dS`` with tags."""
+        if kind == "dx":
+            return ufl.Measure("dx", domain=self.mesh, subdomain_data=self.cell_tags)
+        return ufl.Measure(kind, domain=self.mesh, subdomain_data=self.facet_tags)
+
+
+def partitioner():
+    """Cell partitioner with shared-facet ghosting."""
+    return dmesh.create_cell_partitioner(dmesh.GhostMode.shared_facet, 2)
+
+
+def _check_groups(vm: VillusMesh, path) -> None:
+    comm = vm.comm
+    cells = set().union(*comm.allgather(set(np.unique(vm.cell_tags.values).tolist())))
+    facets = set().union(*comm.allgather(set(np.unique(vm.facet_tags.values).tolist())))
+    missing = [tags.VOLUME_NAMES[t] for t in (tags.LUMEN, tags.TISSUE) if t not in cells]
+    missing += [tags.FACET_NAMES[t] for t in (tags.INLET, tags.WALL, tags.VILLUS) if t not in facets]
+    if not tags.outlet_ids(facets):
+        missing.append("OUTLET_1")
+    if missing:
+        raise MeshError(f"{path}: missing physical group(s) {', '.join(missing)}; a capillary mesh needs "
+                        "LUMEN, TISSUE, INLET, OUTLET_k, WALL, VILLUS (and CUT); see capillary.geometry.tags")
+
+
+def load_msh(path: str | Path, comm: MPI.Comm = MPI.COMM_WORLD) -> VillusMesh:
+    """Read a capillary .msh on rank 0 and distribute it over ``comm``."""
+    path = Path(path)
+    ok = comm.bcast(path.is_file() if comm.rank == 0 else None, root=0)
+    if not ok:
+        raise MeshError(f"mesh file not found: {path}")
+    error = None
+    started = False
+    if comm.rank == 0:
+        started = not gmsh.isInitialized()
+        if started:
+            gmsh.initialize(interruptible=False)
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("capillary-load")
+        try:
+            gmsh.merge(str(path))
+            if len(gmsh.model.mesh.getElements(3)[0]) == 0:
+                error = "it holds no tetrahedra"
+        except Exception as exc:  # gmsh raises plain Exceptions on bad files
+            error = str(exc) or "unreadable"
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        if comm.rank == 0:
+            gmsh.model.remove()
+            if started:
+                gmsh.finalize()
+        raise MeshError(f"{path}: cannot read as a Gmsh mesh: {error}")
+    try:
+        data = dgmsh.model_to_mesh(gmsh.model, comm, 0, gdim=3,
+                                   partitioner=partitioner())
+    finally:
+        if comm.rank == 0:
+            gmsh.model.remove()
+            if started:
+                gmsh.finalize()
+    if data.cell_tags is None or data.facet_tags is None:
+        raise MeshError(f"{path}: the mesh has no physical groups")
+    data.mesh.topology.create_connectivity(2, 3)
+    vm = VillusMesh(data.mesh, data.cell_tags, data.facet_tags)
+    _check_groups(vm, path)
+    n = comm.allreduce(vm.mesh.topology.index_map(3).size_local, op=MPI.SUM)
+    _log.info("mesh %s: %d tetrahedra on %d rank(s)", path.name, n, comm.size)
+    return vm
+
+
+def extract(vm: VillusMesh, volume: int = tags.LUMEN) -> SubDomain:
+    """Submesh of the cells tagged ``volume`` with the facet tags transferred.
+
+    Facets of the parent that lie on the submesh boundary keep their tag
+    (``WALL`` becomes an exterior boundary of the lumen submesh).
+    """
+    tdim = vm.mesh.topology.dim
+    cells = vm.cell_tags.find(volume)
+    sub, cell_map, vertex_map, geom_map = dmesh.create_submesh(vm.mesh, tdim, cells)
+    sub.topology.create_connectivity(tdim - 1, tdim)
+    ft = dmesh.transfer_meshtags_to_submesh(vm.facet_tags, sub, vertex_map, cell_map)
+    return SubDomain(sub, ft, cell_map, vertex_map, geom_map)
+
+
+def volume(msh: dmesh.Mesh, cell_tags: dmesh.MeshTags | None = None, tag: int | None = None) -> float:
+    """Volume of ``msh`` (or of the cells tagged ``tag``), collective."""
+    dx = ufl.Measure("dx", domain=msh, subdomain_data=cell_tags)
+    form = fem.form(fem.Constant(msh, 1.0) * (dx(tag) if tag is not None else dx))
+    return msh.comm.allreduce(fem.assemble_scalar(form), op=MPI.SUM)
+
+
+def area(msh: dmesh.Mesh, facet_tags: dmesh.MeshTags, tag: int | tuple[int, ...], interior: bool = False) -> float:
+    """Area of the facets tagged ``tag`` (exterior ``ds``, or ``dS`` if ``interior``), collective."""
+    m = ufl.Measure("dS" if interior else "ds", domain=msh, subdomain_data=facet_tags)
+    one = fem.Constant(msh, 1.0)
+    integrand = one("+") if interior else one
+    form = fem.form(integrand * m(tag))
+    return msh.comm.allreduce(fem.assemble_scalar(form), op=MPI.SUM)
+
+
+def num_cells(msh: dmesh.Mesh) -> int:
+    return msh.comm.allreduce(msh.topology.index_map(msh.topology.dim).size_local, op=MPI.SUM)
+
+
+__all__ = ["VillusMesh", "SubDomain", "MeshError", "load_msh", "extract", "volume", "area", "num_cells",
+           "partitioner", "dolfinx"]

@@ -1,0 +1,37 @@
+"""Shared fixtures.  Every test is rank-agnostic: it passes on any number of
+ranks.  Tests marked ``mpi`` need exactly 2 ranks and are run by
+``make test-mpi`` under ``mpirun -n 2``; the serial pass deselects them."""
+
+import os
+import sys
+
+import pytest
+from mpi4py import MPI
+
+
+def pytest_configure(config):
+    comm = MPI.COMM_WORLD
+    if comm.size > 1 and comm.rank > 0:
+        # only rank 0 reports; the other ranks still run every test and a
+        # failure on any rank makes mpirun exit non-zero
+        config.option.verbose = -2
+        sys.stdout = open(os.devnull, "w")
+
+
+def pytest_collection_modifyitems(config, items):
+    size = MPI.COMM_WORLD.size
+    for item in items:
+        if "mpi" in item.keywords and size != 2:
+            item.add_marker(pytest.mark.skip(reason="needs `mpirun -n 2` (make test-mpi runs it)"))
+
+
+@pytest.fixture(scope="session")
+def comm():
+    return MPI.COMM_WORLD
+
+
+@pytest.fixture(scope="session")
+def shared_tmp(tmp_path_factory, comm):
+    """A temporary directory that every rank sees (rank 0 creates it)."""
+    path = str(tmp_path_factory.mktemp("shared")) if comm.rank == 0 else None
+    return __import__("pathlib").Path(comm.bcast(path, root=0))
