@@ -17,7 +17,7 @@ def versions() -> dict[str, str]:
 
     out = {
         "capillary": capillary.__version__,
-        "DOLFINx": f"{dolfinx.__version__} (git {dolfinx.git_commit_hash[:12]})",
+        "DOLFINx": dolfinx.__version__ + (f" (git {dolfinx.git_commit_hash[:12]})" if dolfinx.git_commit_hash else ""),
         "PETSc": ".".join(map(str, PETSc.Sys.getVersion())),
         "petsc4py": petsc4py.__version__,
         "MPI": MPI.Get_library_version().strip().splitlines()[0],

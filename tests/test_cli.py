@@ -1,0 +1,77 @@
+"""The command line: version, info (serial and under mpirun -n 2), config."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import capillary
+from capillary.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+MPIRUN = Path(sys.executable).parent / "mpirun"
+
+
+def run(*args, mpi=0, **kw):
+    cmd = [sys.executable, "-m", "capillary", *args]
+    if mpi:
+        cmd = [str(MPIRUN), "-n", str(mpi), *cmd]
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PMI_", "PMIX_", "MPI_", "HYDRA_"))}
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=env, **kw)
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"capillary {capillary.__version__}"
+
+
+def test_no_command_is_an_error(capsys):
+    assert main([]) == 2
+
+
+def test_info_serial():
+    r = run("info")
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    for key in ("DOLFINx", "PETSc", "petsc4py", "MPI", "ADIOS2", "adios4dolfinx", "gmsh", "MPI ranks"):
+        assert any(line.startswith(key) for line in out.splitlines()), (key, out)
+    assert "with MPI" in out
+    assert [ln.split()[-1] for ln in out.splitlines() if ln.startswith("MPI ranks")] == ["1"]
+
+
+def test_info_under_mpirun_prints_once_with_two_ranks():
+    r = run("info", mpi=2)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert sum(ln.startswith("DOLFINx") for ln in lines) == 1, r.stdout
+    assert [ln.split()[-1] for ln in lines if ln.startswith("MPI ranks")] == ["2"]
+
+
+def test_config_example_round_trip(tmp_path):
+    r = run("config", "--example")
+    assert r.returncode == 0, r.stderr
+    f = tmp_path / "example.toml"
+    f.write_text(r.stdout)
+    r2 = run("config", "--check", str(f))
+    assert r2.returncode == 0 and "ok" in r2.stdout, r2.stderr
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("[physics]\nD = -1.0\n", "physics.D: expected a finite number > 0 (um^2/s), got -1.0"),
+        ("[flow]\nsolvr = 'mumps'\n", "flow.solvr: unknown key in [flow]; allowed keys:"),
+        ("[physics]\nB = nan\n", "physics.B: expected a finite number > 0 (1), got nan (not finite)"),
+    ],
+)
+def test_config_rejections_exit_nonzero(tmp_path, text, expected):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    r = run("config", "--check", str(f))
+    assert r.returncode == 2
+    assert expected in r.stderr, r.stderr
+    assert r.stdout == ""
