@@ -72,7 +72,7 @@ else
 
     # ------------------------------------------------------- ADIOS2 ---
     mpich_ver=$("$PY" -c 'from importlib.metadata import version; print(version("mpich"))')
-    key="adios2-${ADIOS2_VERSION}-py${pyver}-mpich${mpich_ver}"
+    key="adios2-${ADIOS2_VERSION}-py${pyver}-mpich${mpich_ver}-r2"
     cdir="$CACHE_ROOT/$key"
     if [ ! -f "$cdir/BUILD_OK" ]; then
         log "building ADIOS2 $ADIOS2_VERSION with MPI into $cdir (about 10 minutes on 2 cores; cached afterwards)"
@@ -82,7 +82,7 @@ else
         srcdir=$(find "$cdir/src" -maxdepth 1 -mindepth 1 -type d -name 'adios2-*' | head -1)
         gen=(); command -v ninja >/dev/null 2>&1 && gen=(-G Ninja)
         cmake -S "$srcdir" -B "$cdir/build" "${gen[@]}" -DCMAKE_BUILD_TYPE=Release \
-            -DCMAKE_INSTALL_PREFIX="$VENV" -DPython_EXECUTABLE="$PY" \
+            -DCMAKE_INSTALL_PREFIX="$cdir/prefix" -DPython_EXECUTABLE="$PY" \
             -DCMAKE_INSTALL_RPATH='$ORIGIN;$ORIGIN/../../..;$ORIGIN/..' \
             -DADIOS2_USE_MPI=ON -DADIOS2_USE_Python=ON -DADIOS2_USE_PIP=OFF \
             -DADIOS2_USE_Fortran=OFF -DADIOS2_USE_HDF5=OFF -DADIOS2_USE_SST=OFF \
@@ -108,7 +108,9 @@ fi
 
 # --------------------------------------------------------------- verify ---
 log "verifying the stack under mpirun -n 2"
-"$VENV/bin/mpirun" -n 2 "$PY" - <<'EOF' || die "verification failed (see above); re-run with FORCE=1 make install"
+verify=$(mktemp --suffix=.py "${TMPDIR:-/tmp}/capillary-verify.XXXXXX")
+trap 'rm -f "$verify"' EXIT
+cat > "$verify" <<'EOF'
 from mpi4py import MPI
 import dolfinx, petsc4py, adios2, adios4dolfinx, gmsh  # noqa: F401
 from petsc4py import PETSc
@@ -122,3 +124,4 @@ if comm.rank == 0:
     print(f"[install] ok: DOLFINx {dolfinx.__version__}, PETSc {'.'.join(map(str, PETSc.Sys.getVersion()))}, "
           f"ADIOS2 {adios2.__version__} (MPI), adios4dolfinx {adios4dolfinx.__version__}, 2 ranks")
 EOF
+"$VENV/bin/mpirun" -n 2 "$PY" "$verify" || die "verification failed (see above); re-run with FORCE=1 make install"
