@@ -83,7 +83,8 @@ else
         gen=(); command -v ninja >/dev/null 2>&1 && gen=(-G Ninja)
         cmake -S "$srcdir" -B "$cdir/build" "${gen[@]}" -DCMAKE_BUILD_TYPE=Release \
             -DCMAKE_INSTALL_PREFIX="$cdir/prefix" -DPython_EXECUTABLE="$PY" \
-            -DCMAKE_INSTALL_RPATH='$ORIGIN;$ORIGIN/../../..;$ORIGIN/..' \
+            -DCMAKE_PREFIX_PATH="$VENV" -DMPI_C_COMPILER="$VENV/bin/mpicc" -DMPI_CXX_COMPILER="$VENV/bin/mpicxx" \
+            -DCMAKE_INSTALL_RPATH='$ORIGIN;$ORIGIN/../../..;$ORIGIN/..' -DCMAKE_INSTALL_RPATH_USE_LINK_PATH=OFF \
             -DADIOS2_USE_MPI=ON -DADIOS2_USE_Python=ON -DADIOS2_USE_PIP=OFF \
             -DADIOS2_USE_Fortran=OFF -DADIOS2_USE_HDF5=OFF -DADIOS2_USE_SST=OFF \
             -DADIOS2_USE_DataMan=OFF -DADIOS2_USE_ZeroMQ=OFF -DADIOS2_USE_CURL=OFF \
