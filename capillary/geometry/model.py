@@ -19,7 +19,7 @@ is then distributed by :mod:`capillary.mesh`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gmsh
 import numpy as np
@@ -29,6 +29,68 @@ from capillary.geometry import tags
 
 class GeometryError(ValueError):
     """A geometry that cannot be built or tagged; the message says why."""
+
+
+@dataclass(frozen=True)
+class Transform:
+    """The geometry normalisation: an affine map x_model = A x_source + b.
+
+    Every source records one: the generators build in normalised coordinates
+    (identity); the surface path rotates and translates the user's surfaces
+    so that the cut planes are normal to z.  ``apply`` maps source points to
+    the model, ``inverse`` maps model results back to the source frame.
+    """
+
+    matrix: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    description: str = field(default="identity", compare=False)
+
+    @classmethod
+    def identity(cls) -> "Transform":
+        return cls()
+
+    @classmethod
+    def from_arrays(cls, A, b, description: str = "") -> "Transform":
+        A = np.asarray(A, dtype=float).reshape(3, 3)
+        b = np.asarray(b, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(b))) or abs(np.linalg.det(A)) < 1e-300:
+            raise GeometryError("a geometry transform must be finite and invertible")
+        return cls(tuple(tuple(float(v) for v in row) for row in A), tuple(float(v) for v in b), description)
+
+    @property
+    def A(self) -> np.ndarray:
+        return np.asarray(self.matrix, dtype=float)
+
+    @property
+    def b(self) -> np.ndarray:
+        return np.asarray(self.offset, dtype=float)
+
+    def apply(self, points) -> np.ndarray:
+        """Source -> model coordinates of an (n, 3) array."""
+        return np.asarray(points, dtype=float) @ self.A.T + self.b
+
+    def inverse(self, points) -> np.ndarray:
+        """Model -> source coordinates of an (n, 3) array."""
+        return np.linalg.solve(self.A, (np.asarray(points, dtype=float) - self.b).T).T
+
+    def then(self, other: "Transform") -> "Transform":
+        """``other`` applied after ``self``."""
+        return Transform.from_arrays(other.A @ self.A, other.A @ self.b + other.b,
+                                     "; ".join(d for d in (self.description, other.description) if d))
+
+    def scaled(self, k: float) -> "Transform":
+        return self.then(Transform.from_arrays(k * np.eye(3), np.zeros(3), f"scale {k:g}"))
+
+    def is_identity(self, tol: float = 1e-14) -> bool:
+        return bool(np.allclose(self.A, np.eye(3), atol=tol) and np.allclose(self.b, 0.0, atol=tol))
+
+    def to_dict(self) -> dict:
+        return {"matrix": [list(r) for r in self.matrix], "offset": list(self.offset),
+                "description": self.description}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Transform":
+        return cls.from_arrays(d["matrix"], d["offset"], d.get("description", ""))
 
 
 @dataclass(frozen=True)
@@ -136,12 +198,23 @@ def tag_model(lumen: list[int], tissue: list[int], z_planes: tuple[float, ...],
     return groups
 
 
-def set_mesh_size(size: float, wall_size: float, wall_distance: float, wall_surfaces: list[int]) -> None:
+def set_mesh_size(size: float, wall_size: float, wall_distance: float, wall_surfaces: list[int],
+                  curvature: int = 0) -> None:
     """Target size ``size`` far from the wall, ``wall_size`` on it, growing
-    linearly over ``wall_distance`` (Gmsh Distance + Threshold fields)."""
-    if not (size > 0 and wall_size > 0 and wall_distance > 0):
-        raise GeometryError(f"mesh sizes must be > 0 (size={size}, wall_size={wall_size}, "
-                            f"wall_distance={wall_distance})")
+    linearly over ``wall_distance`` (Gmsh Distance + Threshold fields).
+
+    ``curvature`` > 0 also limits the size on every curved surface to
+    2 pi rho / ``curvature`` (rho: radius of curvature; Gmsh
+    ``Mesh.MeshSizeFromCurvature``), which bounds the faceting error of a
+    linear mesh: a chord of length h on a circle of radius rho loses the
+    relative area (h / rho)^2 / 6, i.e. ~ (2 pi / curvature)^2 / 6 (0.7 % at
+    30 elements per 2 pi) of the volume it encloses.
+    """
+    for name, v in (("size", size), ("wall_size", wall_size), ("wall_distance", wall_distance)):
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+            raise GeometryError(f"mesh {name} must be a finite number > 0 (um), got {v!r}")
+    if isinstance(curvature, bool) or not isinstance(curvature, int) or curvature < 0:
+        raise GeometryError(f"mesh curvature must be an integer >= 0 (elements per 2 pi), got {curvature!r}")
     f = gmsh.model.mesh.field
     dist = f.add("Distance")
     f.setNumbers(dist, "SurfacesList", wall_surfaces)
@@ -155,8 +228,9 @@ def set_mesh_size(size: float, wall_size: float, wall_distance: float, wall_surf
     f.setAsBackgroundMesh(thr)
     gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
-    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", curvature)
     gmsh.option.setNumber("Mesh.MeshSizeMax", size)
+    gmsh.option.setNumber("Mesh.MeshSizeMin", 0.0)
 
 
 def generate(order: int = 1, algorithm3d: int = 1) -> int:
