@@ -64,10 +64,21 @@ def _f(default, help: str, unit: str = "", check: str | None = None, choices: tu
 class GeometryConfig:
     """Which villus: a synthetic generator, or user surfaces, or a ready .msh."""
 
-    kind: str = _f("straight", "geometry source", choices=tuple(GENERATORS) + ("surfaces", "msh"))
-    seed: int = _f(0, "random seed for synthetic villi (families of look-alikes)", check="nonnegative_int")
+    kind: str = _f("branched", "geometry source", choices=tuple(GENERATORS) + ("surfaces", "msh"))
+    seed: int = _f(0, "random seed for synthetic villi (0: the defaults; > 0: random look-alikes)",
+                   check="nonnegative_int")
     msh: str = _f("", "path of a Gmsh .msh with capillary's physical groups (kind = 'msh')")
     straight: villi.StraightParams = _f(villi.StraightParams(), "shape of the 'straight' villus")
+    loop: villi.LoopParams = _f(villi.LoopParams(), "shape of the 'loop' villus (hairpin, Image 2)")
+    dilated_loop: villi.DilatedLoopParams = _f(villi.DilatedLoopParams(),
+                                               "shape of the 'dilated-loop' villus (Image 1's dilated bend)")
+    branched: villi.BranchedParams = _f(villi.BranchedParams(), "shape of the 'branched' villus (Images 1, 3)")
+
+    def generator_params(self) -> villi.GeneratorParams:
+        """The parameters of the chosen generator (``kind`` must be a generator)."""
+        if self.kind not in GENERATORS:
+            raise ConfigError(f"geometry.kind = {self.kind!r} is not a synthetic generator")
+        return getattr(self, villi.params_field(self.kind))
 
 
 @dataclass(frozen=True)
@@ -76,8 +87,10 @@ class MeshSettings:
     Pe_eff ~ 1e3: refine toward WALL with ``wall_size``."""
 
     size: float = _f(4.0, "global target element size", "um", "positive")
-    wall_size: float = _f(1.5, "element size on the capillary wall", "um", "positive")
+    wall_size: float = _f(1.0, "element size on the capillary wall", "um", "positive")
     wall_distance: float = _f(6.0, "distance over which the size grows from wall_size to size", "um", "positive")
+    curvature: int = _f(30, "elements per 2 pi on curved surfaces (bounds the faceting error of volumes and "
+                        "areas; 0: off)", check="nonnegative_int")
     order: int = _f(1, "geometry order of the mesh (1: straight-sided tetrahedra)", choices=(1, 2))
 
 

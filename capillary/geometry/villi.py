@@ -369,7 +369,7 @@ def _length(X: np.ndarray) -> float:
     return float(_arclength(X)[-1]) if len(X) > 1 else 0.0
 
 
-def _smooth_path(way, t_start, t_end, step: float = 4.0) -> np.ndarray:
+def _smooth_path(way, t_start, t_end, step: float = 6.0) -> np.ndarray:
     """Control points every ~``step`` um along a C2 cubic spline through the
     waypoints ``way`` with end tangents ``t_start``, ``t_end`` (scipy CubicSpline)."""
     from scipy.interpolate import CubicSpline
@@ -434,6 +434,8 @@ def _check_inside(env: int, centres: np.ndarray, radii: np.ndarray, margin: floa
     surfs = _villus_surfaces(env)
     keep = centres[:, 2] >= 0.0
     C, R = centres[keep], radii[keep]
+    stride = max(1, len(C) // 400)
+    C, R = C[::stride], R[::stride]
     dmin = np.full(len(C), np.inf)
     flat = C.ravel().tolist()
     for s in surfs:

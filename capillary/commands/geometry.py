@@ -1,0 +1,159 @@
+"""``capillary geometry``: build a synthetic villus, mesh it, measure it (Table 3).
+
+    capillary geometry --kind branched [--seed N] [--param radius=4.8 ...]
+                       [--size 4 --wall-size 1 --wall-distance 6 --curvature 30]
+                       --out DIR
+
+writes ``DIR/villus.msh`` (physical groups of :mod:`capillary.geometry.tags`)
+and ``DIR/morphometry.json`` (the mesh-based morphometry, the generator's
+exact values, their relative differences, the parameters and the geometry
+normalisation transform) and prints a Table-3-like table.  Gmsh runs on rank
+0; the mesh is loaded and measured on every rank (``mpirun -n N``).  Bad input
+prints one message, exits 2 and leaves no output files (everything is
+written in a temporary directory that is renamed at the end).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from pathlib import Path
+
+
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _params(kind: str, base, items: list[str]):
+    from capillary.geometry import villi
+    from capillary.geometry.model import GeometryError
+
+    values = dataclasses.asdict(base) if base is not None else {}
+    for item in items or []:
+        if "=" not in item:
+            raise GeometryError(f"--param expects NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        values[k.strip()] = _parse_value(v.strip())
+    return villi.make_params(kind, **values)
+
+
+def run(args) -> int:
+    from mpi4py import MPI
+
+    from capillary import mesh as cmesh
+    from capillary.config import load_config
+    from capillary.geometry import morphometry, villi
+    from capillary.geometry.model import GeometryError
+
+    comm = MPI.COMM_WORLD
+    cfg = load_config(args.config) if args.config else None
+    kind = args.kind or (cfg.geometry.kind if cfg else "branched")
+    if kind not in villi.GENERATORS:
+        raise GeometryError(f"--kind {kind!r}: not a generator; choose one of {', '.join(villi.GENERATORS)}")
+    base = getattr(cfg.geometry, villi.params_field(kind)) if cfg else None
+    params = _params(kind, base, args.param)
+    seed = args.seed if args.seed is not None else (cfg.geometry.seed if cfg else 0)
+    if seed < 0:
+        raise GeometryError(f"--seed must be >= 0, got {seed}")
+    ms = cfg.mesh if cfg else None
+    sizes = dict(
+        size=args.size if args.size is not None else (ms.size if ms else 4.0),
+        wall_size=args.wall_size if args.wall_size is not None else (ms.wall_size if ms else 1.0),
+        wall_distance=args.wall_distance if args.wall_distance is not None else (ms.wall_distance if ms else 6.0),
+        curvature=args.curvature if args.curvature is not None else (ms.curvature if ms else 30),
+        order=args.order if args.order is not None else (ms.order if ms else 1),
+    )
+    for k in ("size", "wall_size", "wall_distance"):
+        if not sizes[k] > 0:
+            raise GeometryError(f"--{k.replace('_', '-')} must be > 0, got {sizes[k]}")
+    out = Path(args.out)
+    tmp = comm.bcast(str(out.parent / f".{out.name}.tmp-{os.getpid()}") if comm.rank == 0 else None, root=0)
+    tmp = Path(tmp)
+    try:
+        error, built, n = None, None, 0
+        if comm.rank == 0:
+            try:
+                tmp.mkdir(parents=True, exist_ok=False)
+                built, n = villi.generate_msh(kind, tmp / "villus.msh", params, seed, **sizes)
+            except (GeometryError, ValueError, OSError) as exc:
+                error = str(exc)
+        error = comm.bcast(error, root=0)
+        if error is not None:
+            raise GeometryError(error)
+        vm = cmesh.load_msh(tmp / "villus.msh", comm)
+        morph = morphometry.measure(vm, voxel_size=args.voxel_size)
+        if comm.rank == 0:
+            comparison = morphometry.compare(morph, built.exact)
+            record = {
+                "source": {"kind": kind, "seed": seed, "params": dataclasses.asdict(built.params),
+                           "transform": built.transform.to_dict()},
+                "mesh": dict(sizes, num_tetrahedra=n, file="villus.msh"),
+                "morphometry": morph.to_dict(),
+                "exact": {k: (list(v) if isinstance(v, tuple) else v) for k, v in built.exact.items()},
+                "relative_error": {k: v[2] for k, v in comparison.items()},
+            }
+            (tmp / "morphometry.json.part").write_text(json.dumps(record, indent=2))
+            (tmp / "morphometry.json.part").replace(tmp / "morphometry.json")
+            out.mkdir(parents=True, exist_ok=True)
+            for name in ("villus.msh", "morphometry.json"):
+                os.replace(tmp / name, out / name)
+            _print_table(kind, seed, morph, comparison, out)
+        comm.barrier()
+    finally:
+        if comm.rank == 0 and tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+def _print_table(kind, seed, morph, comparison, out) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    exact_of = {
+        "Villous volume (um^3)": "villus_volume", "Villous surface area (um^2)": "villus_area",
+        "Total capillary length L (um)": "capillary_length",
+        "Longest path from inflow to outflow boundary (um)": "longest_path",
+    }
+    t = Table(title=f"Morphometry of the '{kind}' villus (seed {seed}), from the mesh ({morph.num_cells} tetrahedra)")
+    t.add_column("Geometric property")
+    t.add_column("mesh", justify="right")
+    t.add_column("construction", justify="right")
+    t.add_column("rel. diff.", justify="right")
+    fr = {"Capillary volume as proportion of villous volume": ("capillary_volume", "villus_volume"),
+          "Capillary surface area as proportion of villous surface area": ("capillary_area", "villus_area")}
+    for label, value in morph.table():
+        ex, rd = "", ""
+        if label in exact_of and exact_of[label] in comparison:
+            e, _, r = comparison[exact_of[label]]
+            ex, rd = f"{e:.4g}", f"{100 * r:+.2f}%"
+        elif label in fr and all(k in comparison for k in fr[label]):
+            a, b = (comparison[k][0] for k in fr[label])
+            ex = f"{100 * a / b:.1f}%"
+        t.add_row(label, value, ex, rd)
+    Console().print(t)
+    print(f"wrote {out / 'villus.msh'} and {out / 'morphometry.json'}")
+
+
+def register(sub) -> None:
+    from capillary.geometry.villi import GENERATORS
+
+    p = sub.add_parser("geometry", help="build, mesh and measure a synthetic villus (Table 3 morphometry)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--kind", choices=tuple(GENERATORS), default=None, help="generator (default: branched)")
+    p.add_argument("--seed", type=int, default=None, help="random look-alike (0: the defaults)")
+    p.add_argument("--param", action="append", metavar="NAME=VALUE",
+                   help="override a generator parameter (repeatable), e.g. --param radius=4.8")
+    p.add_argument("--config", default=None, help="take [geometry] and [mesh] from this TOML file")
+    p.add_argument("--size", type=float, default=None, help="global element size (um)")
+    p.add_argument("--wall-size", type=float, default=None, help="element size on the capillary wall (um)")
+    p.add_argument("--wall-distance", type=float, default=None, help="grading distance from the wall (um)")
+    p.add_argument("--curvature", type=int, default=None, help="elements per 2 pi on curved surfaces (0: off)")
+    p.add_argument("--order", type=int, choices=(1, 2), default=None, help="geometry order of the mesh")
+    p.add_argument("--voxel-size", type=float, default=None, help="skeleton voxel size (um; default r/8)")
+    p.add_argument("--out", required=True, help="output directory (villus.msh, morphometry.json)")
+    p.set_defaults(func=run)

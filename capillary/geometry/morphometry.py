@@ -1,0 +1,509 @@
+"""Morphometry of a tagged villus mesh: the geometric rows of Table 3.
+
+Everything is computed from the mesh (never from generator parameters), so
+the same code measures synthetic villi and meshes made from user surfaces:
+
+* villous volume |LUMEN| + |TISSUE| and villous surface area |Gamma_vil|
+  (``VILLUS``); capillary volume |LUMEN| and area |Gamma_cap| (``WALL``) as
+  fractions of them.  These are DOLFINx assemblies of 1 dx / 1 ds / 1("+") dS
+  over the tagged cells and facets: collective and rank-agnostic.
+* total capillary length L and the longest inflow-to-outflow path, from a
+  skeleton of the lumen, as in the paper's Methods (distance-ordered
+  thinning, then the total length of the skeleton lines including every
+  branch):
+
+  1. the lumen is voxelised by point-in-tetrahedron tests (DOLFINx bounding
+     box tree of the LUMEN cells, ``compute_colliding_cells``) on every rank
+     for its own cells; the voxel masks are OR-reduced to rank 0;
+  2. beyond every cut plane the lumen is continued by copies of its last
+     voxel slice (so the thinning does not shorten the lines at the
+     openings), then thinned in 3D (``skimage.morphology.skeletonize``, Lee
+     1994) and analysed as a graph (``skan``); spurs (terminal branches that
+     end inside the lumen and are shorter than ``prune_factor`` x the mean
+     radius) are pruned;
+  3. every branch is smoothed (Gaussian, ``smooth`` voxels; this removes the
+     staircase of the digital line, which would overestimate oblique lengths
+     by up to ~8 %) and clipped at the cut planes; L is the sum of the branch
+     lengths and the longest path is the longest of the shortest paths
+     (``networkx``) from the inlet end to each outlet end.
+
+* radius along the centreline: the distance from the skeleton points to the
+  capillary wall (exact point-triangle distances, ``trimesh``);
+* the villous distance: the distance from the capillary wall to the villous
+  surface, mean and s.d. weighted by area over the WALL triangles (centroid
+  rule).  Unlike the paper (which used the unpartitioned image), this is the
+  partitioned geometry.
+
+Steps 2-3 and the distances run on rank 0 from gathered boundary triangles
+(WALL, VILLUS and the openings: a surface, small next to the volume mesh)
+and the reduced voxel mask; the results are broadcast.  Voxelisation and all
+volumes and areas are distributed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+
+from capillary import mesh as cmesh
+from capillary.geometry import tags
+from capillary.log import get_logger
+
+_log = get_logger("morphometry")
+
+
+@dataclass(frozen=True)
+class Morphometry:
+    """Geometric properties of a villus (Table 3 rows); lengths um, areas um^2, volumes um^3."""
+
+    villus_volume: float
+    villus_area: float
+    capillary_volume: float
+    capillary_area: float
+    capillary_volume_fraction: float
+    capillary_area_fraction: float
+    tissue_volume: float
+    inlet_area: float
+    outlet_areas: tuple[float, ...]
+    cut_area: float
+    capillary_length: float
+    longest_path: float
+    radius_mean: float
+    radius_sd: float
+    radius_min: float
+    radius_max: float
+    villous_distance_mean: float
+    villous_distance_sd: float
+    n_outlets: int
+    n_branches: int
+    voxel_size: float
+    num_cells: int
+    radius_profile: tuple[tuple[float, float], ...] = ()  #: (arc length, radius) along the longest path
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["outlet_areas"] = list(self.outlet_areas)
+        d["radius_profile"] = [list(p) for p in self.radius_profile]
+        return d
+
+    def table(self) -> list[tuple[str, str]]:
+        """(label, value) rows in the order and units of Table 3."""
+        return [
+            ("Villous volume (um^3)", f"{self.villus_volume:.3g}"),
+            ("Villous surface area (um^2)", f"{self.villus_area:.3g}"),
+            ("Capillary volume as proportion of villous volume", f"{100 * self.capillary_volume_fraction:.1f}%"),
+            ("Capillary surface area as proportion of villous surface area",
+             f"{100 * self.capillary_area_fraction:.1f}%"),
+            ("Total capillary length L (um)", f"{self.capillary_length:.0f}"),
+            ("Longest path from inflow to outflow boundary (um)", f"{self.longest_path:.0f}"),
+            ("Capillary radius along the centreline, mean (+- s.d.) (um)",
+             f"{self.radius_mean:.2f} (+-{self.radius_sd:.2f})"),
+            ("Mean villous distance from capillary surface d (+- s.d.) (um)",
+             f"{self.villous_distance_mean:.1f} (+-{self.villous_distance_sd:.1f})"),
+        ]
+
+
+# -------------------------------------------------------------- assembly
+
+
+def tag_measures(vm: cmesh.VillusMesh) -> dict[str, float]:
+    """Volume of every cell tag and area of every facet tag (collective).
+
+    WALL is an interior facet set of the parent mesh (``dS``), every other
+    facet tag is exterior (``ds``).  Keys are the tag names of :mod:`tags`.
+    """
+    out = {}
+    for t in (tags.LUMEN, tags.TISSUE):
+        out[tags.VOLUME_NAMES[t]] = cmesh.volume(vm.mesh, vm.cell_tags, t)
+    present = set().union(*vm.comm.allgather(set(np.unique(vm.facet_tags.values).tolist())))
+    for t in sorted(present):
+        out[tags.facet_name(t)] = cmesh.area(vm.mesh, vm.facet_tags, t, interior=(t == tags.WALL))
+    return out
+
+
+# -------------------------------------------------------- gathered surfaces
+
+
+def _owned_triangles(vm: cmesh.VillusMesh, tag: int) -> np.ndarray:
+    """(n, 3, 3) vertex coordinates of the owned facets tagged ``tag`` on this rank."""
+    msh = vm.mesh
+    nown = msh.topology.index_map(2).size_local
+    facets = vm.facet_tags.find(tag)
+    facets = facets[facets < nown].astype(np.int32)
+    if facets.size == 0:
+        return np.zeros((0, 3, 3))
+    g = cmesh.dolfinx.mesh.entities_to_geometry(msh, 2, facets, False)[:, :3]
+    return msh.geometry.x[g]
+
+
+def _gather(comm: MPI.Comm, a: np.ndarray) -> np.ndarray | None:
+    parts = comm.gather(a, root=0)
+    return np.concatenate(parts) if comm.rank == 0 else None
+
+
+def _trimesh(tri: np.ndarray):
+    import trimesh
+
+    return trimesh.Trimesh(vertices=tri.reshape(-1, 3), faces=np.arange(3 * len(tri)).reshape(-1, 3),
+                           process=True)
+
+
+def _distances(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Exact distances from points to a triangle soup (trimesh closest_point)."""
+    import trimesh
+
+    if len(points) == 0:
+        return np.zeros(0)
+    _, d, _ = trimesh.proximity.closest_point(_trimesh(tri), points)
+    return np.asarray(d)
+
+
+def _closest(points: np.ndarray, tri) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    c, d, _ = trimesh.proximity.closest_point(tri, points)
+    return np.asarray(c), np.asarray(d)
+
+
+def _inscribed_radius(lines: list[np.ndarray], wall: np.ndarray, h: float, iterations: int = 8) -> list[np.ndarray]:
+    """Radius along each centreline polyline: the distance to the wall,
+    maximised in the plane normal to the line within h of each point.
+
+    Skeleton voxels lie up to ~h/2 off the true medial axis, which biases the
+    plain distance low by up to h/2; each point is moved away from its
+    closest wall point (normal to the line) while the distance grows.
+    """
+    if not lines:
+        return []
+    tri = _trimesh(wall)
+    P = np.vstack(lines)
+    T = np.vstack([np.gradient(L, axis=0) if len(L) > 1 else np.zeros_like(L) for L in lines])
+    T /= np.maximum(np.linalg.norm(T, axis=1), 1e-300)[:, None]
+    c, d = _closest(P, tri)
+    step = np.full(len(P), 0.5 * h)
+    moved = np.zeros(len(P))
+    for _ in range(iterations):
+        u = P - c
+        u -= np.sum(u * T, axis=1)[:, None] * T
+        u /= np.maximum(np.linalg.norm(u, axis=1), 1e-300)[:, None]
+        Q = P + step[:, None] * u
+        cq, dq = _closest(Q, tri)
+        ok = (dq > d) & (moved + step <= h)
+        P[ok], c[ok], d[ok], moved[ok] = Q[ok], cq[ok], dq[ok], moved[ok] + step[ok]
+        step[~ok] *= 0.5
+    out, k = [], 0
+    for L in lines:
+        out.append(d[k:k + len(L)])
+        k += len(L)
+    return out
+
+
+# ----------------------------------------------------------- voxelisation
+
+
+def _lumen_mask(vm: cmesh.VillusMesh, origin: np.ndarray, h: float, shape: tuple[int, int, int]) -> np.ndarray | None:
+    """Voxel centres origin + (i + 1/2) h inside a LUMEN tetrahedron (OR over ranks, on rank 0).
+
+    Candidates come from the DOLFINx bounding-box tree of this rank's LUMEN
+    cells (``compute_collisions_points``); the exact test is by barycentric
+    coordinates of the (affine) tetrahedra, vectorised.
+    """
+    from dolfinx import geometry
+
+    msh = vm.mesh
+    cells = vm.cell_tags.find(tags.LUMEN).astype(np.int32)
+    nx, ny, nz = shape
+    mask = np.zeros(shape, dtype=np.uint8)
+    if cells.size:
+        tree = geometry.bb_tree(msh, 3, entities=cells, padding=0.0)
+        V = msh.geometry.x[cmesh.dolfinx.mesh.entities_to_geometry(msh, 3, cells, False)[:, :4]]
+        X0 = V[:, 0]
+        Minv = np.linalg.inv(np.stack([V[:, 1] - X0, V[:, 2] - X0, V[:, 3] - X0], axis=2))
+        pos = np.full(msh.topology.index_map(3).size_local + msh.topology.index_map(3).num_ghosts, -1, np.int64)
+        pos[cells] = np.arange(cells.size)
+        lo, hi = V.reshape(-1, 3).min(axis=0), V.reshape(-1, 3).max(axis=0)
+        i0, j0, k0 = (max(0, int(math.floor((lo[d] - origin[d]) / h)) - 1) for d in range(3))
+        i1, j1, k1 = (min(n, int(math.ceil((hi[d] - origin[d]) / h)) + 1) for d, n in enumerate(shape))
+        ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
+        ii, jj = ii.ravel(), jj.ravel()
+        step = max(1, int(1e5 // max(1, ii.size)))
+        eps = 1e-12
+        for k in range(k0, k1, step):
+            ks = np.arange(k, min(k + step, k1))
+            I, K = np.tile(ii, len(ks)), np.repeat(ks, ii.size)
+            J = np.tile(jj, len(ks))
+            pts = origin + (np.column_stack([I, J, K]) + 0.5) * h
+            cand = geometry.compute_collisions_points(tree, pts)
+            counts = np.diff(cand.offsets)
+            if cand.array.size == 0:
+                continue
+            pid = np.repeat(np.arange(len(pts)), counts)
+            cid = pos[cand.array]
+            lam = np.einsum("nij,nj->ni", Minv[cid], pts[pid] - X0[cid])
+            ok = (lam >= -eps).all(axis=1) & (lam.sum(axis=1) <= 1 + eps)
+            hit = np.unique(pid[ok])
+            mask[I[hit], J[hit], K[hit]] = 1
+    out = np.zeros_like(mask) if vm.comm.rank == 0 else None
+    vm.comm.Reduce(mask, out, op=MPI.MAX, root=0)
+    return out
+
+
+# ------------------------------------------------------------- skeleton
+
+
+def _clip(P: np.ndarray, planes: list[tuple[float, int]]) -> np.ndarray:
+    """The part of polyline P on the lumen side of every plane (z_p, side=+1: z >= z_p)."""
+    for zp, side in planes:
+        f = side * (P[:, 2] - zp)
+        ins = f >= 0
+        if ins.all():
+            continue
+        if not ins.any():
+            return P[:0]
+        idx = np.flatnonzero(ins)
+        i0, i1 = idx[0], idx[-1]
+        Q = P[i0:i1 + 1]
+        if i0 > 0:
+            a, b = P[i0 - 1], P[i0]
+            Q = np.vstack([a + (f[i0 - 1] / (f[i0 - 1] - f[i0])) * (b - a), Q])
+        if i1 < len(P) - 1:
+            a, b = P[i1], P[i1 + 1]
+            Q = np.vstack([Q, a + (f[i1] / (f[i1] - f[i1 + 1])) * (b - a)])
+        P = Q
+    return P
+
+
+def _polylen(P: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum()) if len(P) > 1 else 0.0
+
+
+def _skeleton_analysis(mask: np.ndarray, origin: np.ndarray, h: float, planes: list[tuple[float, int]],
+                       inlet: np.ndarray, outlets: list[np.ndarray], r_est: float, prune_factor: float,
+                       smooth: float):
+    """Skeleton lengths on rank 0: (total length, longest path, paths, longest-path polyline, n_branches)."""
+    import networkx as nx
+    from scipy.ndimage import gaussian_filter1d
+    from skan import Skeleton
+    from skimage.morphology import skeletonize
+
+    skel_img = skeletonize(mask.astype(bool))
+    if not skel_img.any():
+        raise cmesh.MeshError("the lumen skeleton is empty: the lumen is thinner than the voxels "
+                              "(reduce voxel_size)")
+
+    def phys(c):
+        return origin + (np.asarray(c, dtype=float) + 0.5) * h
+
+    def inside(p):
+        return all(side * (p[2] - zp) >= 0 for zp, side in planes)
+
+    sk = Skeleton(skel_img, spacing=1)
+    for _ in range(20):
+        deg = sk.degrees
+        spurs = []
+        for i in range(sk.n_paths):
+            pix = sk.path(i)
+            ends = [pix[0], pix[-1]]
+            d = [deg[e] for e in ends]
+            if min(d) == 1 and max(d) > 2 or (min(d) == 1 and max(d) == 1 and sk.n_paths > 1):
+                tip = ends[int(np.argmin(d))]
+                if inside(phys(sk.coordinates[tip])) and sk.path_lengths()[i] * h < prune_factor * r_est:
+                    spurs.append(i)
+        if not spurs:
+            break
+        sk = sk.prune_paths(spurs)
+    G = nx.MultiGraph()
+    polys = []
+    for i in range(sk.n_paths):
+        pix = sk.path(i)
+        P = phys(sk.coordinates[pix])
+        if smooth > 0 and len(P) > 3:
+            Ps = gaussian_filter1d(P, smooth, axis=0, mode="nearest")
+            Ps[0], Ps[-1] = P[0], P[-1]
+            P = Ps
+        Q = _clip(P, planes)
+        polys.append(Q)
+        G.add_edge(int(pix[0]), int(pix[-1]), key=i, weight=_polylen(Q), path=i)
+    total = sum(_polylen(Q) for Q in polys)
+    # inflow/outflow ends: the degree-1 nodes beyond the planes, nearest each opening centre
+    ends = [n for n in G.nodes if G.degree(n) == 1]
+    endpos = {n: phys(sk.coordinates[n]) for n in ends}
+
+    def nearest(c):
+        c = np.asarray(c)
+        best = min(ends, key=lambda n: float(np.linalg.norm((endpos[n] - c)[:2]) + abs((endpos[n] - c)[2]) * 0.1))
+        return best
+
+    longest, best_nodes = float("nan"), None
+    if ends:
+        src = nearest(inlet)
+        for oc in outlets:
+            dst = nearest(oc)
+            if dst == src or not nx.has_path(G, src, dst):
+                continue
+            length = nx.shortest_path_length(G, src, dst, weight="weight")
+            if not (longest >= length):
+                longest, best_nodes = float(length), (src, dst)
+    line = np.zeros((0, 3))
+    if best_nodes is not None:
+        nodes = nx.shortest_path(G, *best_nodes, weight="weight")
+        segs = []
+        for a, b in zip(nodes, nodes[1:]):
+            k = min(G[a][b], key=lambda kk: G[a][b][kk]["weight"])
+            Q = polys[G[a][b][k]["path"]]
+            pix = sk.path(G[a][b][k]["path"])
+            if int(pix[0]) != a:
+                Q = Q[::-1]
+            segs.append(Q)
+        line = np.vstack(segs) if segs else line
+    return total, longest, polys, line, sk.n_paths
+
+
+def _resample(P: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
+    if len(P) < 2:
+        return P, np.zeros(len(P))
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    t = np.arange(0.0, s[-1] + 1e-12, ds)
+    return np.column_stack([np.interp(t, s, P[:, j]) for j in range(3)]), t
+
+
+# -------------------------------------------------------------- measure
+
+
+def measure(vm: cmesh.VillusMesh, voxel_size: float | None = None, voxels_per_radius: float = 8.0,
+            prune_factor: float = 2.0, smooth: float = 2.0, max_voxels: int = 8_000_000) -> Morphometry:
+    """Morphometry of ``vm`` (collective; every rank returns the same result).
+
+    ``voxel_size`` (um) defaults to r / ``voxels_per_radius`` with the mean
+    radius r = 2 |LUMEN| / |WALL| (exact for a tube); it is enlarged if the
+    lumen's bounding box would need more than ``max_voxels``.
+    """
+    comm = vm.comm
+    m = tag_measures(vm)
+    outlet_names = sorted((k for k in m if k.startswith("OUTLET_")), key=lambda k: int(k.split("_")[1]))
+    V_lum, V_tis = m["LUMEN"], m["TISSUE"]
+    A_wall, A_vil = m["WALL"], m["VILLUS"]
+    r_est = 2.0 * V_lum / A_wall
+    # lumen bounding box (collective)
+    msh = vm.mesh
+    cells = vm.cell_tags.find(tags.LUMEN).astype(np.int32)
+    if cells.size:
+        x = msh.geometry.x[cmesh.dolfinx.mesh.entities_to_geometry(msh, 3, cells, False)].reshape(-1, 3)
+        lo, hi = x.min(axis=0), x.max(axis=0)
+    else:
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    lo = np.min(comm.allgather(lo), axis=0)
+    hi = np.max(comm.allgather(hi), axis=0)
+    # gathered boundary triangles (rank 0)
+    wall = _gather(comm, _owned_triangles(vm, tags.WALL))
+    vil = _gather(comm, _owned_triangles(vm, tags.VILLUS))
+    op_tri = {name: _gather(comm, _owned_triangles(vm, tags.name_to_id(name))) for name in ["INLET"] + outlet_names}
+    # cut planes from the openings (normalised geometry: normal to z)
+    planes = None
+    if comm.rank == 0:
+        planes, centres = [], {}
+        span = float(np.max(hi - lo))
+        for name, tri in op_tri.items():
+            z = tri[..., 2]
+            if np.ptp(z) > 1e-6 * span:
+                planes = f"opening {name} is not in a plane normal to z (z from {z.min():.4g} to {z.max():.4g})"
+                break
+            zp = float(z.mean())
+            a = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+            centres[name] = (tri.mean(axis=1) * a[:, None]).sum(axis=0) / a.sum()
+            side = 1 if abs(zp - lo[2]) <= abs(zp - hi[2]) else -1
+            if not any(abs(zp - q) < 1e-6 * span and s == side for q, s in planes):
+                planes.append((zp, side))
+        planes = (planes, centres) if not isinstance(planes, str) else planes
+    planes = comm.bcast(planes, root=0)
+    if isinstance(planes, str):
+        raise cmesh.MeshError(planes)
+    planes, centres = planes
+    # voxel grid: lumen bbox, padded by 2 voxels, and by ~3 radii beyond each cut plane
+    h = float(voxel_size) if voxel_size else r_est / voxels_per_radius
+    if not (math.isfinite(h) and h > 0):
+        raise cmesh.MeshError(f"voxel_size must be > 0, got {voxel_size!r}")
+    pad = 3.0 * r_est
+    # the origin is shifted by incommensurate fractions of a voxel: a lumen that is exactly
+    # mirror-symmetric on the grid thins to nothing in skimage's 3D (Lee) thinning
+    glo, ghi = lo - 2 * h - np.array([0.381966, 0.276393, 0.0]) * h, hi + 2 * h
+    for zp, side in planes:
+        if side > 0:
+            glo[2] = min(glo[2], zp - pad)
+        else:
+            ghi[2] = max(ghi[2], zp + pad)
+    while True:
+        shape = tuple(int(math.ceil(v)) for v in (ghi - glo) / h)
+        if np.prod(shape) <= max_voxels:
+            break
+        h *= 1.25
+    if h > r_est / 3:
+        raise cmesh.MeshError(f"the lumen needs voxels of {h:.3g} um > radius/3 to fit {max_voxels} voxels")
+    mask = _lumen_mask(vm, glo, h, shape)
+    result = None
+    if comm.rank == 0:
+        zc = glo[2] + (np.arange(shape[2]) + 0.5) * h
+        for zp, side in planes:  # continue the lumen beyond each opening by its last slice
+            if side > 0:
+                k_in = int(np.flatnonzero(zc > zp)[0])
+                mask[:, :, :k_in] = mask[:, :, k_in:k_in + 1]
+            else:
+                k_in = int(np.flatnonzero(zc < zp)[-1])
+                mask[:, :, k_in + 1:] = mask[:, :, k_in:k_in + 1]
+        outs = [centres[n] for n in outlet_names]
+        total, longest, polys, line, nbr = _skeleton_analysis(mask, glo, h, planes, centres["INLET"], outs,
+                                                              r_est, prune_factor, smooth)
+        # radius along the centreline: distance from skeleton points to the wall
+        pts = [(_resample(P, h)[0]) for P in polys if len(P) > 1]
+        lp, s = _resample(line, max(h, 0.5))
+        radii = _inscribed_radius(pts + [lp], wall, h)
+        rad = np.concatenate(radii[:-1]) if len(radii) > 1 else np.zeros(0)
+        rprof = radii[-1]
+        # villous distance: from the wall (area-weighted centroids) to the villous surface
+        cen = wall.mean(axis=1)
+        aw = 0.5 * np.linalg.norm(np.cross(wall[:, 1] - wall[:, 0], wall[:, 2] - wall[:, 0]), axis=1)
+        dv = _distances(cen, vil)
+        dmean = float(np.average(dv, weights=aw))
+        dsd = float(math.sqrt(np.average((dv - dmean) ** 2, weights=aw)))
+        result = dict(capillary_length=float(total), longest_path=float(longest),
+                      radius_mean=float(rad.mean()) if rad.size else float("nan"),
+                      radius_sd=float(rad.std()) if rad.size else float("nan"),
+                      radius_min=float(rad.min()) if rad.size else float("nan"),
+                      radius_max=float(rad.max()) if rad.size else float("nan"),
+                      villous_distance_mean=dmean, villous_distance_sd=dsd, n_branches=int(nbr),
+                      radius_profile=tuple((float(a), float(b)) for a, b in zip(s, rprof)))
+    result = comm.bcast(result, root=0)
+    V_vil = V_lum + V_tis
+    morph = Morphometry(
+        villus_volume=V_vil, villus_area=A_vil, capillary_volume=V_lum, capillary_area=A_wall,
+        capillary_volume_fraction=V_lum / V_vil, capillary_area_fraction=A_wall / A_vil, tissue_volume=V_tis,
+        inlet_area=m["INLET"], outlet_areas=tuple(m[k] for k in outlet_names), cut_area=m.get("CUT", 0.0),
+        n_outlets=len(outlet_names), voxel_size=h, num_cells=cmesh.num_cells(msh), **result)
+    _log.info("morphometry: L = %.4g um, longest path %.4g um, voxel %.3g um", morph.capillary_length,
+              morph.longest_path, h)
+    return morph
+
+
+#: Morphometry field -> key of BuiltVillus.exact (for verification against a generator)
+EXACT_KEYS = {
+    "villus_volume": "villus_volume", "villus_area": "villus_area", "capillary_volume": "lumen_volume",
+    "capillary_area": "wall_area", "tissue_volume": "tissue_volume", "inlet_area": "inlet_area",
+    "cut_area": "cut_area", "capillary_length": "capillary_length", "longest_path": "longest_path",
+}
+
+
+def compare(morph: Morphometry, exact: dict[str, float]) -> dict[str, tuple[float, float, float]]:
+    """{quantity: (exact, measured, relative error)} for the quantities a generator knows exactly."""
+    out = {}
+    for f, k in EXACT_KEYS.items():
+        if k in exact:
+            e, v = float(exact[k]), float(getattr(morph, f))
+            out[f] = (e, v, (v - e) / e if e else float("nan"))
+    if "outlet_area" in exact:
+        e, v = float(exact["outlet_area"]), float(sum(morph.outlet_areas))
+        out["outlet_area"] = (e, v, (v - e) / e)
+    return out
