@@ -1,0 +1,754 @@
+"""User surfaces -> a tagged, conforming villus model (the paper's S1 Images path).
+
+Input: two closed triangulated surfaces, the villous surface and the capillary
+surface (STL, PLY, OBJ through trimesh; other formats through meshio), one or
+two cut planes (point + normal each) and optionally the inlet (a point nearest
+to the inlet opening).  The paper (Methods, Fig 1A, C) partitions each image
+with a plane on which the boundary conditions of Eq 7 are applied: a villous
+branch cut at its stem is one plane; a segment cut by both faces of a thick
+section is two parallel planes.
+
+Pipeline (:func:`build_surface_model`, run on one rank inside a Gmsh session):
+
+1. **Load and validate** each surface (:func:`load_surface`): closed
+   (``trimesh.Trimesh.is_watertight``), consistently wound, not
+   self-intersecting (``pymeshfix.PyTMesh.select_intersecting_triangles``),
+   not degenerate (positive volume, no vanishing extent).
+2. **Normalise** (:func:`normalising_transform`): a rigid motion ``T`` (4x4,
+   input -> model coordinates) puts the first plane on z = 0 with its normal
+   along +z, and the second plane (parallel, or an error) on z = h > 0.  The
+   kept villus is z >= 0 for one plane (the normal points into the part to
+   model) and 0 <= z <= h for two.  ``T`` and its inverse are recorded, so
+   every result maps back to the input frame.
+3. **Cut** both surfaces with ``trimesh.Trimesh.slice_plane``; the boundary
+   loops on the planes (``outline``) are the villus section and the lumen
+   openings.  Checks: each plane meets both surfaces, the capillary lies
+   inside the villus, at least two lumen openings.
+4. **Cap**: every cut-plane region is triangulated by Gmsh (a plane surface
+   whose boundary nodes are exactly the loop vertices): the openings (disks
+   bounded by capillary loops) and the tissue part of the cut (villus section
+   minus the openings).  Together with the two cut walls this is one
+   non-manifold triangulation in which every opening loop is shared by the
+   capillary wall, the opening and the CUT region.
+5. **Volumes**: Gmsh ``classifySurfaces`` + ``createGeometry`` make the
+   triangulation a reparametrisable discrete geometry (so the surfaces are
+   remeshed to the requested sizes); each new surface is identified by the
+   element tags it inherited.  LUMEN is bounded by the capillary wall and the
+   openings, TISSUE by the villous wall, the CUT regions and the capillary
+   wall: the wall is shared, so the two volumes conform.
+6. **Tag** with :func:`capillary.geometry.model.tag_model` (by topology), mesh
+   with :func:`~capillary.geometry.model.set_mesh_size` /
+   :func:`~capillary.geometry.model.generate`.
+
+Inlet rule (paper, Methods: "branched capillaries ... were assumed to have
+one inflow and two outflow boundaries, with blood assumed to flow in the
+direction where the branching angle was smallest"), :func:`choose_inlet`:
+
+* with ``inlet`` given, the opening whose centre is nearest to it;
+* otherwise, with three or more openings: the capped lumen is voxelised, a
+  minimal path weighted toward the centre (edge cost = length / (distance to
+  the wall)^2) is traced from every opening, the junction is the voxel that
+  minimises the sum of the path costs to all openings (geodesic Fermat
+  point), and the branch direction of opening k is the unit vector from the
+  junction to the point of its path at distance 2 r_j from the junction
+  (r_j = distance from the junction to the wall).  The branching angle seen
+  by candidate inlet k is the mean angle between the directions of the other
+  branches (for a bifurcation: the angle between the two daughters); the
+  inlet is the opening for which it is smallest, i.e. the two outlets are
+  the pair of branches with the smallest angle between them;
+* with two openings and no point (an unbranched capillary): deterministic,
+  the opening whose centre (model frame) is lowest in (z, x, y) order.  Stokes
+  flow is reversible, and the paper found < 0.01 % difference on reversal.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gmsh
+import numpy as np
+
+from capillary.geometry import model as gm
+from capillary.geometry import tags
+
+#: surface kinds of the non-manifold triangulation (element tag ranges)
+_VILLUS, _CAPILLARY, _CUT, _OPENING = "villus", "capillary", "cut", "opening"
+
+
+@dataclass(frozen=True)
+class Plane:
+    """A cut plane: a point on it and its normal (input frame, um)."""
+
+    point: tuple[float, float, float]
+    normal: tuple[float, float, float]
+
+    def __post_init__(self):
+        p = np.asarray(self.point, dtype=float)
+        n = np.asarray(self.normal, dtype=float)
+        if p.shape != (3,) or n.shape != (3,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(n))):
+            raise gm.GeometryError(f"a plane needs a finite point and normal of 3 numbers each, got "
+                                   f"point={self.point!r}, normal={self.normal!r}")
+        if np.linalg.norm(n) < 1e-12:
+            raise gm.GeometryError(f"plane normal {self.normal!r} has zero length")
+
+    @classmethod
+    def parse(cls, text: str) -> "Plane":
+        """``"PX,PY,PZ,NX,NY,NZ"`` -> Plane."""
+        try:
+            v = [float(x) for x in text.replace(" ", "").split(",")]
+        except ValueError:
+            v = []
+        if len(v) != 6:
+            raise gm.GeometryError(f"a plane is 6 numbers PX,PY,PZ,NX,NY,NZ (point, normal), got {text!r}")
+        return cls(tuple(v[:3]), tuple(v[3:]))
+
+
+@dataclass(frozen=True)
+class Opening:
+    """A lumen opening (a capillary loop on a cut plane), model frame."""
+
+    plane: int               #: index of the plane it lies on
+    centre: tuple[float, float, float]
+    area: float
+    loop: np.ndarray = field(repr=False)  #: (n, 3) loop vertices
+
+
+@dataclass
+class SurfaceModel:
+    """What :func:`build_surface_model` built in the current Gmsh model."""
+
+    transform: np.ndarray            #: 4x4, input frame -> model frame
+    z_planes: tuple[float, ...]      #: cut planes z = const (model frame)
+    openings: list[Opening]
+    inlet_index: int                 #: index into ``openings``
+    inlet_rule: str                  #: "point", "branching-angle" or "deterministic"
+    inlet_scores: list[float] | None  #: branching angle (deg) seen by each candidate inlet
+    groups: dict[str, list[int]]     #: physical group name -> Gmsh entity tags
+    lumen: list[int]
+    tissue: list[int]
+    surface_areas: dict[str, float]  #: areas (um^2) of the cut input surfaces, model frame
+
+    @property
+    def inverse(self) -> np.ndarray:
+        return np.linalg.inv(self.transform)
+
+
+# ------------------------------------------------------------------ loading
+
+
+def _self_intersections(mesh) -> int:
+    import pymeshfix
+
+    t = pymeshfix.PyTMesh()
+    t.set_quiet(True)
+    t.load_array(np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+                 np.ascontiguousarray(mesh.faces, dtype=np.int32))
+    return int(len(t.select_intersecting_triangles()))
+
+
+def load_surface(path: str | Path, what: str = "surface"):
+    """Read a closed triangulated surface and validate it.
+
+    Raises FileNotFoundError or :class:`GeometryError` (not closed, not
+    consistently oriented, self-intersecting, degenerate).  Returns a
+    ``trimesh.Trimesh`` with outward normals.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} surface file not found: {path}")
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=True)
+    except Exception as exc:  # unknown extension: try meshio
+        try:
+            import meshio
+
+            m = meshio.read(str(path))
+            tri = [c.data for c in m.cells if c.type == "triangle"]
+            if not tri:
+                raise gm.GeometryError(f"{what} surface {path}: no triangles in the file")
+            mesh = trimesh.Trimesh(m.points[:, :3], np.vstack(tri), process=True)
+        except gm.GeometryError:
+            raise
+        except Exception:
+            raise gm.GeometryError(f"{what} surface {path}: cannot read it as a triangulated surface "
+                                   f"(STL, PLY, OBJ or a meshio format): {exc}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) < 4:
+        raise gm.GeometryError(f"{what} surface {path}: not a triangulated surface (found "
+                               f"{0 if not hasattr(mesh, 'faces') else len(mesh.faces)} triangles)")
+    mesh.remove_unreferenced_vertices()
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise gm.GeometryError(f"{what} surface {path}: non-finite vertex coordinates")
+    extent = mesh.extents
+    if not np.all(extent > 1e-6 * max(float(extent.max()), 1e-300)) or float(extent.max()) <= 0:
+        raise gm.GeometryError(f"{what} surface {path}: degenerate size, its extents are "
+                               f"{', '.join(f'{e:.3g}' for e in extent)} um (a flat or empty surface)")
+    if not mesh.is_watertight:
+        edges = mesh.edges_sorted
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        raise gm.GeometryError(f"{what} surface {path} is not closed (not watertight): {int((counts == 1).sum())} "
+                               f"boundary edge(s), {int((counts > 2).sum())} non-manifold edge(s); close or "
+                               "repair it first (e.g. pymeshfix or MeshLab)")
+    if not mesh.is_winding_consistent:
+        raise gm.GeometryError(f"{what} surface {path}: triangles are not consistently oriented")
+    n_si = _self_intersections(mesh)
+    if n_si:
+        raise gm.GeometryError(f"{what} surface {path} is self-intersecting: {n_si} triangle(s) intersect "
+                               "other triangles; repair it first (e.g. pymeshfix or MeshLab)")
+    if mesh.volume < 0:
+        mesh.invert()
+    scale = float(extent.max())
+    if not mesh.volume > 1e-9 * scale**3:
+        raise gm.GeometryError(f"{what} surface {path}: degenerate size, enclosed volume {mesh.volume:.3g} um^3")
+    if mesh.body_count != 1:
+        raise gm.GeometryError(f"{what} surface {path} has {mesh.body_count} disconnected pieces; "
+                               "give one closed surface")
+    return mesh
+
+
+# ------------------------------------------------------------ normalising
+
+
+def normalising_transform(planes: list[Plane] | tuple[Plane, ...], scale: float = 1.0) -> tuple[np.ndarray, tuple[float, ...]]:
+    """Rigid motion (4x4, input -> model frame) putting the planes on z = const.
+
+    Plane 1 goes to z = 0 with its normal along +z (its point to the origin);
+    plane 2, which must be parallel to plane 1 (angle < 0.05 deg), goes to
+    z = h > 0 (the frame is turned over if needed).  ``scale`` (the size of
+    the geometry) sets the tolerance below which two planes coincide.
+    Returns (T, z_planes).
+    """
+    import trimesh
+
+    planes = list(planes)
+    if not 1 <= len(planes) <= 2:
+        raise gm.GeometryError(f"give one cut plane (a branch cut at its stem) or two parallel planes "
+                               f"(a segment of a thick section), got {len(planes)}")
+    n1 = np.asarray(planes[0].normal, float)
+    n1 = n1 / np.linalg.norm(n1)
+    T = trimesh.geometry.align_vectors(n1, [0.0, 0.0, 1.0])
+    p1 = T[:3, :3] @ np.asarray(planes[0].point, float)
+    T[:3, 3] = -p1
+    z = [0.0]
+    if len(planes) == 2:
+        n2 = np.asarray(planes[1].normal, float)
+        n2 = n2 / np.linalg.norm(n2)
+        angle = math.degrees(math.asin(min(1.0, float(np.linalg.norm(np.cross(n1, n2))))))
+        if angle > 0.05:
+            raise gm.GeometryError(f"the two cut planes are not parallel (angle {angle:.3g} deg between their "
+                                   "normals); the faces of a thick section must be parallel")
+        z2 = float((T @ np.r_[np.asarray(planes[1].point, float), 1.0])[2])
+        if abs(z2) <= 1e-6 * scale:
+            raise gm.GeometryError(f"degenerate size: the two cut planes coincide (distance {abs(z2):.3g} um)")
+        if z2 < 0:
+            T = np.diag([1.0, -1.0, -1.0, 1.0]) @ T
+            z2 = -z2
+        z.append(z2)
+    return T, tuple(z)
+
+
+def transform_point(T: np.ndarray, p) -> np.ndarray:
+    return (np.asarray(T) @ np.r_[np.asarray(p, float), 1.0])[:3]
+
+
+# ------------------------------------------------------------------ cutting
+
+
+def _cut(mesh, z_planes):
+    """Keep the part of ``mesh`` with z >= z0 (and z <= z1); open surface."""
+    m = mesh.slice_plane([0.0, 0.0, z_planes[0]], [0.0, 0.0, 1.0])
+    if len(z_planes) > 1 and m is not None and len(m.faces):
+        m = m.slice_plane([0.0, 0.0, z_planes[1]], [0.0, 0.0, -1.0])
+    if m is None or len(m.faces) == 0:
+        return None
+    m.merge_vertices()
+    m.remove_unreferenced_vertices()
+    return m
+
+
+def _loops(m, z_planes, tol, what):
+    """Boundary loops of the cut surface: {plane index: [(n, 3) arrays]}; snaps
+    loop vertices onto their plane (in place)."""
+    out = {i: [] for i in range(len(z_planes))}
+    outline = m.outline()
+    verts = m.vertices.copy()
+    for e in outline.entities:
+        idx = np.asarray(e.points)
+        if idx[0] != idx[-1]:
+            raise gm.GeometryError(f"cutting the {what} surface left an open boundary curve; is the surface closed?")
+        idx = idx[:-1]
+        # outline vertices are the mesh vertices (outline keeps indices of m.vertices)
+        pts = outline.vertices[idx]
+        zs = [i for i, zp in enumerate(z_planes) if np.all(np.abs(pts[:, 2] - zp) < tol)]
+        if not zs:
+            raise gm.GeometryError(f"the cut {what} surface has a boundary that is not on a cut plane")
+        out[zs[0]].append(pts)
+    # snap every vertex within tol of a plane exactly onto it
+    for zp in z_planes:
+        near = np.abs(verts[:, 2] - zp) < tol
+        verts[near, 2] = zp
+    m.vertices = verts
+    for i, zp in enumerate(z_planes):
+        for L in out[i]:
+            L[:, 2] = zp
+    return out
+
+
+def _polygon(loop):
+    from shapely.geometry import Polygon
+
+    return Polygon(loop[:, :2])
+
+
+def _mesh_planar_region(loops2d: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Gmsh triangulation of the planar region bounded by ``loops2d`` (first
+    = outer boundary, the others = holes) whose boundary nodes are exactly the
+    loop vertices.  Runs in a temporary Gmsh model; returns (xy, triangles)."""
+    current = gmsh.model.getCurrent() if gmsh.model.list() else None
+    gmsh.model.add("capillary-cap")
+    geo = gmsh.model.geo
+    curve_loops = []
+    for L in loops2d:
+        seg = np.linalg.norm(np.roll(L, -1, axis=0) - L, axis=1)
+        h = 0.5 * (seg + np.roll(seg, 1))
+        pts = [geo.addPoint(float(x), float(y), 0.0, float(s)) for (x, y), s in zip(L, h)]
+        lines = [geo.addLine(pts[i], pts[(i + 1) % len(pts)]) for i in range(len(pts))]
+        for line in lines:
+            geo.mesh.setTransfiniteCurve(line, 2)
+        curve_loops.append(geo.addCurveLoop(lines))
+    geo.addPlaneSurface(curve_loops)
+    geo.synchronize()
+    saved = {k: gmsh.option.getNumber(k) for k in ("Mesh.MeshSizeExtendFromBoundary", "Mesh.MeshSizeMax",
+                                                    "Mesh.MeshSizeFromPoints", "Mesh.Algorithm")}
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 1)
+    gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 1)
+    gmsh.option.setNumber("Mesh.MeshSizeMax", 1e22)
+    gmsh.option.setNumber("Mesh.Algorithm", 6)
+    try:
+        gmsh.model.mesh.generate(2)
+        node_tags, xyz, _ = gmsh.model.mesh.getNodes()
+        etags, enodes = gmsh.model.mesh.getElementsByType(2)
+    finally:
+        for k, v in saved.items():
+            gmsh.option.setNumber(k, v)
+        gmsh.model.remove()
+        if current:
+            gmsh.model.setCurrent(current)
+    order = np.argsort(node_tags)
+    pos = np.searchsorted(node_tags[order], enodes)
+    tri = order[pos].reshape(-1, 3)
+    return np.asarray(xyz).reshape(-1, 3)[:, :2], tri
+
+
+@dataclass
+class _Pieces:
+    nodes: list = field(default_factory=list)       # arrays of xyz
+    tris: list = field(default_factory=list)        # (kind, index, triangles in global node numbering)
+    n: int = 0
+
+    def add_nodes(self, xyz) -> np.ndarray:
+        ids = np.arange(self.n, self.n + len(xyz))
+        self.nodes.append(np.asarray(xyz, float))
+        self.n += len(xyz)
+        return ids
+
+
+def _add_cap(pieces: _Pieces, loops: list[np.ndarray], loop_ids: list[np.ndarray], zp: float, kind: str,
+             index: int, tol: float):
+    from scipy.spatial import cKDTree
+
+    xy, tri = _mesh_planar_region([L[:, :2] for L in loops])
+    bxy = np.vstack([L[:, :2] for L in loops])
+    bid = np.concatenate(loop_ids)
+    d, j = cKDTree(bxy).query(xy)
+    on = d < tol
+    gid = np.empty(len(xy), dtype=np.int64)
+    gid[on] = bid[j[on]]
+    new = np.flatnonzero(~on)
+    gid[new] = pieces.add_nodes(np.c_[xy[new], np.full(len(new), zp)])
+    pieces.tris.append((kind, index, gid[tri]))
+
+
+# ------------------------------------------------------------- inlet rule
+
+
+def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Branch directions of a branched lumen seen from its junction.
+
+    ``lumen_mesh``: closed (capped) lumen surface; ``centres``: opening
+    centres; ``pitch``: voxel size.  Returns (junction point, unit branch
+    directions (k, 3), branching angle in degrees seen by each candidate
+    inlet k = mean angle between the other branches' directions).  See the
+    module docstring for the construction.
+    """
+    from scipy import ndimage
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    vox = lumen_mesh.voxelized(pitch).fill()
+    grid = np.asarray(vox.matrix, dtype=bool)
+    if grid.sum() < 8:
+        raise gm.GeometryError("the lumen is too thin for the branching-angle rule at this voxel size; "
+                               "give the inlet point")
+    dt = ndimage.distance_transform_edt(np.pad(grid, 1))[1:-1, 1:-1, 1:-1] * pitch
+    ijk = np.argwhere(grid)
+    index = -np.ones(grid.shape, dtype=np.int64)
+    index[tuple(ijk.T)] = np.arange(len(ijk))
+    pts = vox.indices_to_points(ijk)
+    rows, cols, w = [], [], []
+    for off in np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                         if (a, b, c) > (0, 0, 0)]):
+        nb = ijk + off
+        ok = np.all((nb >= 0) & (nb < grid.shape), axis=1)
+        ok[ok] = grid[tuple(nb[ok].T)]
+        a = np.flatnonzero(ok)
+        b = index[tuple(nb[ok].T)]
+        length = pitch * float(np.linalg.norm(off))
+        r = 0.5 * (dt[tuple(ijk[a].T)] + dt[tuple(ijk[b].T)])
+        rows.append(a)
+        cols.append(b)
+        w.append(length / np.maximum(r, 0.5 * pitch) ** 2)
+    rows, cols, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+    graph = coo_matrix((np.r_[w, w], (np.r_[rows, cols], np.r_[cols, rows])), shape=(len(ijk),) * 2).tocsr()
+    sources = [int(np.argmin(np.linalg.norm(pts - c, axis=1))) for c in centres]
+    dist, pred = dijkstra(graph, indices=sources, return_predecessors=True)
+    if not np.all(np.isfinite(dist[:, sources])):
+        raise gm.GeometryError("the lumen openings are not connected through the lumen")
+    total = dist.sum(axis=0)
+    j = int(np.argmin(total))
+    junction = pts[j]
+    rj = float(dt[tuple(ijk[j])])
+    dirs = []
+    for k in range(len(sources)):
+        node, target = j, None
+        while node != sources[k] and node >= 0:
+            node = int(pred[k, node])
+            if np.linalg.norm(pts[node] - junction) >= 2.0 * rj:
+                target = pts[node]
+                break
+        if target is None:
+            target = pts[sources[k]]
+        v = target - junction
+        dirs.append(v / max(np.linalg.norm(v), 1e-300))
+    dirs = np.asarray(dirs)
+    ang = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0)))
+    n = len(dirs)
+    scores = np.array([np.mean([ang[a, b] for a in range(n) for b in range(a + 1, n) if k not in (a, b)])
+                       for k in range(n)])
+    return junction, dirs, scores
+
+
+def choose_inlet(openings: list[Opening], inlet_point=None, lumen_mesh=None,
+                 pitch: float | None = None) -> tuple[int, str, list[float] | None]:
+    """Index of the inlet opening, the rule used, and the branching angles.
+
+    See the module docstring for the rules ("point", "branching-angle",
+    "deterministic").  ``inlet_point`` is in the model frame.
+    """
+    centres = np.array([o.centre for o in openings])
+    if inlet_point is not None:
+        d = np.linalg.norm(centres - np.asarray(inlet_point, float), axis=1)
+        return int(np.argmin(d)), "point", None
+    if len(openings) == 2:
+        key = [tuple(np.round(c[[2, 0, 1]], 9)) for c in centres]
+        return int(min(range(2), key=lambda k: key[k])), "deterministic", None
+    if lumen_mesh is None:
+        raise gm.GeometryError("the branching-angle rule needs the capped lumen surface")
+    if pitch is None:
+        pitch = 0.25 * min(math.sqrt(o.area / math.pi) for o in openings)
+    _, _, scores = branching_angles(lumen_mesh, centres, pitch)
+    return int(np.argmin(scores)), "branching-angle", [float(s) for s in scores]
+
+
+# ------------------------------------------------------------- the model
+
+
+def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40.0) -> SurfaceModel:
+    """Validate, normalise, cut, cap and tag user surfaces in a new Gmsh model.
+
+    ``villus``, ``capillary``: paths or ``trimesh.Trimesh`` (input frame);
+    ``planes``: one or two :class:`Plane`; ``inlet``: a point (input frame)
+    nearest to the inlet opening, or None for the rule of :func:`choose_inlet`.
+    ``angle`` (deg): feature angle of ``classifySurfaces``.  Must run inside a
+    Gmsh session on one rank; leaves the tagged, unmeshed model current.
+    """
+    import trimesh
+
+    vil = villus if isinstance(villus, trimesh.Trimesh) else load_surface(villus, "villus")
+    cap = capillary if isinstance(capillary, trimesh.Trimesh) else load_surface(capillary, "capillary")
+    planes = [p if isinstance(p, Plane) else Plane(*p) for p in planes]
+    scale = float(max(vil.extents.max(), cap.extents.max()))
+    tol = 1e-7 * scale
+    T, z_planes = normalising_transform(planes, scale)
+    vil = vil.copy()
+    cap = cap.copy()
+    vil.apply_transform(T)
+    cap.apply_transform(T)
+
+    # every plane must cut both surfaces
+    for what, m in (("villus", vil), ("capillary", cap)):
+        zmin, zmax = float(m.bounds[0, 2]), float(m.bounds[1, 2])
+        for i, zp in enumerate(z_planes):
+            if not zmin + tol < zp < zmax - tol:
+                p = planes[i]
+                raise gm.GeometryError(f"cut plane {i + 1} (point {tuple(p.point)}, normal {tuple(p.normal)}) misses "
+                                       f"the {what} surface: the surface spans [{zmin:.4g}, {zmax:.4g}] um along the "
+                                       f"normal and the plane is at {zp:.4g} um")
+    if len(z_planes) == 1 and not vil.bounds[1, 2] > tol:
+        raise gm.GeometryError("no villus on the side of the plane its normal points to")
+
+    vcut = _cut(vil, z_planes)
+    ccut = _cut(cap, z_planes)
+    if vcut is None or ccut is None:
+        raise gm.GeometryError("the cut planes leave nothing of the villus or the capillary between them")
+    if vcut.body_count != 1:
+        raise gm.GeometryError(f"the cut villus has {vcut.body_count} separate pieces on the kept side of the "
+                               "plane(s); choose planes that cut off a single branch")
+    vloops = _loops(vcut, z_planes, tol, "villus")
+    cloops = _loops(ccut, z_planes, tol, "capillary")
+
+    # the capillary must lie inside the villus (on the kept side): the cut
+    # surfaces do not cross, and one capillary point is inside the villus
+    both = trimesh.util.concatenate([vcut, ccut])
+    crossing = _self_intersections(both)
+    away = np.all([np.abs(ccut.vertices[:, 2] - zp) > 1e3 * tol for zp in z_planes], axis=0)
+    probe = ccut.vertices[np.flatnonzero(away)[:1]] if away.any() else ccut.vertices[:1]
+    if crossing or not bool(vil.contains(probe)[0]):
+        why = (f"the two surfaces cross ({crossing} intersecting triangles)" if crossing
+               else "the capillary surface lies outside the villus surface")
+        raise gm.GeometryError(f"the capillary is not inside the villus between the cut plane(s): {why}")
+
+    # assign capillary loops (openings) to villus loops (sections) per plane
+    openings: list[Opening] = []
+    regions = []  # (plane index, villus loop index, [capillary loop indices])
+    for i, zp in enumerate(z_planes):
+        vpolys = [_polygon(L) for L in vloops[i]]
+        holes = {k: [] for k in range(len(vpolys))}
+        for c, L in enumerate(cloops[i]):
+            cp = _polygon(L)
+            owner = [k for k, vp in enumerate(vpolys) if vp.contains(cp)]
+            if not owner:
+                raise gm.GeometryError(f"a capillary opening on cut plane {i + 1} is not inside the villus section "
+                                       "(the capillary must lie inside the villus)")
+            holes[owner[0]].append(c)
+            ctr = cp.centroid
+            openings.append(Opening(i, (float(ctr.x), float(ctr.y), zp), float(cp.area), L))
+        regions += [(i, k, h) for k, h in holes.items()]
+    if len(openings) < 2:
+        raise gm.GeometryError(f"found {len(openings)} lumen opening(s) on the cut plane(s); a capillary needs an "
+                               "inlet and at least one outlet (does each end of the capillary reach a cut plane?)")
+
+    # the non-manifold triangulation: walls + caps, shared loop vertices
+    pieces = _Pieces()
+    vid = pieces.add_nodes(vcut.vertices)
+    cid = pieces.add_nodes(ccut.vertices)
+    pieces.tris.append((_VILLUS, 0, vid[vcut.faces]))
+    pieces.tris.append((_CAPILLARY, 0, cid[ccut.faces]))
+    from scipy.spatial import cKDTree
+
+    vtree, ctree = cKDTree(vcut.vertices), cKDTree(ccut.vertices)
+
+    def ids(tree, base, L):
+        d, j = tree.query(L)
+        if np.any(d > tol):
+            raise gm.GeometryError("internal: a loop vertex is not a vertex of its cut surface")
+        return base[j]
+
+    for o_index, o in enumerate(openings):
+        _add_cap(pieces, [o.loop], [ids(ctree, cid, o.loop)], z_planes[o.plane], _OPENING, o_index, tol)
+    cap_index = 0
+    for i, k, hole_ids in regions:
+        loops = [vloops[i][k]] + [cloops[i][c] for c in hole_ids]
+        lids = [ids(vtree, vid, vloops[i][k])] + [ids(ctree, cid, cloops[i][c]) for c in hole_ids]
+        _add_cap(pieces, loops, lids, z_planes[i], _CUT, cap_index, tol)
+        cap_index += 1
+
+    # the capped lumen (for the branching-angle rule)
+    lumen_faces = [t for kind, _, t in pieces.tris if kind in (_CAPILLARY, _OPENING)]
+    allnodes = np.vstack(pieces.nodes)
+    lumen_mesh = trimesh.Trimesh(allnodes, np.vstack(lumen_faces), process=False)
+    lumen_mesh.remove_unreferenced_vertices()
+    trimesh.repair.fix_normals(lumen_mesh)
+    inlet_model = None if inlet is None else transform_point(T, inlet)
+    inlet_index, rule, scores = choose_inlet(openings, inlet_model, lumen_mesh)
+
+    # Gmsh discrete model: one discrete surface per piece, element tags by piece
+    gmsh.model.add("villus-surfaces")
+    first = gmsh.model.addDiscreteEntity(2)
+    gmsh.model.mesh.addNodes(2, first, list(range(1, pieces.n + 1)), allnodes.ravel().tolist())
+    owner = []  # (first element tag, last element tag, kind)
+    next_tag = 1
+    for n_piece, (kind, index, tri) in enumerate(pieces.tris):
+        s = first if n_piece == 0 else gmsh.model.addDiscreteEntity(2)
+        etags = list(range(next_tag, next_tag + len(tri)))
+        gmsh.model.mesh.addElementsByType(s, 2, etags, (tri + 1).ravel().tolist())
+        owner.append((next_tag, next_tag + len(tri) - 1, kind))
+        next_tag += len(tri)
+    gmsh.model.mesh.removeDuplicateNodes()
+    gmsh.model.mesh.classifySurfaces(math.radians(angle), True, True, math.pi)
+    gmsh.model.mesh.createGeometry()
+    starts = np.array([o[0] for o in owner])
+    kinds: dict[str, list[int]] = {_VILLUS: [], _CAPILLARY: [], _CUT: [], _OPENING: []}
+    for _, s in gmsh.model.getEntities(2):
+        _, et, _ = gmsh.model.mesh.getElements(2, s)
+        et = np.concatenate([np.asarray(e) for e in et]) if et else np.array([], dtype=np.int64)
+        if len(et) == 0:
+            continue
+        k = {owner[int(i)][2] for i in np.unique(np.searchsorted(starts, et, side="right") - 1)}
+        if len(k) != 1:
+            raise gm.GeometryError(f"Gmsh merged parts of the {' and the '.join(sorted(k))} surfaces into one patch "
+                                   f"(they meet at less than {angle} deg); lower the feature angle")
+        kinds[k.pop()].append(s)
+    geo = gmsh.model.geo
+    lumen_loop = geo.addSurfaceLoop(kinds[_CAPILLARY] + kinds[_OPENING])
+    tissue_loop = geo.addSurfaceLoop(kinds[_VILLUS] + kinds[_CUT] + kinds[_CAPILLARY])
+    lumen = [geo.addVolume([lumen_loop])]
+    tissue = [geo.addVolume([tissue_loop])]
+    geo.synchronize()
+    groups = gm.tag_model(lumen, tissue, z_planes, openings[inlet_index].centre, tol=1e3 * tol)
+    # order the openings as tag_model numbered them (inlet, then OUTLET_1, ...)
+    areas = {"villus_wall": float(vcut.area), "capillary_wall": float(ccut.area)}
+    return SurfaceModel(T, z_planes, openings, inlet_index, rule, scores, groups, lumen, tissue, areas)
+
+
+def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, size: float = 4.0,
+                    wall_size: float = 1.5, wall_distance: float = 6.0, order: int = 1) -> dict:
+    """Build, mesh and write ``out_dir/villus.msh`` and ``out_dir/surfaces.json``.
+
+    The JSON record holds the transform (input -> model frame and back), the
+    planes, the inlet rule and choice, every opening's tag and centre (both
+    frames) and the physical groups.  Nothing is written unless everything
+    succeeds (temporary names, renamed at the end).  Runs on one rank.
+    Returns the record.
+    """
+    from capillary.geometry.villi import gmsh_session
+
+    out_dir = Path(out_dir)
+    planes = [p if isinstance(p, Plane) else Plane(*p) for p in planes]
+    with gmsh_session():
+        sm = build_surface_model(villus, capillary, planes, inlet)
+        gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"])
+        n_tets = gm.generate(order=order)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        msh = out_dir / "villus.msh"
+        tmp = out_dir / "villus.msh.part.msh"
+        gm.write_msh(tmp)
+    record = _record(sm, planes, inlet, villus, capillary, n_tets,
+                     dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order))
+    js = out_dir / "surfaces.json"
+    jtmp = out_dir / "surfaces.json.part"
+    jtmp.write_text(json.dumps(record, indent=2))
+    tmp.replace(msh)
+    jtmp.replace(js)
+    return record
+
+
+def _record(sm: SurfaceModel, planes, inlet, villus, capillary, n_tets, mesh) -> dict:
+    inv = sm.inverse
+    ops = []
+    inlet_c = np.asarray(sm.openings[sm.inlet_index].centre)
+    rest = [k for k in range(len(sm.openings)) if k != sm.inlet_index]
+    rest.sort(key=lambda k: float(np.linalg.norm(np.asarray(sm.openings[k].centre) - inlet_c)))
+    for name, k in [("INLET", sm.inlet_index)] + [(tags.outlet_name(j), k) for j, k in enumerate(rest, start=1)]:
+        o = sm.openings[k]
+        ops.append({"group": name, "id": tags.name_to_id(name), "plane": o.plane + 1,
+                    "centre_model": list(o.centre), "centre_input": transform_point(inv, o.centre).tolist(),
+                    "area": o.area})
+    return {
+        "units": "um",
+        "villus": str(villus) if isinstance(villus, (str, Path)) else "<mesh>",
+        "capillary": str(capillary) if isinstance(capillary, (str, Path)) else "<mesh>",
+        "planes_input": [{"point": list(map(float, p.point)), "normal": list(map(float, p.normal))} for p in planes],
+        "z_planes_model": list(sm.z_planes),
+        "transform": sm.transform.tolist(),
+        "transform_doc": "x_model = T @ [x_input, 1]; x_input = inverse @ [x_model, 1]",
+        "inverse": inv.tolist(),
+        "inlet_input": None if inlet is None else list(map(float, inlet)),
+        "inlet_rule": sm.inlet_rule,
+        "branching_angles_deg": sm.inlet_scores,
+        "openings": ops,
+        "groups": {name: tags.name_to_id(name) for name in sm.groups},
+        "mesh": dict(mesh, tetrahedra=n_tets),
+    }
+
+
+# ------------------------------------------------- export of synthetic villi
+
+
+def export_generated(kind: str, villus_path: str | Path, capillary_path: str | Path, params=None, seed: int = 0,
+                     extend: float = 5.0, size: float = 1.0) -> dict:
+    """Export a synthetic villus as two closed STL surfaces (like S1 Images).
+
+    The generator's lumen and villus (lumen + tissue) are extended past
+    every cut plane (Gmsh OCC extrusion of their faces on the plane by
+    ``extend`` for the villus and ``extend / 2`` for the capillary, fused), so
+    that the planes really cut the exported surfaces; the surfaces are meshed
+    with element size ``size`` and written as STL.  Returns the generator's
+    z planes and inlet point.  Runs in its own Gmsh session, on one rank.
+    """
+    import trimesh
+
+    from capillary.geometry import villi
+
+    if kind not in villi.GENERATORS:
+        raise gm.GeometryError(f"unknown generator {kind!r}; choose one of {', '.join(villi.GENERATORS)}")
+    pcls, builder = villi.GENERATORS[kind]
+    params = params or pcls()
+    info = {}
+    for what, path in (("villus", villus_path), ("capillary", capillary_path)):
+        with villi.gmsh_session():
+            gmsh.model.add(f"export-{what}")
+            built = builder(params, seed)
+            occ = gmsh.model.occ
+            vols = built.lumen if what == "capillary" else built.lumen + built.tissue
+            e = extend if what == "villus" else 0.5 * extend
+            bb = [gmsh.model.getBoundingBox(3, v) for v in built.lumen + built.tissue]
+            zlo, zhi = min(b[2] for b in bb), max(b[5] for b in bb)
+            faces = set()
+            for v in vols:
+                faces |= {abs(t) for d, t in gmsh.model.getBoundary([(3, v)], oriented=False) if d == 2}
+            if what == "villus":  # faces of the union on the planes: drop the shared wall
+                lum = set()
+                for v in built.lumen:
+                    lum |= {abs(t) for d, t in gmsh.model.getBoundary([(3, v)], oriented=False) if d == 2}
+                tis = set()
+                for v in built.tissue:
+                    tis |= {abs(t) for d, t in gmsh.model.getBoundary([(3, v)], oriented=False) if d == 2}
+                faces = lum ^ tis
+            tools = []
+            for s in sorted(faces):
+                b = gmsh.model.getBoundingBox(2, s)
+                for zp in built.z_planes:
+                    if abs(b[2] - zp) < 1e-6 and abs(b[5] - zp) < 1e-6:
+                        dz = -e if abs(zp - zlo) <= abs(zp - zhi) else e
+                        out = occ.extrude([(2, s)], 0, 0, dz)
+                        tools += [x for x in out if x[0] == 3]
+            keep = [(3, v) for v in vols]
+            if tools:
+                keep, _ = occ.fuse(keep, tools)
+            occ.synchronize()
+            bnd = gmsh.model.getBoundary(keep, combined=True, oriented=False)
+            gmsh.option.setNumber("Mesh.MeshSizeMax", size)
+            gmsh.option.setNumber("Mesh.MeshSizeMin", 0.5 * size)
+            gmsh.model.mesh.generate(2)
+            nt, xyz, _ = gmsh.model.mesh.getNodes()
+            en = np.concatenate([gmsh.model.mesh.getElementsByType(2, abs(t))[1] for d, t in bnd if d == 2])
+            order = np.argsort(nt)
+            tri = order[np.searchsorted(nt[order], en)].reshape(-1, 3)
+            m = trimesh.Trimesh(np.asarray(xyz).reshape(-1, 3), tri, process=True)
+            # only the outer boundary (a fused volume has no inner faces left)
+            trimesh.repair.fix_normals(m)
+            if not m.is_watertight:
+                raise gm.GeometryError(f"internal: exported {what} surface of {kind!r} is not closed")
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            m.export(str(path))
+            info = {"z_planes": built.z_planes, "inlet_point": built.inlet_point, "exact": built.exact}
+    return info
+
+
+__all__ = ["Plane", "Opening", "SurfaceModel", "load_surface", "normalising_transform", "transform_point",
+           "branching_angles", "choose_inlet", "build_surface_model", "surfaces_to_msh", "export_generated"]
