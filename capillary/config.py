@@ -60,6 +60,39 @@ def _f(default, help: str, unit: str = "", check: str | None = None, choices: tu
 # ----------------------------------------------------------------- sections
 
 
+def _numbers(key: str, value, n: int) -> tuple[float, ...]:
+    if (not isinstance(value, (list, tuple)) or len(value) != n
+            or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in value)):
+        raise ConfigError(f"{key}: expected a list of {n} finite numbers, got {value!r}")
+    return tuple(float(x) for x in value)
+
+
+@dataclass(frozen=True)
+class SurfacesConfig:
+    """User surfaces (kind = 'surfaces'): a closed villous surface and a closed
+    capillary surface, cut by one plane (a branch cut at its stem; the normal
+    points into the part to model) or two parallel planes (a thick section)."""
+
+    villus: str = _f("", "closed villous surface file (STL, PLY, OBJ)")
+    capillary: str = _f("", "closed capillary surface file (STL, PLY, OBJ)")
+    planes: list = _f([], "cut planes, each [PX, PY, PZ, NX, NY, NZ] (point and normal, um); one or two")
+    inlet: list = _f([], "a point [X, Y, Z] nearest to the inlet opening (um); empty: the branching-angle rule")
+
+    def __post_init__(self):
+        if not 0 <= len(self.planes) <= 2:
+            raise ConfigError(f"geometry.surfaces.planes: give one or two planes, got {len(self.planes)}")
+        for i, p in enumerate(self.planes):
+            v = _numbers(f"geometry.surfaces.planes[{i}]", p, 6)
+            if math.hypot(*v[3:]) == 0:
+                raise ConfigError(f"geometry.surfaces.planes[{i}]: the normal (last 3 numbers) is zero")
+        if self.inlet:
+            _numbers("geometry.surfaces.inlet", self.inlet, 3)
+
+    def plane_tuples(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """[(point, normal), ...]"""
+        return [(tuple(map(float, p[:3])), tuple(map(float, p[3:]))) for p in self.planes]
+
+
 @dataclass(frozen=True)
 class GeometryConfig:
     """Which villus: a synthetic generator, or user surfaces, or a ready .msh."""
@@ -68,6 +101,14 @@ class GeometryConfig:
     seed: int = _f(0, "random seed for synthetic villi (families of look-alikes)", check="nonnegative_int")
     msh: str = _f("", "path of a Gmsh .msh with capillary's physical groups (kind = 'msh')")
     straight: villi.StraightParams = _f(villi.StraightParams(), "shape of the 'straight' villus")
+    surfaces: SurfacesConfig = _f(SurfacesConfig(), "user surfaces (kind = 'surfaces')")
+
+    def __post_init__(self):
+        if self.kind == "surfaces":
+            s = self.surfaces
+            missing = [k for k in ("villus", "capillary", "planes") if not getattr(s, k)]
+            if missing:
+                raise ConfigError(f"geometry.surfaces.{missing[0]}: required when geometry.kind = 'surfaces'")
 
 
 @dataclass(frozen=True)

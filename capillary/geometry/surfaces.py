@@ -50,8 +50,10 @@ direction where the branching angle was smallest"), :func:`choose_inlet`:
   the wall)^2) is traced from every opening, the junction is the voxel that
   minimises the sum of the path costs to all openings (geodesic Fermat
   point), and the branch direction of opening k is the unit vector from the
-  junction to the point of its path at distance 2 r_j from the junction
-  (r_j = distance from the junction to the wall).  The branching angle seen
+  junction to the first point of its path at Euclidean distance
+  0.5 d_min from the junction (d_min = distance from the junction to the
+  nearest opening centre; voxel size = r_min / 4, r_min the smallest
+  equivalent opening radius sqrt(area / pi)).  The branching angle seen
   by candidate inlet k is the mean angle between the directions of the other
   branches (for a bifurcation: the angle between the two daughters); the
   inlet is the opening for which it is smallest, i.e. the two outlets are
@@ -139,14 +141,14 @@ class SurfaceModel:
 # ------------------------------------------------------------------ loading
 
 
-def _self_intersections(mesh) -> int:
+def _self_intersections(mesh, justproper: bool = False) -> int:
     import pymeshfix
 
     t = pymeshfix.PyTMesh()
     t.set_quiet(True)
     t.load_array(np.ascontiguousarray(mesh.vertices, dtype=np.float64),
                  np.ascontiguousarray(mesh.faces, dtype=np.int32))
-    return int(len(t.select_intersecting_triangles()))
+    return int(len(t.select_intersecting_triangles(justproper=justproper)))
 
 
 def load_surface(path: str | Path, what: str = "surface"):
@@ -259,7 +261,17 @@ def transform_point(T: np.ndarray, p) -> np.ndarray:
 
 
 def _cut(mesh, z_planes):
-    """Keep the part of ``mesh`` with z >= z0 (and z <= z1); open surface."""
+    """Keep the part of ``mesh`` with z >= z0 (and z <= z1); open surface.
+
+    Vertices closer to a plane than 1e-3 of the median edge length are first
+    moved onto it, so that slicing makes no sliver triangles."""
+    mesh = mesh.copy()
+    v = mesh.vertices.copy()
+    snap = 1e-3 * float(np.median(mesh.edges_unique_length))
+    for zp in z_planes:
+        near = np.abs(v[:, 2] - zp) < snap
+        v[near, 2] = zp
+    mesh.vertices = v
     m = mesh.slice_plane([0.0, 0.0, z_planes[0]], [0.0, 0.0, 1.0])
     if len(z_planes) > 1 and m is not None and len(m.faces):
         m = m.slice_plane([0.0, 0.0, z_planes[1]], [0.0, 0.0, -1.0])
@@ -376,14 +388,16 @@ def _add_cap(pieces: _Pieces, loops: list[np.ndarray], loop_ids: list[np.ndarray
 # ------------------------------------------------------------- inlet rule
 
 
-def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach_fraction: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Branch directions of a branched lumen seen from its junction.
 
     ``lumen_mesh``: closed (capped) lumen surface; ``centres``: opening
     centres; ``pitch``: voxel size.  Returns (junction point, unit branch
     directions (k, 3), branching angle in degrees seen by each candidate
-    inlet k = mean angle between the other branches' directions).  See the
-    module docstring for the construction.
+    inlet k = mean angle between the other branches' directions).
+    ``reach_fraction``: the direction is taken to the path point at
+    ``reach_fraction`` x (distance from the junction to the nearest opening).
+    See the module docstring for the construction.
     """
     from scipy import ndimage
     from scipy.sparse import coo_matrix
@@ -421,13 +435,13 @@ def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float) -> tuple[np.
     total = dist.sum(axis=0)
     j = int(np.argmin(total))
     junction = pts[j]
-    rj = float(dt[tuple(ijk[j])])
+    reach = reach_fraction * min(float(np.linalg.norm(pts[k] - junction)) for k in sources)
     dirs = []
     for k in range(len(sources)):
         node, target = j, None
         while node != sources[k] and node >= 0:
             node = int(pred[k, node])
-            if np.linalg.norm(pts[node] - junction) >= 2.0 * rj:
+            if np.linalg.norm(pts[node] - junction) >= reach:
                 target = pts[node]
                 break
         if target is None:
@@ -514,7 +528,7 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
     # the capillary must lie inside the villus (on the kept side): the cut
     # surfaces do not cross, and one capillary point is inside the villus
     both = trimesh.util.concatenate([vcut, ccut])
-    crossing = _self_intersections(both)
+    crossing = _self_intersections(both, justproper=True)
     away = np.all([np.abs(ccut.vertices[:, 2] - zp) > 1e3 * tol for zp in z_planes], axis=0)
     probe = ccut.vertices[np.flatnonzero(away)[:1]] if away.any() else ccut.vertices[:1]
     if crossing or not bool(vil.contains(probe)[0]):
@@ -567,12 +581,13 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
         _add_cap(pieces, loops, lids, z_planes[i], _CUT, cap_index, tol)
         cap_index += 1
 
-    # the capped lumen (for the branching-angle rule)
-    lumen_faces = [t for kind, _, t in pieces.tris if kind in (_CAPILLARY, _OPENING)]
+    # the capped lumen (for the branching-angle rule; orientation is irrelevant to voxelising)
     allnodes = np.vstack(pieces.nodes)
-    lumen_mesh = trimesh.Trimesh(allnodes, np.vstack(lumen_faces), process=False)
-    lumen_mesh.remove_unreferenced_vertices()
-    trimesh.repair.fix_normals(lumen_mesh)
+    lumen_mesh = None
+    if inlet is None and len(openings) > 2:
+        lumen_faces = [t for kind, _, t in pieces.tris if kind in (_CAPILLARY, _OPENING)]
+        lumen_mesh = trimesh.Trimesh(allnodes, np.vstack(lumen_faces), process=False)
+        lumen_mesh.remove_unreferenced_vertices()
     inlet_model = None if inlet is None else transform_point(T, inlet)
     inlet_index, rule, scores = choose_inlet(openings, inlet_model, lumen_mesh)
 
@@ -679,6 +694,28 @@ def _record(sm: SurfaceModel, planes, inlet, villus, capillary, n_tets, mesh) ->
 # ------------------------------------------------- export of synthetic villi
 
 
+def write_occ_surface(volumes: list[tuple[int, int]], path: str | Path, size: float) -> None:
+    """Mesh the boundary of OCC ``volumes`` (current model, synchronised) with
+    element size ``size`` and write it as one closed surface (STL/PLY/OBJ by
+    the extension, through trimesh)."""
+    import trimesh
+
+    bnd = gmsh.model.getBoundary(volumes, combined=True, oriented=False)
+    gmsh.option.setNumber("Mesh.MeshSizeMax", size)
+    gmsh.option.setNumber("Mesh.MeshSizeMin", 0.5 * size)
+    gmsh.model.mesh.generate(2)
+    nt, xyz, _ = gmsh.model.mesh.getNodes()
+    en = np.concatenate([gmsh.model.mesh.getElementsByType(2, abs(t))[1] for d, t in bnd if d == 2])
+    order = np.argsort(nt)
+    tri = order[np.searchsorted(nt[order], en)].reshape(-1, 3)
+    m = trimesh.Trimesh(np.asarray(xyz).reshape(-1, 3), tri, process=True)
+    trimesh.repair.fix_normals(m)
+    if not m.is_watertight:
+        raise gm.GeometryError(f"internal: the exported surface {path} is not closed")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    m.export(str(path))
+
+
 def export_generated(kind: str, villus_path: str | Path, capillary_path: str | Path, params=None, seed: int = 0,
                      extend: float = 5.0, size: float = 1.0) -> dict:
     """Export a synthetic villus as two closed STL surfaces (like S1 Images).
@@ -690,8 +727,6 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
     with element size ``size`` and written as STL.  Returns the generator's
     z planes and inlet point.  Runs in its own Gmsh session, on one rank.
     """
-    import trimesh
-
     from capillary.geometry import villi
 
     if kind not in villi.GENERATORS:
@@ -731,24 +766,10 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
             if tools:
                 keep, _ = occ.fuse(keep, tools)
             occ.synchronize()
-            bnd = gmsh.model.getBoundary(keep, combined=True, oriented=False)
-            gmsh.option.setNumber("Mesh.MeshSizeMax", size)
-            gmsh.option.setNumber("Mesh.MeshSizeMin", 0.5 * size)
-            gmsh.model.mesh.generate(2)
-            nt, xyz, _ = gmsh.model.mesh.getNodes()
-            en = np.concatenate([gmsh.model.mesh.getElementsByType(2, abs(t))[1] for d, t in bnd if d == 2])
-            order = np.argsort(nt)
-            tri = order[np.searchsorted(nt[order], en)].reshape(-1, 3)
-            m = trimesh.Trimesh(np.asarray(xyz).reshape(-1, 3), tri, process=True)
-            # only the outer boundary (a fused volume has no inner faces left)
-            trimesh.repair.fix_normals(m)
-            if not m.is_watertight:
-                raise gm.GeometryError(f"internal: exported {what} surface of {kind!r} is not closed")
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            m.export(str(path))
+            write_occ_surface(keep, path, size)
             info = {"z_planes": built.z_planes, "inlet_point": built.inlet_point, "exact": built.exact}
     return info
 
 
 __all__ = ["Plane", "Opening", "SurfaceModel", "load_surface", "normalising_transform", "transform_point",
-           "branching_angles", "choose_inlet", "build_surface_model", "surfaces_to_msh", "export_generated"]
+           "branching_angles", "choose_inlet", "build_surface_model", "surfaces_to_msh", "export_generated", "write_occ_surface"]

@@ -1,0 +1,74 @@
+"""``capillary surfaces``: user surfaces (villus + capillary) -> tagged villus mesh.
+
+    capillary surfaces VILLUS.stl CAPILLARY.stl --plane PX,PY,PZ,NX,NY,NZ [--plane ...]
+                       [--inlet X,Y,Z] --out DIR [--size H --wall-size H --wall-distance D --order 1]
+
+writes ``DIR/villus.msh`` (physical groups of :mod:`capillary.geometry.tags`)
+and ``DIR/surfaces.json`` (the normalising transform and its inverse, the
+planes, the inlet rule and every opening).  Bad input (a surface that is not
+closed or self-intersects, a capillary outside the villus, a plane that misses
+a surface, fewer than two openings, planes not parallel, a degenerate size)
+prints one message, exits 2 and writes nothing.  The model is built on rank 0.
+"""
+
+from __future__ import annotations
+
+
+def _point(text: str) -> tuple[float, float, float]:
+    from capillary.geometry.model import GeometryError
+
+    try:
+        v = tuple(float(x) for x in text.replace(" ", "").split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3:
+        raise GeometryError(f"--inlet takes 3 numbers X,Y,Z, got {text!r}")
+    return v
+
+
+def run(args) -> int:
+    from mpi4py import MPI
+
+    from capillary.geometry import surfaces
+    from capillary.geometry.model import GeometryError
+    from capillary.log import get_logger
+
+    comm = MPI.COMM_WORLD
+    log = get_logger("surfaces")
+    planes = [surfaces.Plane.parse(p) for p in args.plane]
+    inlet = _point(args.inlet) if args.inlet else None
+    result, error = None, None
+    if comm.rank == 0:
+        try:
+            result = surfaces.surfaces_to_msh(args.villus, args.capillary, planes, args.out, inlet=inlet,
+                                              size=args.size, wall_size=args.wall_size,
+                                              wall_distance=args.wall_distance, order=args.order)
+        except (GeometryError, FileNotFoundError) as exc:
+            error = (type(exc).__name__, str(exc))
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        raise (FileNotFoundError if error[0] == "FileNotFoundError" else GeometryError)(error[1])
+    if comm.rank == 0:
+        ops = ", ".join(f"{o['group']} at {tuple(round(x, 3) for x in o['centre_input'])}" for o in result["openings"])
+        log.info("wrote %s/villus.msh (%d tetrahedra) and surfaces.json; inlet rule: %s; %s",
+                 args.out, result["mesh"]["tetrahedra"], result["inlet_rule"], ops)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("surfaces", help="mesh user surfaces (villus + capillary STL/PLY/OBJ) cut by plane(s)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("villus", help="closed villous surface (STL, PLY, OBJ)")
+    p.add_argument("capillary", help="closed capillary surface (STL, PLY, OBJ)")
+    p.add_argument("--plane", action="append", required=True, metavar="PX,PY,PZ,NX,NY,NZ",
+                   help="a cut plane: point and normal (um). One plane: the normal points into the villus part "
+                        "to model. Two parallel planes: the part between them")
+    p.add_argument("--inlet", metavar="X,Y,Z",
+                   help="a point nearest to the inlet opening (default: the branching-angle rule)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (villus.msh, surfaces.json)")
+    p.add_argument("--size", type=float, default=4.0, help="global element size (um) [4]")
+    p.add_argument("--wall-size", type=float, default=1.5, help="element size on the capillary wall (um) [1.5]")
+    p.add_argument("--wall-distance", type=float, default=6.0,
+                   help="distance over which the size grows from wall-size to size (um) [6]")
+    p.add_argument("--order", type=int, default=1, choices=(1, 2), help="geometry order [1]")
+    p.set_defaults(func=run)
