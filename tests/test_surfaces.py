@@ -63,26 +63,25 @@ def compare(a: dict, b: dict, rtol: float):
 
 # ------------------------------------------------------------------ fixtures
 
+#: tag -> key of the generator's exact values (BuiltVillus.exact)
+EXACT_KEYS = {"LUMEN": "lumen_volume", "TISSUE": "tissue_volume", "WALL": "wall_area", "VILLUS": "villus_area",
+              "INLET": "inlet_area", "OUTLET_1": "outlet_area", "CUT": "cut_area"}
+
 
 @pytest.fixture(scope="module")
 def straight(shared_tmp, comm):
     """The straight villus exported as two STL files, and its generator mesh."""
     d = shared_tmp / "straight"
     v, c = d / "villus.stl", d / "capillary.stl"
-    info = on_root(comm, su.export_generated, "straight", v, c, size=1.0)
+    info = on_root(comm, su.export_generated, "straight", v, c, size=1.0, capillary_size=0.5)
     gen = d / "generated.msh"
     on_root(comm, villi.generate_msh, "straight", gen, **SIZES)
     return v, c, info, measures(gen, comm)
 
 
-def _planes(info):
-    return [su.Plane((0.0, 0.0, z), (0.0, 0.0, 1.0)) for z in info["z_planes"]]
-
-
-# --------------------------------------------------------------- round trips
-
-
-def test_straight_round_trip_through_cli(straight, shared_tmp, comm):
+@pytest.fixture(scope="module")
+def straight_rt(straight, shared_tmp, comm):
+    """The exported STL files fed back through the CLI (planes z = 0, L; inlet (0, 0, 0))."""
     v, c, info, gen = straight
     out = shared_tmp / "rt-straight"
     argv = ["surfaces", str(v), str(c), "--out", str(out), "--inlet", "0,0,0",
@@ -92,18 +91,57 @@ def test_straight_round_trip_through_cli(straight, shared_tmp, comm):
         argv += ["--plane", f"0,0,{z},0,0,1"]
     assert main(argv) == 0
     rec = json.loads((out / "surfaces.json").read_text())
+    return rec, measures(out / "villus.msh", comm)
+
+
+def _planes(info):
+    return [su.Plane((0.0, 0.0, z), (0.0, 0.0, 1.0)) for z in info["z_planes"]]
+
+
+# --------------------------------------------------------------- round trips
+
+
+def test_straight_round_trip_record(straight, straight_rt):
+    info = straight[2]
+    rec, mine = straight_rt
     assert rec["inlet_rule"] == "point"
     assert [o["group"] for o in rec["openings"]] == ["INLET", "OUTLET_1"]
     np.testing.assert_allclose(rec["openings"][0]["centre_input"], [0, 0, 0], atol=1e-6)
     np.testing.assert_allclose(rec["openings"][1]["centre_input"], [0, 0, info["z_planes"][1]], atol=1e-6)
     np.testing.assert_allclose(rec["transform"], np.eye(4), atol=1e-12)
-    mine = measures(out / "villus.msh", comm)
-    rel = compare(mine, gen, 0.01)
-    print("straight round trip, relative differences:", {k: f"{r:.2e}" for k, r in rel.items()})
+    assert set(mine) == set(EXACT_KEYS), sorted(mine)  # the same tags as the generator's mesh
+    assert set(mine) == set(straight[3])
 
 
-def test_rotated_round_trip_transform_maps_back(straight, shared_tmp, comm):
-    """A rigid motion of the input is undone by the recorded transform."""
+@pytest.mark.parametrize("tag", sorted(EXACT_KEYS))
+def test_straight_round_trip_vs_exact(straight, straight_rt, tag):
+    """Every tag of the surface-path mesh within 1 % of the exact cylinder values."""
+    exact = straight[2]["exact"][EXACT_KEYS[tag]]
+    mine = straight_rt[1][tag]
+    print(f"{tag}: surfaces {mine:.6g}, exact {exact:.6g}, rel {abs(mine - exact) / exact:.2e}")
+    assert abs(mine - exact) <= 0.01 * exact
+
+
+# the generator's own mesh under-resolves its inlet circle (3.3 % below pi R0^2 at
+# wall_size 1.0, while its outlet is 0.6 % below): a villi.py meshing issue, not
+# the round trip's; strict, so this flags as soon as it is fixed
+_GEN_INLET = pytest.mark.xfail(strict=True, reason="generator mesh: INLET area 3.3 % below exact (villi.py)")
+
+
+@pytest.mark.parametrize("tag", [pytest.param(t, marks=_GEN_INLET) if t == "INLET" else t
+                                 for t in sorted(EXACT_KEYS)])
+def test_straight_round_trip_vs_generator_mesh(straight, straight_rt, tag):
+    """Every tag of the surface-path mesh within 1 % of the generator's mesh (same sizes)."""
+    gen = straight[3][tag]
+    mine = straight_rt[1][tag]
+    print(f"{tag}: surfaces {mine:.6g}, generator mesh {gen:.6g}, rel {abs(mine - gen) / gen:.2e}")
+    assert abs(mine - gen) <= 0.01 * gen
+
+
+def test_rotated_round_trip_transform_maps_back(straight, straight_rt, shared_tmp, comm):
+    """A rigid motion of the input is undone by the recorded transform: the
+    volumes and areas of every tag match the unrotated run, and the inverse
+    transform maps the mesh's wall nodes back onto the input capillary."""
     v, c, info, gen = straight
     d = shared_tmp / "rotated"
     rng = np.random.default_rng(7)
@@ -142,14 +180,15 @@ def test_rotated_round_trip_transform_maps_back(straight, shared_tmp, comm):
         nodes = np.unique(tri[phys == tags.WALL])
         xyz = (np.c_[m.points[nodes], np.ones(len(nodes))] @ np.asarray(rec["inverse"]).T)[:, :3]
         cap = trimesh.load(str(d / "capillary.stl"), force="mesh")
-        sample = xyz[:: max(1, len(xyz) // 300)]
-        _, dist, _ = trimesh.proximity.closest_point(cap, sample)
+        _, dist, _ = trimesh.proximity.closest_point(cap, xyz[:: max(1, len(xyz) // 300)])
         return float(dist.max())
 
-    assert on_root(comm, wall_nodes_back_on_input) < 1e-6 * 100
+    dmax = on_root(comm, wall_nodes_back_on_input)
+    print(f"rotated: max distance of mapped-back wall nodes to the input capillary surface {dmax:.2e} um")
+    assert dmax < 1e-6
     mine = measures(d / "out" / "villus.msh", comm)
-    rel = compare(mine, gen, 0.01)
-    print("rotated round trip, relative differences:", {k: f"{r:.2e}" for k, r in rel.items()})
+    rel = compare(mine, straight_rt[1], 0.01)
+    print("rotated vs unrotated, relative differences:", {k: f"{r:.2e}" for k, r in rel.items()})
 
 
 # --------------------------------------------------------------- inlet rule
@@ -254,8 +293,10 @@ def test_bad_not_closed(tmp_path, good):
 
 
 def test_bad_self_intersecting(tmp_path, good):
-    a = trimesh.creation.cylinder(radius=5, segment=[[0, 0, -5], [0, 0, 105]], sections=48)
-    b = trimesh.creation.cylinder(radius=3, segment=[[3, 0, -5], [3, 0, 105]], sections=48)
+    a = trimesh.creation.icosphere(subdivisions=2, radius=4.0)
+    b = trimesh.creation.icosphere(subdivisions=2, radius=4.0)
+    b.apply_translation([3.0, 0, 50])
+    a.apply_translation([0, 0, 50])
     trimesh.util.concatenate([a, b]).export(str(tmp_path / "si.stl"))
     _expect(tmp_path, good[0], tmp_path / "si.stl", TWO, r"capillary surface .* is self-intersecting")
 

@@ -717,15 +717,17 @@ def write_occ_surface(volumes: list[tuple[int, int]], path: str | Path, size: fl
 
 
 def export_generated(kind: str, villus_path: str | Path, capillary_path: str | Path, params=None, seed: int = 0,
-                     extend: float = 5.0, size: float = 1.0) -> dict:
+                     extend: float = 5.0, size: float = 1.0, capillary_size: float | None = None) -> dict:
     """Export a synthetic villus as two closed STL surfaces (like S1 Images).
 
     The generator's lumen and villus (lumen + tissue) are extended past
     every cut plane (Gmsh OCC extrusion of their faces on the plane by
     ``extend`` for the villus and ``extend / 2`` for the capillary, fused), so
     that the planes really cut the exported surfaces; the surfaces are meshed
-    with element size ``size`` and written as STL.  Returns the generator's
-    z planes and inlet point.  Runs in its own Gmsh session, on one rank.
+    with element size ``size`` (``capillary_size`` for the capillary, default
+    ``size``) and written as STL.  Returns the generator's
+    z planes, inlet point and exact values.  Runs in its own Gmsh session, on
+    one rank.
     """
     from capillary.geometry import villi
 
@@ -766,7 +768,7 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
             if tools:
                 keep, _ = occ.fuse(keep, tools)
             occ.synchronize()
-            write_occ_surface(keep, path, size)
+            write_occ_surface(keep, path, size if what == "villus" or capillary_size is None else capillary_size)
             info = {"z_planes": built.z_planes, "inlet_point": built.inlet_point, "exact": built.exact}
     return info
 
