@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "capillary.commands.info",
     "capillary.commands.config",
     "capillary.commands.geometry",
+    "capillary.commands.surfaces",
 )
 
 #: exit code for user errors (bad input, non-convergence)
