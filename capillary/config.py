@@ -89,7 +89,11 @@ class FlowSettings:
                      choices=("fieldsplit", "mumps"))
     ksp_rtol: float = _f(1e-8, "relative residual tolerance of the Krylov solver", check="positive")
     ksp_max_it: int = _f(1000, "maximum Krylov iterations", check="positive_int")
-    petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value)")
+    ksp_type: str = _f("minres", "outer Krylov method of the fieldsplit solver (fgmres if an inner solve "
+                       "is itself a Krylov iteration, e.g. fieldsplit_p_ksp_type = cg)",
+                       choices=("minres", "fgmres", "gmres"))
+    petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value; the "
+                             "fieldsplit blocks are fieldsplit_u_ and fieldsplit_p_)")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,468 @@
+r"""Blood flow in the capillary lumen: Stokes (Eq 1) with the boundary
+conditions of Eq 7, on the ``LUMEN`` submesh, Taylor-Hood P2-P1.
+
+Strong form (Pearce et al. 2016, Eq 1 and 7), with the stress tensor
+:math:`\sigma = -p I + \mu(\nabla u + \nabla u^T) = -p I + 2\mu\,\varepsilon(u)`:
+
+.. math::
+
+    -\nabla\cdot\sigma = 0,\quad \nabla\cdot u = 0 \quad \text{in } \Omega_{lumen}
+
+    n\cdot\sigma\cdot n = -\Delta P,\ u_t = 0 \ \text{on } \Gamma_{in}\ (7a),\qquad
+    n\cdot\sigma\cdot n = 0,\ u_t = 0 \ \text{on } \Gamma_{out}\ (7b),\qquad
+    u = 0 \ \text{on } \Gamma_{cap}\ (\text{no slip}).
+
+Weak form: multiply by v (v = 0 on the wall, v_t = 0 on the openings) and
+integrate by parts,
+
+.. math::
+
+    \int 2\mu\,\varepsilon(u):\varepsilon(v) - p\,\nabla\cdot v\,dx
+      - \int q\,\nabla\cdot u\,dx = \int_{\partial\Omega} (\sigma n)\cdot v\,ds .
+
+Why this prescribes exactly the normal stress: on an opening the test
+function has v = (v.n) n (its tangential part vanishes because u_t = 0 is
+imposed strongly there; the cut planes are normal to z, so u_t = 0 is the
+Dirichlet condition u_x = u_y = 0 with u_z free).  Hence
+(sigma n).v = (n.sigma.n)(v.n): the boundary term is the *normal stress*
+alone, and prescribing n.sigma.n = -dP on Gamma_in and 0 on Gamma_out gives
+the right-hand side ``-dP * inner(n, v) * ds(INLET)``; the tangential
+traction (unknown) is the reaction of the Dirichlet condition and never
+enters.  This uses the symmetric-gradient form 2 mu eps(u):eps(v), whose
+natural boundary quantity is the full traction sigma n = -p n + 2 mu eps(u) n.
+With the "Laplacian" form mu grad(u):grad(v) the natural quantity would be
+-p n + mu (grad u) n, whose normal component -p + mu du_n/dn differs from
+n.sigma.n = -p + 2 mu du_n/dn; the two agree only where du_n/dn = 0, which
+holds for the exact solution on a plane with u_t = 0 (div u = 0 gives
+du_n/dn = -div_t u_t = 0) but not for the discrete one.  The ``-p n`` part of
+the traction comes from integrating ``-p div v`` by parts; it is why the
+pressure is pinned by the natural condition (no pressure null space).
+
+Stokes is linear: (u, p) for dP is dP/dP_0 times the solution for dP_0, so
+one solve serves every dP (:meth:`StokesSolution.scaled`) and R = dP/Q is
+independent of dP.
+
+Solvers (``FlowSettings.solver``)
+    ``fieldsplit`` MINRES with an additive (block-diagonal) fieldsplit
+    preconditioner diag(A_uu, (1/mu) M_p): smoothed-aggregation GAMG (block
+    size 3, rigid-body-mode near-nullspace) on the velocity block and
+    Chebyshev-Jacobi on the viscosity-scaled pressure mass matrix, which is
+    spectrally equivalent to the Schur complement B A^-1 B^T.  Nest matrices.
+    ``mumps``  direct LU (MUMPS) of the monolithic matrix, for comparison.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx
+import dolfinx.fem.petsc as fpetsc
+from dolfinx import fem, la
+from dolfinx import mesh as dmesh
+
+from capillary import mesh as cmesh
+from capillary import solvers
+from capillary.config import FlowSettings
+from capillary.geometry import tags
+from capillary.log import get_logger
+
+_log = get_logger("flow")
+
+
+# --------------------------------------------------------------- results
+
+
+@dataclass
+class StokesSolution:
+    """(u, p) for the pressure drop ``dP`` on the lumen submesh.
+
+    ``u`` is the P2 vector velocity (um/s), ``p`` the P1 pressure (Pa), both on
+    ``lumen.mesh``; ``inlet`` is the facet tag that carried n.sigma.n = -dP.
+    """
+
+    u: fem.Function
+    p: fem.Function
+    dP: float
+    mu: float
+    lumen: cmesh.SubDomain
+    inlet: int
+    openings: tuple[int, ...]
+    iterations: int
+    solve_time: float
+    setup_time: float
+    ksp_reason: str
+    solver: str = "fieldsplit"
+    info: dict = dataclasses.field(default_factory=dict)
+
+    def scaled(self, dP_new: float) -> "StokesSolution":
+        """The solution for ``dP_new`` by linearity (no solve): u, p times dP_new/dP."""
+        if not (math.isfinite(dP_new) and dP_new > 0):
+            raise ValueError(f"dP must be a finite number > 0 (Pa), got {dP_new!r}")
+        k = dP_new / self.dP
+        u = fem.Function(self.u.function_space, name=self.u.name)
+        p = fem.Function(self.p.function_space, name=self.p.name)
+        u.x.array[:] = k * self.u.x.array
+        p.x.array[:] = k * self.p.x.array
+        return dataclasses.replace(self, u=u, p=p, dP=float(dP_new))
+
+
+# ------------------------------------------------------------------ forms
+
+
+def _openings(lumen: cmesh.SubDomain) -> tuple[int, ...]:
+    comm = lumen.mesh.comm
+    local = set(np.unique(lumen.facet_tags.values).tolist())
+    present = set().union(*comm.allgather(local))
+    return tuple(t for t in [tags.INLET, *tags.outlet_ids(present)] if t in present)
+
+
+def _facets(lumen: cmesh.SubDomain, tag: int) -> np.ndarray:
+    return lumen.facet_tags.find(tag)
+
+
+def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int):
+    r"""Blocked bilinear and linear forms of Eq 1 with Eq 7 (see module docstring).
+
+    a((u, p), (v, q)) = \int 2 mu eps(u):eps(v) dx - \int p div v dx - \int q div u dx
+    L((v, q))         = -\int_{Gamma_in} dP n.v ds
+    """
+    msh = V.mesh
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    p, q = ufl.TrialFunction(Q), ufl.TestFunction(Q)
+    n = ufl.FacetNormal(msh)
+    mu_c = fem.Constant(msh, PETSc.ScalarType(mu))
+
+    def eps(w):
+        return ufl.sym(ufl.grad(w))
+
+    # 2 mu eps(u):eps(v) dx          - p div v dx
+    # - q div u dx                     0
+    a = [[2 * mu_c * ufl.inner(eps(u), eps(v)) * ufl.dx, -ufl.inner(p, ufl.div(v)) * ufl.dx],
+         [-ufl.inner(ufl.div(u), q) * ufl.dx, None]]
+    # (sigma n).v = (n.sigma.n)(n.v) on the openings; n.sigma.n = -dP on Gamma_in, 0 on Gamma_out
+    L = [-dP * ufl.inner(n, v) * ds(inlet), ufl.ZeroBaseForm((q,))]
+    # block-diagonal preconditioner: A_uu and the viscosity-scaled pressure mass (1/mu) M_p
+    a_pp = (1.0 / mu_c) * ufl.inner(p, q) * ufl.dx
+    return a, L, a_pp
+
+
+def dirichlet_bcs(V, lumen: cmesh.SubDomain, openings: tuple[int, ...]) -> list[fem.DirichletBC]:
+    """No slip on WALL; u_t = 0 (u_x = u_y = 0) on every opening (planes normal to z)."""
+    fdim = lumen.mesh.topology.dim - 1
+    wall = _facets(lumen, tags.WALL)
+    zero = np.zeros(3, dtype=PETSc.ScalarType)
+    bcs = [fem.dirichletbc(zero, fem.locate_dofs_topological(V, fdim, wall), V)]
+    open_facets = np.unique(np.concatenate([_facets(lumen, t) for t in openings]))
+    for i in (0, 1):
+        Vi = V.sub(i)
+        dofs = fem.locate_dofs_topological(Vi, fdim, open_facets)
+        bcs.append(fem.dirichletbc(PETSc.ScalarType(0), dofs, Vi))
+    return bcs
+
+
+def rigid_body_modes(V) -> tuple[PETSc.NullSpace, list]:
+    """Near-nullspace of 2 mu eps(u):eps(v): 3 translations + 3 rotations (orthonormal)."""
+    index_map, bs = V.dofmap.index_map, V.dofmap.index_map_bs
+    n_local = index_map.size_local
+    basis = [la.vector(index_map, bs=bs, dtype=PETSc.ScalarType) for _ in range(6)]
+    b = [v.array for v in basis]
+    x = V.tabulate_dof_coordinates()
+    centre = V.mesh.comm.allreduce(x[:n_local].sum(axis=0), op=MPI.SUM) / index_map.size_global
+    x = x - centre
+    for i in range(3):
+        b[i][i::3] = 1.0
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    b[3][0::3], b[3][1::3] = -x1, x0
+    b[4][0::3], b[4][2::3] = x2, -x0
+    b[5][2::3], b[5][1::3] = x1, -x2
+    la.orthonormalize(basis)
+    vecs = [PETSc.Vec().createWithArray(v[: bs * n_local], bsize=bs, comm=V.mesh.comm) for v in b]
+    return PETSc.NullSpace().create(vectors=vecs), (basis, vecs)
+
+
+# ------------------------------------------------------------------ solve
+
+_COUNTER = [0]
+
+
+def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSettings | None = None,
+                 inlet: int = tags.INLET) -> StokesSolution:
+    """Solve Eq 1 + Eq 7 on the lumen submesh for the pressure drop ``dP`` (Pa).
+
+    ``inlet`` names the opening that carries n.sigma.n = -dP (default
+    ``INLET``); every other opening (``INLET`` included, if another tag is
+    chosen) is an outlet with n.sigma.n = 0.  ``mu`` in Pa s.  Collective.
+    Raises :class:`capillary.solvers.SolverError` if PETSc does not converge.
+    """
+    settings = settings or FlowSettings()
+    if not (math.isfinite(dP) and dP > 0):
+        raise ValueError(f"dP must be a finite number > 0 (Pa), got {dP!r}")
+    if not (math.isfinite(mu) and mu > 0):
+        raise ValueError(f"mu must be a finite number > 0 (Pa s), got {mu!r}")
+    msh = lumen.mesh
+    comm = msh.comm
+    openings = _openings(lumen)
+    if inlet not in openings:
+        raise ValueError(f"inlet tag {inlet} is not an opening of the lumen mesh "
+                         f"(openings: {', '.join(tags.facet_name(t) for t in openings)})")
+    if len(openings) < 2:
+        raise ValueError("the lumen needs an inlet and at least one outlet")
+    solvers.check_option_names(settings.petsc_options)
+
+    t0 = time.perf_counter()
+    V = fem.functionspace(msh, ("Lagrange", 2, (msh.geometry.dim,)))
+    Q = fem.functionspace(msh, ("Lagrange", 1))
+    ds = ufl.Measure("ds", domain=msh, subdomain_data=lumen.facet_tags)
+    dP_c = fem.Constant(msh, PETSc.ScalarType(dP))
+    a_ufl, L_ufl, a_pp_ufl = stokes_forms(V, Q, mu, dP_c, ds, inlet)
+    a, L = fem.form(a_ufl), fem.form(L_ufl)
+    bcs = dirichlet_bcs(V, lumen, openings)
+    u, p = fem.Function(V, name="u"), fem.Function(Q, name="p")
+
+    _COUNTER[0] += 1
+    prefix = f"capillary_flow_{_COUNTER[0]}_"
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix(prefix)
+    keep = []  # PETSc objects that must outlive the solve
+
+    if settings.solver == "fieldsplit":
+        A = fpetsc.assemble_matrix(a, bcs=bcs, kind="nest")
+        A.assemble()
+        Mp = fpetsc.assemble_matrix(fem.form(a_pp_ufl), bcs=[])
+        Mp.assemble()
+        A00 = A.getNestSubMatrix(0, 0)
+        A00.setOption(PETSc.Mat.Option.SPD, True)
+        Mp.setOption(PETSc.Mat.Option.SPD, True)
+        nsp, held = rigid_body_modes(V)
+        A00.setNearNullSpace(nsp)
+        keep += [nsp, held]
+        P = PETSc.Mat().createNest([[A00, None], [None, Mp]])
+        P.assemble()
+        b = fpetsc.assemble_vector(L, kind="nest")
+        fpetsc.apply_lifting(b, a, bcs=fem.bcs_by_block(fem.extract_function_spaces(a, 1), bcs))
+        for b_sub in b.getNestSubVecs():
+            b_sub.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        fpetsc.set_bc(b, fem.bcs_by_block(fem.extract_function_spaces(L), bcs))
+        x = PETSc.Vec().createNest([la.petsc.create_vector_wrap(u.x), la.petsc.create_vector_wrap(p.x)])
+        ksp.setOperators(A, P)
+        options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type)
+        options.update(settings.petsc_options)
+        solvers.set_options(prefix, options)
+        pc = ksp.getPC()
+        pc.setType("fieldsplit")
+        is_u, is_p = P.getNestISs()[0]
+        pc.setFieldSplitIS(("u", is_u), ("p", is_p))
+        ksp.setFromOptions()
+        solvers.attach_monitor(ksp, "stokes")
+        # set up the PC and its blocks here (timed as set-up); KSPSetUp on a
+        # MINRES/nest KSP would create work vectors that are not set up
+        pc.setUp()
+        for sub in pc.getFieldSplitSubKSP():
+            sub.setUp()
+        expected = {"u": str(options.get("fieldsplit_u_pc_type", "gamg")),
+                    "p": str(options.get("fieldsplit_p_pc_type", "jacobi"))}
+        sub_types = solvers.check_pc_types(ksp, expected, "Stokes (fieldsplit)")
+        keep += [A, P, Mp, b, x]
+    else:
+        A = fpetsc.assemble_matrix(a, bcs=bcs)
+        A.assemble()
+        b = fpetsc.assemble_vector(L, kind=PETSc.Vec.Type.MPI)
+        fpetsc.apply_lifting(b, a, bcs=fem.bcs_by_block(fem.extract_function_spaces(a, 1), bcs))
+        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        fpetsc.set_bc(b, fem.bcs_by_block(fem.extract_function_spaces(L), bcs))
+        x = A.createVecRight()
+        ksp.setOperators(A)
+        options = solvers.mumps_options()
+        options.update(settings.petsc_options)
+        solvers.set_options(prefix, options)
+        ksp.setFromOptions()
+        solvers.attach_monitor(ksp, "stokes")
+        ksp.setUp()
+        sub_types = {"pc": ksp.getPC().getType()}
+        keep += [A, b, x]
+    setup_time = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+
+    t1 = time.perf_counter()
+    ksp.solve(b, x)
+    solve_time = comm.allreduce(time.perf_counter() - t1, op=MPI.MAX)
+    reason = solvers.ksp_reason_name(ksp.getConvergedReason())
+    try:
+        its = solvers.check_converged(ksp, f"Stokes ({settings.solver})")
+    finally:
+        solvers.clear_options(prefix, options)
+    if settings.solver != "fieldsplit":
+        nu = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+        u.x.array[:nu] = x.array_r[:nu]
+        p.x.array[: x.getLocalSize() - nu] = x.array_r[nu:]
+    u.x.scatter_forward()
+    p.x.scatter_forward()
+    ndofs = V.dofmap.index_map.size_global * 3 + Q.dofmap.index_map.size_global
+    info = {"dofs": ndofs, "cells": cmesh.num_cells(msh), "ranks": comm.size, "sub_pc": sub_types}
+    ksp.destroy()
+    for obj in keep:
+        if hasattr(obj, "destroy"):
+            obj.destroy()
+    _log.info("Stokes (%s): %d dofs, %s in %d iterations, setup %.2f s, solve %.2f s",
+              settings.solver, ndofs, reason, its, setup_time, solve_time)
+    sol = StokesSolution(u, p, float(dP), float(mu), lumen, inlet, openings, its, solve_time, setup_time,
+                         reason, settings.solver, info)
+    q = flow_rates(sol)
+    _log.info("flow balance: %s; sum %.3e (%.2e of |Q_in|)",
+              ", ".join(f"{k} {v:.6e}" for k, v in q.items()), sum(q.values()),
+              abs(sum(q.values())) / abs(q[_name(inlet)]))
+    return sol
+
+
+# ------------------------------------------------------------ quantities
+
+
+def _name(tag: int) -> str:
+    return tags.facet_name(tag)
+
+
+def _scalar(form, comm) -> float:
+    return comm.allreduce(fem.assemble_scalar(fem.form(form)), op=MPI.SUM)
+
+
+def flow_rates(sol: StokesSolution) -> dict[str, float]:
+    """Outward flux int u.n ds of every opening (um^3/s): ``INLET`` (negative
+    when it is the driven inlet) and each ``OUTLET_k``.  Collective."""
+    msh = sol.lumen.mesh
+    fdim = msh.topology.dim - 1
+    n = ufl.FacetNormal(msh)
+    out = {}
+    for t in sol.openings:
+        # one marker per opening with the same id 1: the form is JIT-compiled once
+        facets = _facets(sol.lumen, t)
+        mt = dmesh.meshtags(msh, fdim, facets, np.ones(len(facets), dtype=np.int32))
+        ds1 = ufl.Measure("ds", domain=msh, subdomain_data=mt)
+        out[_name(t)] = _scalar(ufl.inner(sol.u, n) * ds1(1), msh.comm)
+    return out
+
+
+def inflow(sol: StokesSolution) -> float:
+    """Q = -int_{Gamma_in} u.n ds (> 0), the flow through the driven inlet."""
+    return -flow_rates(sol)[_name(sol.inlet)]
+
+
+def resistance(sol: StokesSolution) -> float:
+    """Vascular resistance R = dP / Q (Pa s / um^3), Q the inlet inflow."""
+    return sol.dP / inflow(sol)
+
+
+def u_max(sol: StokesSolution) -> float:
+    """max |u| over the velocity dofs (um/s), collective."""
+    n = sol.u.function_space.dofmap.index_map.size_local
+    loc = sol.u.x.array.reshape(-1, 3)[:n]
+    m = float(np.sqrt((loc**2).sum(axis=1)).max()) if n else 0.0
+    return sol.u.function_space.mesh.comm.allreduce(m, op=MPI.MAX)
+
+
+def traction(sol: StokesSolution):
+    """UFL traction sigma n and tangential traction (I - n n) sigma n."""
+    msh = sol.lumen.mesh
+    n = ufl.FacetNormal(msh)
+    mu = fem.Constant(msh, PETSc.ScalarType(sol.mu))
+    sigma = -sol.p * ufl.Identity(3) + 2 * mu * ufl.sym(ufl.grad(sol.u))
+    t = sigma * n
+    return t, t - ufl.inner(t, n) * n
+
+
+def wall_shear_stress(sol: StokesSolution, percentiles=(5, 25, 50, 75, 95)) -> tuple[fem.Function, dict]:
+    """Wall shear stress |(I - n n) sigma n| on ``WALL`` (Pa).
+
+    Returns a DG0 Function on the lumen mesh holding, in every cell that touches
+    the wall, the area-mean of the WSS over its wall facet(s) (zero elsewhere;
+    threshold > 0 in ParaView), and area-weighted statistics over the wall:
+    ``mean``, ``min``, ``max``, ``p<k>`` for the requested percentiles, and
+    ``area``.  Percentiles are computed distributed (bisection on the
+    area-weighted distribution), nothing is gathered.
+    """
+    msh = sol.lumen.mesh
+    comm = msh.comm
+    ds = ufl.Measure("ds", domain=msh, subdomain_data=sol.lumen.facet_tags,
+                     metadata={"quadrature_degree": 4})
+    _, t_tan = traction(sol)
+    wss = ufl.sqrt(ufl.inner(t_tan, t_tan) + 1e-300)
+    W = fem.functionspace(msh, ("DG", 0))
+    w = ufl.TestFunction(W)
+    num = fpetsc.assemble_vector(fem.form(wss * w * ds(tags.WALL)))
+    den = fpetsc.assemble_vector(fem.form(w * ds(tags.WALL)))
+    for v in (num, den):
+        v.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+    nl = W.dofmap.index_map.size_local
+    a_num, a_den = num.array_r[:nl].copy(), den.array_r[:nl].copy()
+    num.destroy()
+    den.destroy()
+    field = fem.Function(W, name="wss")
+    on = a_den > 0
+    field.x.array[:nl][on] = a_num[on] / a_den[on]
+    field.x.scatter_forward()
+    vals, wts = field.x.array[:nl][on], a_den[on]
+    area = comm.allreduce(float(wts.sum()), op=MPI.SUM)
+    mean = _scalar(wss * ds(tags.WALL), comm) / area
+    lo = comm.allreduce(float(vals.min()) if len(vals) else math.inf, op=MPI.MIN)
+    hi = comm.allreduce(float(vals.max()) if len(vals) else -math.inf, op=MPI.MAX)
+    stats = {"mean": mean, "min": lo, "max": hi, "area": area}
+    for q in percentiles:
+        a, b = lo, hi
+        target = q / 100.0 * area
+        for _ in range(60):
+            mid = 0.5 * (a + b)
+            below = comm.allreduce(float(wts[vals <= mid].sum()), op=MPI.SUM)
+            a, b = (mid, b) if below < target else (a, mid)
+        stats[f"p{q:g}"] = 0.5 * (a + b)
+    return field, stats
+
+
+@dataclass(frozen=True)
+class FlowQuantities:
+    """Table 3 flow rows for one solution (units um, s, Pa)."""
+
+    dP: float
+    flow_rates: dict
+    Q: float                  #: inlet inflow (um^3/s)
+    balance: float            #: sum of outward fluxes / Q (0 for mass conservation)
+    R: float                  #: dP / Q (Pa s / um^3)
+    u_max: float              #: um/s
+    lumen_volume: float       #: um^3
+    R_cap: float              #: R / lumen volume (Pa s / um^6)
+    R_vil: float | None       #: R / villous volume (Pa s / um^6)
+    L2_over_R: float | None   #: L^2 / R (um^5 / (Pa s)) for the given length
+    wss: dict                 #: wall shear stress statistics (Pa)
+
+
+def quantities(sol: StokesSolution, villus_volume: float | None = None,
+               length: float | None = None) -> FlowQuantities:
+    """Q per opening and their balance, R, u_max, R_cap, R_vil, L^2/R, WSS (collective)."""
+    q = flow_rates(sol)
+    Q = -q[_name(sol.inlet)]
+    R = sol.dP / Q
+    vol = cmesh.volume(sol.lumen.mesh)
+    _, wss = wall_shear_stress(sol)
+    return FlowQuantities(sol.dP, q, Q, sum(q.values()) / Q, R, u_max(sol), vol, R / vol,
+                          None if villus_volume is None else R / villus_volume,
+                          None if length is None else length**2 / R, wss)
+
+
+def poiseuille_resistance(mu: float, length: float, radius: float) -> float:
+    """Exact R = 8 mu L / (pi R0^4) of a straight circular tube."""
+    return 8 * mu * length / (math.pi * radius**4)
+
+
+def poiseuille_u_max(dP: float, mu: float, length: float, radius: float) -> float:
+    """Exact centreline speed dP R0^2 / (4 mu L)."""
+    return dP * radius**2 / (4 * mu * length)
+
+
+__all__ = ["StokesSolution", "FlowQuantities", "solve_stokes", "flow_rates", "inflow", "resistance", "u_max",
+           "wall_shear_stress", "quantities", "traction", "stokes_forms", "dirichlet_bcs", "rigid_body_modes",
+           "poiseuille_resistance", "poiseuille_u_max", "dolfinx"]
