@@ -102,6 +102,12 @@ class StokesSolution:
     solver: str = "fieldsplit"
     info: dict = dataclasses.field(default_factory=dict)
 
+    @classmethod
+    def from_checkpoint(cls, ck) -> "StokesSolution":
+        """A solution from a :class:`capillary.checkpoint.FlowCheckpoint` (no parent entity maps)."""
+        lumen = cmesh.SubDomain(ck.mesh, ck.facet_tags, None, None, None)
+        return cls(ck.u, ck.p, ck.dP, ck.mu, lumen, ck.inlet, tuple(ck.openings), 0, 0.0, 0.0, "READ", "checkpoint")
+
     def scaled(self, dP_new: float) -> "StokesSolution":
         """The solution for ``dP_new`` by linearity (no solve): u, p times dP_new/dP."""
         if not (math.isfinite(dP_new) and dP_new > 0):

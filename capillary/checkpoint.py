@@ -1,0 +1,135 @@
+"""Checkpoints (adios4dolfinx) and ParaView output (VTX) of a run's fields.
+
+A flow checkpoint is one ADIOS2 (BP4) file holding the *lumen submesh*, its
+facet tags (``INLET``, ``OUTLET_k``, ``WALL``), the Taylor-Hood velocity
+``u`` (P2) and pressure ``p`` (P1), and the attributes ``dP`` (Pa), ``mu``
+(Pa s), ``inlet`` (the driven facet tag) and ``openings``.  One mesh per file
+(adios4dolfinx writes the mesh before the functions); a submesh function
+cannot be stored "on the input mesh", so the submesh has its own file.  The
+file can be read on any number of ranks (N-to-M).
+
+Files are written under a temporary name and renamed at the end, so a failed
+write leaves no partial output.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import adios4dolfinx
+import numpy as np
+from mpi4py import MPI
+
+import dolfinx
+from dolfinx import fem
+from dolfinx.io import VTXWriter
+
+from capillary import mesh as cmesh
+
+FACET_TAGS = "facet_tags"
+FLOW_ATTRS = "flow"
+ENGINE = "BP4"
+
+
+def _tmp(path: Path) -> Path:
+    return path.with_name(path.name + ".part")
+
+
+def _publish(comm: MPI.Comm, tmp: Path, path: Path) -> None:
+    comm.barrier()
+    if comm.rank == 0:
+        if path.exists():
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        tmp.replace(path)
+    comm.barrier()
+
+
+def _clear(comm: MPI.Comm, tmp: Path) -> None:
+    if comm.rank == 0 and tmp.exists():
+        shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
+    comm.barrier()
+
+
+def write_flow(path: str | Path, sol) -> Path:
+    """Write a :class:`capillary.flow.StokesSolution` (mesh, tags, u, p, dP, mu). Collective."""
+    path = Path(path)
+    msh = sol.lumen.mesh
+    comm = msh.comm
+    if comm.rank == 0:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp(path)
+    _clear(comm, tmp)
+    adios4dolfinx.write_mesh(tmp, msh, engine=ENGINE)
+    adios4dolfinx.write_meshtags(tmp, msh, sol.lumen.facet_tags, engine=ENGINE, meshtag_name=FACET_TAGS)
+    adios4dolfinx.write_function(tmp, sol.u, engine=ENGINE, name="u")
+    adios4dolfinx.write_function(tmp, sol.p, engine=ENGINE, name="p")
+    attrs = {"dP": np.array([sol.dP]), "mu": np.array([sol.mu]), "inlet": np.array([sol.inlet], dtype=np.int64),
+             "openings": np.array(sol.openings, dtype=np.int64)}
+    adios4dolfinx.write_attributes(tmp, comm, FLOW_ATTRS, attrs, engine=ENGINE)
+    _publish(comm, tmp, path)
+    return path
+
+
+@dataclass
+class FlowCheckpoint:
+    """A flow checkpoint read back (on any number of ranks); pass it to
+    :meth:`capillary.flow.StokesSolution.from_checkpoint` to get Q, R, WSS."""
+
+    mesh: dolfinx.mesh.Mesh
+    facet_tags: dolfinx.mesh.MeshTags
+    u: fem.Function
+    p: fem.Function
+    dP: float
+    mu: float
+    inlet: int
+    openings: tuple[int, ...]
+
+
+def read_flow(path: str | Path, comm: MPI.Comm = MPI.COMM_WORLD) -> FlowCheckpoint:
+    """Read a flow checkpoint written by :func:`write_flow` on ``comm``."""
+    path = Path(path)
+    ok = comm.bcast(path.exists() if comm.rank == 0 else None, root=0)
+    if not ok:
+        raise FileNotFoundError(f"flow checkpoint not found: {path}")
+    msh = adios4dolfinx.read_mesh(path, comm, engine=ENGINE,
+                                  ghost_mode=dolfinx.mesh.GhostMode.shared_facet)
+    msh.topology.create_connectivity(msh.topology.dim - 1, msh.topology.dim)
+    ft = adios4dolfinx.read_meshtags(path, msh, meshtag_name=FACET_TAGS, engine=ENGINE)
+    V = fem.functionspace(msh, ("Lagrange", 2, (msh.geometry.dim,)))
+    Q = fem.functionspace(msh, ("Lagrange", 1))
+    u, p = fem.Function(V, name="u"), fem.Function(Q, name="p")
+    adios4dolfinx.read_function(path, u, engine=ENGINE, name="u")
+    adios4dolfinx.read_function(path, p, engine=ENGINE, name="p")
+    a = adios4dolfinx.read_attributes(path, comm, FLOW_ATTRS, engine=ENGINE)
+    return FlowCheckpoint(msh, ft, u, p, float(a["dP"][0]), float(a["mu"][0]), int(a["inlet"][0]),
+                          tuple(int(t) for t in a["openings"]))
+
+
+def write_vtx(path: str | Path, functions, time: float = 0.0) -> Path:
+    """Write Functions that share one (discontinuous) Lagrange space to a VTX
+    .bp file for ParaView (write u, p and the WSS to separate files)."""
+    path = Path(path)
+    functions = list(functions) if isinstance(functions, (list, tuple)) else [functions]
+    comm = functions[0].function_space.mesh.comm
+    if comm.rank == 0:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp(path)
+    _clear(comm, tmp)
+    with VTXWriter(comm, tmp, functions, engine=ENGINE) as vtx:
+        vtx.write(time)
+    _publish(comm, tmp, path)
+    return path
+
+
+def write_flow_vtx(directory: str | Path, sol, wss=None) -> list[Path]:
+    """ParaView output of a flow solution: u.bp, p.bp (and wss.bp, DG0) in ``directory``."""
+    directory = Path(directory)
+    out = [write_vtx(directory / "u.bp", sol.u), write_vtx(directory / "p.bp", sol.p)]
+    if wss is not None:
+        out.append(write_vtx(directory / "wss.bp", wss))
+    return out
+
+
+__all__ = ["write_flow", "read_flow", "FlowCheckpoint", "write_vtx", "write_flow_vtx"]
