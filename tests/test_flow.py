@@ -118,7 +118,8 @@ def test_fieldsplit_matches_mumps(lumen, sol):
 
 
 def test_non_convergence_raises(lumen):
-    with pytest.raises(SolverError, match="DIVERGED_ITS") as err:
+    # PETSc >= 3.24 calls KSP_DIVERGED_ITS "DIVERGED_MAX_IT"
+    with pytest.raises(SolverError, match="DIVERGED_(MAX_IT|ITS) after 2 iterations") as err:
         flow.solve_stokes(lumen, DP, MU, FlowSettings(ksp_max_it=2))
     assert err.value.iterations == 2
 
