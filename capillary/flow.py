@@ -240,13 +240,18 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     keep = []  # PETSc objects that must outlive the solve
 
     if settings.solver == "fieldsplit":
+        options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type)
+        options.update(settings.petsc_options)
         A = fpetsc.assemble_matrix(a, bcs=bcs, kind="nest")
         A.assemble()
         Mp = fpetsc.assemble_matrix(fem.form(a_pp_ufl), bcs=[])
         Mp.assemble()
+        if str(options.get("pc_fieldsplit_type")) == "schur":
+            # the Schur complement -B A^-1 B^T is negative definite: precondition it with -(1/mu) M_p
+            Mp.scale(-1.0)
         A00 = A.getNestSubMatrix(0, 0)
         A00.setOption(PETSc.Mat.Option.SPD, True)
-        Mp.setOption(PETSc.Mat.Option.SPD, True)
+        Mp.setOption(PETSc.Mat.Option.SPD, str(options.get("pc_fieldsplit_type")) != "schur")
         nsp, held = rigid_body_modes(V)
         A00.setNearNullSpace(nsp)
         keep += [nsp, held]
@@ -259,8 +264,6 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         fpetsc.set_bc(b, fem.bcs_by_block(fem.extract_function_spaces(L), bcs))
         x = PETSc.Vec().createNest([la.petsc.create_vector_wrap(u.x), la.petsc.create_vector_wrap(p.x)])
         ksp.setOperators(A, P)
-        options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type)
-        options.update(settings.petsc_options)
         solvers.set_options(prefix, options)
         pc = ksp.getPC()
         pc.setType("fieldsplit")

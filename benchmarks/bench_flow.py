@@ -1,0 +1,236 @@
+"""Stokes benchmark: block-preconditioned MINRES (fieldsplit) vs MUMPS.
+
+Two studies, each printing a table (run from the worktree root)::
+
+    python benchmarks/bench_flow.py table --kind straight --levels 2.0,1.4,1.0 --ranks 1,2
+    python benchmarks/bench_flow.py poiseuille --levels 2.0,1.4,1.0,0.7,0.5
+
+``table``: for every mesh level (wall element size, um; the bulk size is
+2.5x it) and every rank count, one fresh ``mpirun -n k`` process per solver
+(so that peak memory is the solver's own): cells (whole villus and lumen),
+dofs, ranks, iterations, set-up and solve time, peak RSS per rank (max over
+ranks) and its increase during the solve phase, and the speed-up from the
+smallest rank count.  MUMPS is skipped above ``--mumps-max-dofs``.
+
+``poiseuille``: R against 8 mu L / (pi R0^4) on the straight villus under
+refinement, observed order p = log(e_i/e_{i+1}) / log(h_i/h_{i+1}), and
+fieldsplit iterations per level (growth per halving of h).
+
+The machine is shared: wall-clock times include other users' load (the
+script prints the load average before and after).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+MPIRUN = str(Path(PY).with_name("mpirun"))
+
+
+def mesh_path(cache: Path, kind: str, h: float, scale: float = 1.0) -> Path:
+    return cache / (f"{kind}_h{h:g}" + ("" if scale == 1.0 else f"_x{scale:g}") + ".msh")
+
+
+def ensure_mesh(cache: Path, kind: str, h: float, bulk: float) -> tuple[Path, float]:
+    """Generate (once) the villus ``kind`` with wall size h and bulk size bulk*h."""
+    from capillary.geometry import villi
+    path = mesh_path(cache, kind, h)
+    t = 0.0
+    if not path.exists():
+        t0 = time.perf_counter()
+        villi.generate_msh(kind, path, size=bulk * h, wall_size=h, wall_distance=6.0)
+        t = time.perf_counter() - t0
+    return path, t
+
+
+def _rss_now_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def worker(args) -> None:
+    """One solve in this (mpirun) process group; rank 0 prints a JSON row."""
+    from mpi4py import MPI
+    from capillary import flow, mesh as cmesh
+    from capillary.config import FlowSettings
+    from capillary.geometry import tags
+    from capillary.log import setup_logging
+    setup_logging(-1)
+    comm = MPI.COMM_WORLD
+    t0 = time.perf_counter()
+    vm = cmesh.load_msh(args.mesh, comm)
+    lumen = cmesh.extract(vm, tags.LUMEN)
+    n_villus = cmesh.num_cells(vm.mesh)
+    del vm
+    load_time = time.perf_counter() - t0
+    base = comm.allreduce(_rss_now_mb(), op=MPI.MAX)
+    opts = json.loads(args.petsc_options) if args.petsc_options else {}
+    settings = FlowSettings(solver=args.solver, ksp_rtol=args.rtol, petsc_options=opts)
+    row = {"mesh": Path(args.mesh).name, "solver": args.solver, "ranks": comm.size,
+           "villus_cells": n_villus, "load_time": load_time}
+    try:
+        sol = flow.solve_stokes(lumen, 1.0, args.mu, settings)
+        q = flow.flow_rates(sol)
+        Q = -q["INLET"]
+        row.update(lumen_cells=sol.info["cells"], dofs=sol.info["dofs"], iterations=sol.iterations,
+                   setup_time=sol.setup_time, solve_time=sol.solve_time, R=sol.dP / Q,
+                   balance=sum(q.values()) / Q, reason=sol.ksp_reason, u_max=flow.u_max(sol))
+    except Exception as exc:  # report the failure in the table (e.g. MUMPS out of memory)
+        row.update(error=f"{type(exc).__name__}: {exc}"[:200])
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    row["peak_rss_mb"] = comm.allreduce(peak, op=MPI.MAX)
+    row["solver_rss_mb"] = comm.allreduce(peak - base, op=MPI.MAX)
+    if comm.rank == 0:
+        print("ROW " + json.dumps(row), flush=True)
+
+
+def run_worker(mesh: Path, solver: str, ranks: int, rtol: float, mu: float, petsc_options: str = "",
+               timeout: float = 1800) -> dict:
+    cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh),
+           "--solver", solver, "--rtol", str(rtol), "--mu", str(mu)]
+    if petsc_options:
+        cmd += ["--petsc-options", petsc_options]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    t0 = time.perf_counter()
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return {"mesh": mesh.name, "solver": solver, "ranks": ranks, "error": f"timeout {timeout:.0f} s"}
+    for line in out.stdout.splitlines():
+        if line.startswith("ROW "):
+            row = json.loads(line[4:])
+            row["wall"] = time.perf_counter() - t0
+            return row
+    tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+    return {"mesh": mesh.name, "solver": solver, "ranks": ranks, "error": f"exit {out.returncode}: {' | '.join(tail)}"}
+
+
+def _fmt(row: dict, base: dict | None) -> str:
+    if "error" in row:
+        return f"| {row['mesh']:<22} | {row['solver']:<10} | {row['ranks']:>2} | {row['error']} |"
+    sp = ""
+    if base and "solve_time" in base and row is not base:
+        sp = f"{(base['setup_time'] + base['solve_time']) / (row['setup_time'] + row['solve_time']):.2f}"
+    return (f"| {row['mesh']:<22} | {row['solver']:<10} | {row['ranks']:>2} | {row['villus_cells']:>9} | "
+            f"{row['lumen_cells']:>9} | {row['dofs']:>9} | {row['iterations']:>5} | {row['setup_time']:8.2f} | "
+            f"{row['solve_time']:8.2f} | {row['peak_rss_mb']:9.0f} | {row['solver_rss_mb']:9.0f} | {sp:>7} | "
+            f"{row['R']:.6e} |")
+
+
+HEADER = ("| mesh                   | solver     | np | villus cells | lumen cells | dofs | its | setup s | "
+          "solve s | peak MB/rank | solve-phase MB/rank | speed-up | R (Pa s/um^3) |\n|" + "---|" * 13)
+
+
+def table(args) -> None:
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    print(f"# load average before: {os.getloadavg()}", flush=True)
+    rows = []
+    for h in args.levels:
+        mesh, tgen = ensure_mesh(cache, args.kind, h, args.bulk)
+        if tgen:
+            print(f"# generated {mesh.name} in {tgen:.1f} s", flush=True)
+        for solver in args.solvers:
+            base = None
+            for k in args.ranks:
+                dofs = max([r.get("dofs", 0) for r in rows if r["mesh"] == mesh.name] + [0])
+                if solver == "mumps" and dofs > args.mumps_max_dofs:
+                    row = {"mesh": mesh.name, "solver": solver, "ranks": k,
+                           "error": f"skipped (> {args.mumps_max_dofs} dofs)"}
+                else:
+                    row = run_worker(mesh, solver, k, args.rtol, args.mu, args.petsc_options)
+                base = base or (row if "error" not in row else None)
+                rows.append(row)
+                print(_fmt(row, base), flush=True)
+    print()
+    print(HEADER)
+    bases = {}
+    for r in rows:
+        key = (r["mesh"], r["solver"])
+        if key not in bases and "error" not in r:
+            bases[key] = r
+        print(_fmt(r, bases.get(key)))
+    print(f"\n# load average after: {os.getloadavg()}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+def poiseuille(args) -> None:
+    from capillary import flow
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    R0, L = 5.0, 100.0
+    R_exact = flow.poiseuille_resistance(args.mu, L, R0)
+    u_exact = flow.poiseuille_u_max(1.0, args.mu, L, R0)
+    print(f"# load average before: {os.getloadavg()}; exact R = {R_exact:.8e} Pa s/um^3", flush=True)
+    rows = []
+    for h in args.levels:
+        mesh, _ = ensure_mesh(cache, "straight", h, args.bulk)
+        row = run_worker(mesh, "fieldsplit", args.ranks[0], args.rtol, args.mu, args.petsc_options)
+        row["h"] = h
+        rows.append(row)
+        print(row, flush=True)
+    print("\n| wall h (um) | lumen cells | dofs | R (Pa s/um^3) | rel. error R | order | u_max error | "
+          "iterations | growth per halving |\n|" + "---|" * 9)
+    prev = None
+    for r in rows:
+        if "error" in r:
+            print(f"| {r['h']:g} | {r['error']} |")
+            continue
+        e = r["R"] / R_exact - 1
+        eu = r["u_max"] / u_exact - 1
+        order = growth = ""
+        if prev is not None:
+            ratio = prev["h"] / r["h"]
+            order = f"{math.log(abs(prev['e']) / abs(e)) / math.log(ratio):.2f}"
+            growth = f"{(r['iterations'] / prev['iterations']) ** (math.log(2) / math.log(ratio)):.3f}"
+        print(f"| {r['h']:g} | {r['lumen_cells']} | {r['dofs']} | {r['R']:.8e} | {e:+.4%} | {order} | "
+              f"{eu:+.3%} | {r['iterations']} | {growth} |")
+        r["e"] = e
+        prev = r
+    print(f"\n# load average after: {os.getloadavg()}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    floats = lambda s: [float(x) for x in s.split(",")]  # noqa: E731
+    ints = lambda s: [int(x) for x in s.split(",")]  # noqa: E731
+    for name in ("table", "poiseuille"):
+        p = sub.add_parser(name)
+        p.add_argument("--kind", default="straight")
+        p.add_argument("--levels", type=floats, default=[2.0, 1.4, 1.0])
+        p.add_argument("--bulk", type=float, default=2.5, help="bulk size / wall size")
+        p.add_argument("--ranks", type=ints, default=[1, 2])
+        p.add_argument("--solvers", type=lambda s: s.split(","), default=["fieldsplit", "mumps"])
+        p.add_argument("--rtol", type=float, default=1e-8)
+        p.add_argument("--mu", type=float, default=1e-3)
+        p.add_argument("--mumps-max-dofs", type=int, default=2_000_000)
+        p.add_argument("--petsc-options", default="")
+        p.add_argument("--cache", default="/tmp/capillary-bench-flow")
+        p.add_argument("--json", default="")
+    w = sub.add_parser("worker")
+    w.add_argument("--mesh", required=True)
+    w.add_argument("--solver", default="fieldsplit")
+    w.add_argument("--rtol", type=float, default=1e-8)
+    w.add_argument("--mu", type=float, default=1e-3)
+    w.add_argument("--petsc-options", default="")
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    {"table": table, "poiseuille": poiseuille, "worker": worker}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
