@@ -101,7 +101,15 @@ class TransportSettings:
     solver: str = _f("iterative", "preconditioned GMRES, or MUMPS for comparison", choices=("iterative", "mumps"))
     ksp_rtol: float = _f(1e-10, "relative residual tolerance of the Krylov solver", check="positive")
     ksp_max_it: int = _f(2000, "maximum Krylov iterations", check="positive_int")
+    preconditioner: str = _f("asm", "preconditioner of the iterative solver (asm: additive Schwarz with ILU "
+                             "subdomain solves; bjacobi: block Jacobi + ILU; gamg: smoothed aggregation AMG; "
+                             "sor)", choices=("asm", "bjacobi", "gamg", "sor"))
+    ilu_levels: int = _f(1, "ILU fill levels of the asm/bjacobi subdomain solves", check="nonnegative_int")
+    asm_overlap: int = _f(1, "overlap (cell layers) of the asm subdomains", check="nonnegative_int")
+    gmres_restart: int = _f(200, "GMRES restart length", check="positive_int")
     nonlinear: bool = _f(False, "use the nonlinear haemoglobin law (Eq 4) instead of the linear B (Eq 6)")
+    hill_P50: float = _f(20.0, "P50 of the fetal Hill dissociation curve (nonlinear law)", "mmHg", "positive")
+    hill_n: float = _f(2.6, "Hill coefficient of the fetal dissociation curve (nonlinear law)", check="positive")
     petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value)")
 
 

@@ -44,7 +44,7 @@ def check_converged(ksp: PETSc.KSP, what: str) -> int:
     its = ksp.getIterationNumber()
     if reason <= 0:
         name = ksp_reason_name(reason)
-        if reason == PETSc.KSP.ConvergedReason.DIVERGED_PC_FAILED:
+        if reason == getattr(PETSc.KSP.ConvergedReason, "DIVERGED_PC_FAILED", PETSc.KSP.ConvergedReason.DIVERGED_PCSETUP_FAILED):
             try:
                 name += f" (PC: {ksp.getPC().getFailedReason()})"
             except Exception:  # pragma: no cover - older petsc4py

@@ -1,0 +1,630 @@
+r"""Oxygen transport in the villus: Eq (6) with the boundary conditions Eq (7d).
+
+Pearce et al. (2016) model O2 in the capillary lumen by advection-diffusion
+with the haemoglobin enhancement B, and in the villous tissue by diffusion:
+
+.. math::
+
+    B\,\nabla\cdot(\mathbf{u} c) = D \nabla^2 c \ \text{in LUMEN},\qquad
+    D \nabla^2 c = 0 \ \text{in TISSUE},                              \tag{6}
+
+    c = 0 \text{ on INLET},\quad c = c_{mat} \text{ on VILLUS},\quad
+    \partial c/\partial n = 0 \text{ on OUTLET and CUT}.             \tag{7d}
+
+For div u = 0 the conservative form above is Eq (6) exactly
+(B u.grad c = D lap c).  capillary discretises the *conservative* form
+because the Taylor-Hood Stokes velocity is only weakly divergence free: with
+it, the oxygen balance (outflow = villous inflow - inlet loss) holds to
+solver tolerance, as the paper checked.  c is continuous across WALL
+(Eq 6 holds on the whole villus, with u = 0 in the tissue).
+
+Weak form (Lagrange P1 or P2, v = 0 on the Dirichlet boundaries):
+
+.. math::
+
+    a(c, v) = \int_\Omega D\nabla c\cdot\nabla v\,dx
+      - \int_{LUMEN} B c\,\mathbf{u}\cdot\nabla v\,dx
+      + \int_{INLET\cup OUTLET} B c\,(\mathbf{u}\cdot\mathbf{n}) v\,ds
+      + \sum_K \int_K \tau\,(B\mathbf{u}\cdot\nabla v)\,r(c)\,dx = 0,
+
+with the SUPG term on the *consistent* strong residual of the same
+(conservative) equation, r(c) = B div(u c) - D lap c, which vanishes for
+the exact solution (so the stabilisation does not change the limit), and
+is zero where u = 0 (the weight B u.grad v vanishes: nothing is added in
+the tissue or at the wall).  tau is the doubly asymptotic SUPG parameter of
+Shakib, Hughes & Johan (CMAME 89, 1991) / Codina (CMAME 156, 1998):
+
+.. math::
+
+    \tau = \left[ (2 |B\mathbf{u}| / h)^2 + 9 (4 D / h^2)^2 \right]^{-1/2},
+    \qquad h = h_K / p,
+
+h_K the cell diameter and p the Lagrange degree; tau -> h/(2|Bu|) when
+advection dominates and -> h^2/(12 D) when it does not (so it is finite
+at u = 0).
+
+The three problems (Results, Table 3)
+-------------------------------------
+``full``  Eq (6)-(7d) on the whole villus: gives N (outflow of B c u.n).
+``flow``  flow-limited: c = c_mat on WALL, lumen submesh only: N_flow.
+``max``   diffusion-limited: c = 0 on WALL, tissue submesh only: N_max
+          (the villous inflow; there is no outflow).
+
+dP sweeps
+---------
+Stokes is linear: u(dP) = (dP/dP_ref) u_ref.  The diffusion matrix K and
+the Galerkin advection matrix A_1 (at u_ref) are assembled once; for each
+dP the operator is K + s A_1 + S(s), s = dP/dP_ref, where only the SUPG
+matrix S is re-assembled (tau depends on |u| nonlinearly).  The Dirichlet
+rows are imposed by MatZeroRows on a copy, so the unconstrained K, A_1, S
+also give the residual for the consistent fluxes (capillary.fluxes).
+
+The nonlinear law (Eq 2-4) replaces B c by q(c) = c + c_max S(P(c)) in the
+advective terms (conservative form: the advected quantity is the total O2
+content) and B by dq/dc in tau and the SUPG weight; it is solved by PETSc
+SNES Newton with the UFL Jacobian (:meth:`TransportProblem.solve_nonlinear`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx
+from dolfinx import fem
+from dolfinx.fem import petsc as fem_petsc
+
+from capillary import fluxes as flx
+from capillary.config import TransportSettings
+from capillary.geometry import tags
+from capillary.log import get_logger
+from capillary.mesh import SubDomain, VillusMesh, extract
+from capillary.params import PhysicalParams
+from capillary.scaling import peclet_eff
+from capillary.solvers import attach_monitor, check_converged, check_snes_converged
+
+_log = get_logger("transport")
+
+VARIANTS = ("full", "flow", "max")
+
+
+# ---------------------------------------------------------------- velocity
+
+
+def velocity_on_parent(vm: VillusMesh, lumen: SubDomain, u: fem.Function) -> fem.Function:
+    """The lumen velocity as a field on the whole villus, zero in the tissue.
+
+    The target space is the *discontinuous* Lagrange vector space of u's
+    degree on the parent mesh.  On every LUMEN cell it is the same
+    polynomial space as u's on the identical submesh cell (same vertices,
+    via ``lumen.cell_map``), so the cell-by-cell interpolation reproduces u
+    exactly (to round-off); TISSUE cells stay 0.  (u vanishes on WALL by
+    no-slip, so the result is even continuous, but the discontinuous space
+    makes the copy exact whatever u does on the wall.)
+    """
+    deg = u.function_space.ufl_element().basix_element.degree
+    shape = (vm.mesh.geometry.dim,)
+    W = fem.functionspace(vm.mesh, ("Discontinuous Lagrange", deg, shape))
+    w = fem.Function(W, name="u")
+    tdim = vm.mesh.topology.dim
+    n_sub = lumen.mesh.topology.index_map(tdim).size_local + lumen.mesh.topology.index_map(tdim).num_ghosts
+    sub_cells = np.arange(n_sub, dtype=np.int32)
+    parent_cells = np.asarray(lumen.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
+    # cell-by-cell copy of the Lagrange coefficients: a discontinuous Lagrange
+    # element has the continuous one's reference dofs in the same order, the
+    # submesh cells keep their parent's vertex order, and degree <= 2 on
+    # tetrahedra has no dof permutations (one dof per edge at most)
+    if deg > 2:
+        raise ValueError(f"velocity_on_parent supports velocity degree <= 2, got {deg}")
+    Wd = W.dofmap.list[parent_cells]
+    Vd = u.function_space.dofmap.list[sub_cells]
+    bs = W.dofmap.index_map_bs
+    w.x.array.reshape(-1, bs)[Wd.ravel()] = u.x.array.reshape(-1, bs)[Vd.ravel()]
+    w.x.scatter_forward()
+    return w
+
+
+def max_speed(u: fem.Function) -> float:
+    """Max nodal |u| (collective): Table 3's u_max for a P2 velocity."""
+    bs = u.function_space.dofmap.index_map_bs
+    n = u.function_space.dofmap.index_map.size_local
+    vals = u.x.array[: n * bs].reshape(-1, bs)
+    local = float(np.sqrt((vals**2).sum(axis=1)).max()) if len(vals) else 0.0
+    return u.function_space.mesh.comm.allreduce(local, op=MPI.MAX)
+
+
+# ---------------------------------------------------------------- results
+
+
+@dataclass
+class TransportResult:
+    """One solve: fluxes in ug/s, c in ug/um^3."""
+
+    variant: str
+    dP: float
+    c: fem.Function
+    N: float                       #: advective outflow through the outlets (0 for ``max``)
+    inflow: dict[str, float]       #: inward flux through each Dirichlet boundary (residual method)
+    balance: flx.O2Balance
+    iterations: int
+    seconds: float
+    Q: float = 0.0                 #: flow rate um^3/s (outlets)
+    u_max: float = 0.0             #: max nodal speed um/s
+    enhancement: float | None = None  #: lumen-averaged dq/dc (nonlinear law; Fig 3D)
+    newton_iterations: int = 0
+
+    @property
+    def N_max(self) -> float:
+        """For ``max``: the villous inflow (= -wall flux)."""
+        return self.inflow.get("VILLUS", 0.0)
+
+    def summary(self) -> dict:
+        d = {"variant": self.variant, "dP": self.dP, "N": self.N, "Q": self.Q, "u_max": self.u_max,
+             "balance_error": self.balance.error, "iterations": self.iterations, "seconds": self.seconds}
+        d.update({f"inflow_{k}": v for k, v in self.inflow.items()})
+        if self.enhancement is not None:
+            d["enhancement"] = self.enhancement
+            d["newton_iterations"] = self.newton_iterations
+        return d
+
+
+# ---------------------------------------------------------------- solver options
+
+
+def ksp_options(settings: TransportSettings) -> dict:
+    """PETSc options of the transport solve (see the solver study in benchmarks)."""
+    if settings.solver == "mumps":
+        opts = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+    else:
+        opts = {"ksp_type": "gmres", "ksp_gmres_restart": settings.gmres_restart,
+                "ksp_rtol": settings.ksp_rtol, "ksp_atol": 0.0, "ksp_max_it": settings.ksp_max_it,
+                "ksp_pc_side": "right"}
+        pc = settings.preconditioner
+        if pc == "asm":
+            opts.update({"pc_type": "asm", "pc_asm_overlap": settings.asm_overlap, "sub_ksp_type": "preonly",
+                         "sub_pc_type": "ilu", "sub_pc_factor_levels": settings.ilu_levels})
+        elif pc == "bjacobi":
+            opts.update({"pc_type": "bjacobi", "sub_ksp_type": "preonly", "sub_pc_type": "ilu",
+                         "sub_pc_factor_levels": settings.ilu_levels})
+        elif pc == "gamg":
+            opts.update({"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_sym_graph": True,
+                         "mg_levels_ksp_type": "gmres", "mg_levels_ksp_max_it": 3,
+                         "mg_levels_pc_type": "sor"})
+        elif pc == "sor":
+            opts.update({"pc_type": "sor"})
+    opts.update(settings.petsc_options)
+    return opts
+
+
+def _set_options(prefix: str, opts: dict) -> None:
+    o = PETSc.Options()
+    for k, v in opts.items():
+        o[f"{prefix}{k}"] = v
+
+
+# ---------------------------------------------------------------- the problem
+
+
+class TransportProblem:
+    """Eq (6)-(7d) on one mesh (the villus, or a submesh for N_flow / N_max).
+
+    Use :func:`full_problem`, :func:`flow_limited_problem` or
+    :func:`diffusion_limited_problem` to build one; then :meth:`solve` (or
+    :meth:`solve_nonlinear`) for each pressure drop.
+    """
+
+    def __init__(self, variant: str, mesh: dolfinx.mesh.Mesh, facet_tags, u_ref: fem.Function | None,
+                 dP_ref: float, params: PhysicalParams, settings: TransportSettings,
+                 dirichlet: list[tuple[int, float]], dx_adv: ufl.Measure | None,
+                 io_ids: tuple[int, ...], outlet_ids: tuple[int, ...]):
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        self.variant, self.mesh, self.facet_tags = variant, mesh, facet_tags
+        self.params, self.settings = params, settings
+        self.u_ref, self.dP_ref = u_ref, float(dP_ref)
+        self.outlet_ids, self.io_ids = tuple(outlet_ids), tuple(io_ids)
+        self.dirichlet = list(dirichlet)
+        comm = mesh.comm
+        k = settings.degree
+        self.V = fem.functionspace(mesh, ("Lagrange", k))
+        V = self.V
+        c, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+        self._c_trial, self._v = c, v
+        D = fem.Constant(mesh, PETSc.ScalarType(params.D))
+        B = fem.Constant(mesh, PETSc.ScalarType(params.B))
+        self._D, self._B = D, B
+        self.scale = fem.Constant(mesh, PETSc.ScalarType(1.0))  # s = dP / dP_ref
+        dx = ufl.Measure("dx", domain=mesh)
+        ds = ufl.Measure("ds", domain=mesh, subdomain_data=facet_tags)
+        self._dx, self._ds, self._dx_adv = dx, ds, dx_adv
+        n = ufl.FacetNormal(mesh)
+        self._n = n
+        h = ufl.CellDiameter(mesh) / k
+        self._h = h
+        self._qdeg = 2 * k + 2
+
+        # Eq (6), diffusion everywhere:  int D grad c . grad v dx
+        a_K = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx
+        self._a_K = fem.form(a_K)
+        self.K = fem_petsc.create_matrix(self._a_K)
+        fem_petsc.assemble_matrix(self.K, self._a_K)
+        self.K.assemble()
+        self.advective = u_ref is not None
+        if self.advective:
+            u = u_ref
+            # Eq (6), conservative Galerkin advection at u_ref:
+            #   -int_LUMEN B c u.grad v dx + int_{INLET,OUTLET} B c (u.n) v ds
+            a_A = -B * c * ufl.dot(u, ufl.grad(v)) * dx_adv
+            if self.io_ids:
+                a_A += B * c * ufl.dot(u, n) * v * ds(self.io_ids)
+            self._a_A = fem.form(a_A)
+            self.A1 = fem_petsc.create_matrix(self._a_K)
+            self.A1.zeroEntries()
+            fem_petsc.assemble_matrix(self.A1, self._a_A)
+            self.A1.assemble()
+            self.S = fem_petsc.create_matrix(self._a_K) if settings.supg else None
+            if settings.supg:
+                # SUPG on the consistent residual r(c) = B div(s u c) - D lap c
+                s = self.scale
+                b = s * B * u
+                bnorm = s * B * ufl.sqrt(ufl.dot(u, u))
+                tau = 1.0 / ufl.sqrt((2.0 * bnorm / h) ** 2 + 9.0 * (4.0 * D / h**2) ** 2)
+                r = s * B * ufl.div(u * c) - D * ufl.div(ufl.grad(c))
+                a_S = tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
+                self._a_S = fem.form(a_S)
+            # advective outflow N = int_out B c u.n ds (Methods), at u = s u_ref
+            self.c = fem.Function(V, name="c")
+            self._N_form = fem.form(self.scale * B * self.c * ufl.dot(u, n) * ds(self.outlet_ids))
+            self._Q_ref = flx.boundary_integral(fem.form(ufl.dot(u, n) * ds(self.outlet_ids)), comm)
+            self._umax_ref = max_speed(u)
+        else:
+            self.A1 = self.S = None
+            self.c = fem.Function(V, name="c")
+            self._Q_ref = 0.0
+            self._umax_ref = 0.0
+        self.c.name = f"c_{variant}"
+
+        # Dirichlet data (Eq 7d and the variants): later entries win on shared dofs
+        order = [t for t, _ in self.dirichlet]
+        self.groups = flx.boundary_dof_groups(V, facet_tags, order)
+        self.g = fem.Function(V)
+        self.g.x.array[:] = 0.0
+        mesh.topology.create_connectivity(mesh.topology.dim - 1, mesh.topology.dim)
+        self._bcs = []
+        for tag, value in self.dirichlet:
+            dofs = fem.locate_dofs_topological(V, mesh.topology.dim - 1, facet_tags.find(tag))
+            self.g.x.array[dofs] = value
+            self._bcs.append((tag, value, dofs))
+        self.g.x.scatter_forward()
+        owned = np.concatenate(list(self.groups.values())) if self.groups else np.zeros(0, np.int32)
+        self._bc_rows = V.dofmap.index_map.local_to_global(owned).astype(PETSc.IntType)
+        # Dirichlet rows get a diagonal of the size of K's (not 1): keeps the
+        # operator well scaled for the Krylov solver and its convergence test
+        diag = self.K.getDiagonal()
+        n_loc = diag.getLocalSize()
+        self._diag = comm.allreduce(float(np.abs(diag.getArray()).sum()), op=MPI.SUM) / max(
+            comm.allreduce(n_loc, op=MPI.SUM), 1)
+        diag.destroy()
+        # work objects
+        self.A = self.K.duplicate(copy=True)
+        self.b = self.A.createVecRight()
+        self.r = self.A.createVecRight()
+        self.ksp = PETSc.KSP().create(comm)
+        self._prefix = f"o2_{variant}_{id(self)}_"
+        self.ksp.setOptionsPrefix(self._prefix)
+        _set_options(self._prefix, ksp_options(settings))
+        self.ksp.setFromOptions()
+        attach_monitor(self.ksp, f"O2 {variant}")
+        self._nl = None
+
+    # ------------------------------------------------------------ helpers
+
+    @property
+    def comm(self) -> MPI.Comm:
+        return self.mesh.comm
+
+    def Q(self, dP: float) -> float:
+        """Flow rate through the outlets at dP (um^3/s)."""
+        return self._Q_ref * dP / self.dP_ref
+
+    def u_max(self, dP: float) -> float:
+        return self._umax_ref * dP / self.dP_ref
+
+    def peclet(self, dP: float, R0: float) -> float:
+        """Pe_eff = B u_max R0 / D at dP (u0 = max speed, Table 3's u_max)."""
+        return peclet_eff(self.params.B, self.u_max(dP), R0, self.params.D)
+
+    def _names(self) -> dict[int, str]:
+        return {t: tags.facet_name(t) for t in self.groups}
+
+    def _operator(self, s: float) -> None:
+        """A = K + s A_1 + S(s) (unconstrained), then Dirichlet rows; b = g on them."""
+        self.scale.value = s
+        self.K.copy(self.A, PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        if self.advective:
+            self.A.axpy(s, self.A1, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+            if self.S is not None:
+                self.S.zeroEntries()
+                fem_petsc.assemble_matrix(self.S, self._a_S)
+                self.S.assemble()
+                self.A.axpy(1.0, self.S, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+
+    def _residual(self, x: PETSc.Vec, s: float) -> PETSc.Vec:
+        """r = (K + s A_1 + S(s)) x, the unconstrained residual (no source term)."""
+        self.K.mult(x, self.r)
+        if self.advective:
+            tmp = self.r.duplicate()
+            self.A1.mult(x, tmp)
+            self.r.axpy(s, tmp)
+            if self.S is not None:
+                self.S.mult(x, tmp)
+                self.r.axpy(1.0, tmp)
+            tmp.destroy()
+        return self.r
+
+    def _finish(self, dP, its, t0, residual, N, enhancement=None, newton=0) -> TransportResult:
+        inflow_t = flx.residual_fluxes(residual, self.groups, self.comm)
+        names = self._names()
+        inflow = {names[t]: v for t, v in inflow_t.items()}
+        bal = flx.O2Balance(inflow, N)
+        c = self.c.copy()
+        c.name = self.c.name
+        res = TransportResult(self.variant, float(dP), c, N, inflow, bal, its, time.perf_counter() - t0,
+                              Q=self.Q(dP), u_max=self.u_max(dP), enhancement=enhancement,
+                              newton_iterations=newton)
+        _log.info("O2 %-4s dP=%8.4g Pa  N=%.6e ug/s  balance %.2e  %d its  %.2f s", self.variant, dP, N,
+                  bal.error, its, res.seconds)
+        return res
+
+    # ------------------------------------------------------------ linear solve
+
+    def solve(self, dP: float | None = None, initial_guess: bool = True) -> TransportResult:
+        """Solve Eq (6) (linear B) at pressure drop dP (default dP_ref)."""
+        dP = self.dP_ref if dP is None else float(dP)
+        t0 = time.perf_counter()
+        s = dP / self.dP_ref
+        self._operator(s)
+        self.b.zeroEntries()
+        x = self.c.x.petsc_vec
+        if not initial_guess:
+            self.c.x.array[:] = 0.0
+        # Dirichlet values in the initial guess and in b (MatZeroRows: b_i = diag x_i)
+        for tag, value, dofs in self._bcs:
+            self.c.x.array[dofs] = value
+        self.c.x.scatter_forward()
+        self.A.zeroRows(self._bc_rows, self._diag, x=x, b=self.b)
+        self.ksp.setOperators(self.A)
+        self.ksp.setInitialGuessNonzero(self.settings.solver != "mumps")
+        self.ksp.solve(self.b, x)
+        its = check_converged(self.ksp, f"O2 transport ({self.variant}, dP = {dP:g} Pa)")
+        self.c.x.scatter_forward()
+        residual = self._residual(x, s)
+        N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
+        return self._finish(dP, its, t0, residual, N)
+
+    # ------------------------------------------------------------ nonlinear solve
+
+    def _build_nonlinear(self, law) -> None:
+        V, v, c = self.V, self._v, self.c
+        D, s, u, h, n = self._D, self.scale, self.u_ref, self._h, self._n
+        dx, ds, dx_adv = self._dx, self._ds, self._dx_adv
+        q = law.q_ufl(c)
+        beff = law.enhancement_ufl(c)
+        # Eq (2) conservative: int D grad c.grad v - int s q(c) u.grad v + int_io s q(c) u.n v
+        F = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx - s * q * ufl.dot(u, ufl.grad(v)) * dx_adv
+        if self.io_ids:
+            F += s * q * ufl.dot(u, n) * v * ds(self.io_ids)
+        if self.settings.supg:
+            b = s * beff * u
+            bnorm = s * beff * ufl.sqrt(ufl.dot(u, u))
+            tau = 1.0 / ufl.sqrt((2.0 * bnorm / h) ** 2 + 9.0 * (4.0 * D / h**2) ** 2)
+            r = s * ufl.div(u * q) - D * ufl.div(ufl.grad(c))
+            F += tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
+        bcs = [fem.dirichletbc(self.g, dofs) for _, _, dofs in self._bcs]
+        opts = dict(ksp_options(self.settings))
+        opts.update({"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
+                     "snes_atol": 1e-30, "snes_stol": 0.0, "snes_max_it": 50})
+        prefix = f"o2nl_{self.variant}_{id(self)}_"
+        problem = fem_petsc.NonlinearProblem(F, c, bcs=bcs, petsc_options_prefix=prefix, petsc_options=opts)
+        self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids)),
+                    fem.form(beff * dx_adv), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
+
+    def solve_nonlinear(self, dP: float | None, law, initial_guess: bool = True) -> TransportResult:
+        """Solve Eq (2)/(4) with the haemoglobin law ``law`` (capillary.hemoglobin) by SNES Newton.
+
+        The start is the current c (e.g. the linear solution or the previous
+        dP of a sweep); Dirichlet values are inserted before the solve.
+        """
+        if not self.advective:
+            raise ValueError("the nonlinear haemoglobin law applies to problems with flow (full, flow)")
+        dP = self.dP_ref if dP is None else float(dP)
+        t0 = time.perf_counter()
+        if self._nl is None or self._nl[0] is not law:
+            self._build_nonlinear(law)
+        _, problem, F_form, N_form, enh_form, vol_form = self._nl
+        self.scale.value = dP / self.dP_ref
+        if not initial_guess:
+            self.c.x.array[:] = 0.0
+        for _tag, value, dofs in self._bcs:
+            self.c.x.array[dofs] = value
+        self.c.x.scatter_forward()
+        problem.solve()
+        snes = problem.solver
+        newton = check_snes_converged(snes, f"O2 nonlinear ({self.variant}, dP = {dP:g} Pa)")
+        its = snes.getLinearSolveIterations()
+        self.c.x.scatter_forward()
+        residual = self.A.createVecRight()
+        fem_petsc.assemble_vector(residual, F_form)
+        residual.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        N = flx.boundary_integral(N_form, self.comm)
+        enh = flx.boundary_integral(enh_form, self.comm) / flx.boundary_integral(vol_form, self.comm)
+        out = self._finish(dP, its, t0, residual, N, enhancement=enh, newton=newton)
+        residual.destroy()
+        return out
+
+
+# ---------------------------------------------------------------- the three variants
+
+
+def _present_outlets(facet_tags, comm) -> tuple[int, ...]:
+    local = set(np.unique(facet_tags.values).tolist())
+    return tags.outlet_ids(set().union(*comm.allgather(local)))
+
+
+def full_problem(vm: VillusMesh, lumen: SubDomain, u: fem.Function, dP_ref: float, params: PhysicalParams,
+                 settings: TransportSettings) -> TransportProblem:
+    """Eq (6)-(7d) on the whole villus (gives N).  ``u`` is the P2 Stokes
+    velocity on ``lumen.mesh`` at pressure drop ``dP_ref``."""
+    w = velocity_on_parent(vm, lumen, u)
+    dx = ufl.Measure("dx", domain=vm.mesh, subdomain_data=vm.cell_tags)
+    outlets = vm.outlet_ids()
+    return TransportProblem("full", vm.mesh, vm.facet_tags, w, dP_ref, params, settings,
+                            dirichlet=[(tags.VILLUS, params.c_mat_ug_um3), (tags.INLET, 0.0)],
+                            dx_adv=dx(tags.LUMEN), io_ids=(tags.INLET,) + outlets, outlet_ids=outlets)
+
+
+def flow_limited_problem(lumen: SubDomain, u: fem.Function, dP_ref: float, params: PhysicalParams,
+                         settings: TransportSettings) -> TransportProblem:
+    """Flow-limited problem (N_flow): c = c_mat on WALL, c = 0 on INLET
+    (INLET wins on the rim circle it shares with WALL), lumen only."""
+    dx = ufl.Measure("dx", domain=lumen.mesh)
+    outlets = _present_outlets(lumen.facet_tags, lumen.mesh.comm)
+    return TransportProblem("flow", lumen.mesh, lumen.facet_tags, u, dP_ref, params, settings,
+                            dirichlet=[(tags.WALL, params.c_mat_ug_um3), (tags.INLET, 0.0)],
+                            dx_adv=dx, io_ids=(tags.INLET,) + outlets, outlet_ids=outlets)
+
+
+def diffusion_limited_problem(tissue: SubDomain | VillusMesh, params: PhysicalParams,
+                              settings: TransportSettings) -> TransportProblem:
+    """Diffusion-limited problem (N_max): c = 0 on WALL, c = c_mat on VILLUS,
+    tissue only (a VillusMesh is reduced to its TISSUE submesh)."""
+    if isinstance(tissue, VillusMesh):
+        tissue = extract(tissue, tags.TISSUE)
+    return TransportProblem("max", tissue.mesh, tissue.facet_tags, None, 1.0, params, settings,
+                            dirichlet=[(tags.VILLUS, params.c_mat_ug_um3), (tags.WALL, 0.0)],
+                            dx_adv=None, io_ids=(), outlet_ids=())
+
+
+# ---------------------------------------------------------------- sweep
+
+
+@dataclass
+class SweepPoint:
+    dP: float
+    pe_eff: float
+    full: TransportResult | None = None
+    flow: TransportResult | None = None
+
+    @property
+    def N_ratio(self) -> float | None:
+        if self.full is None or self.flow is None or self.flow.N == 0:
+            return None
+        return self.full.N / self.flow.N
+
+
+def sweep(problems: list[TransportProblem], pressures, R0: float, nonlinear_law=None,
+          progress: bool = True, on_point=None) -> list[SweepPoint]:
+    """Solve every problem (``full`` and/or ``flow``) for each dP, ascending.
+
+    Reuses the dP-independent matrices of each problem and starts every
+    solve from the previous dP's solution.  Pe_eff = B u_max R0 / D.
+    ``on_point(point)`` is called after each dP (e.g. to checkpoint c).
+    A rich progress bar is shown on rank 0.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    pressures = sorted(float(p) for p in pressures)
+    comm = problems[0].comm
+    points = []
+    show = progress and comm.rank == 0
+    with Progress(TextColumn("[bold]O2 sweep"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
+                  TimeElapsedColumn(), disable=not show, transient=False) as bar:
+        task = bar.add_task("", total=len(pressures) * len(problems))
+        for dP in pressures:
+            ref = problems[0]
+            pt = SweepPoint(dP, ref.peclet(dP, R0) if ref.advective else float("nan"))
+            for prob in problems:
+                bar.update(task, description=f"{prob.variant} dP={dP:.3g} Pa")
+                if nonlinear_law is not None and prob.advective:
+                    res = prob.solve_nonlinear(dP, nonlinear_law)
+                else:
+                    res = prob.solve(dP)
+                setattr(pt, prob.variant, res)
+                bar.advance(task)
+            points.append(pt)
+            if on_point is not None:
+                on_point(pt)
+    return points
+
+
+# ---------------------------------------------------------------- I/O
+
+
+def write_fields(directory: str | Path, results: list[TransportResult], name: str | None = None,
+                 vtx: bool = True, checkpoint: bool = True) -> dict[str, Path]:
+    """Write the concentration of ``results`` (all on ONE mesh, one per dP).
+
+    * ``<name>.checkpoint.bp``: adios4dolfinx checkpoint (mesh, then c at
+      "time" = dP), readable on any number of ranks;
+    * ``<name>.bp``: VTX for ParaView (c at time = dP).
+
+    Files are written under temporary names and renamed at the end.
+    Collective.  Until capillary.checkpoint exists this is the transport
+    stage's own I/O.
+    """
+    if not results:
+        raise ValueError("write_fields: no results")
+    directory = Path(directory)
+    comm = results[0].c.function_space.mesh.comm
+    mesh = results[0].c.function_space.mesh
+    if any(r.c.function_space.mesh is not mesh for r in results):
+        raise ValueError("write_fields: all results must live on one mesh (one mesh per file)")
+    name = name or f"c_{results[0].variant}"
+    if comm.rank == 0:
+        directory.mkdir(parents=True, exist_ok=True)
+    comm.barrier()
+    out = {}
+    tmp_names = []
+    if checkpoint:
+        import adios4dolfinx
+
+        final = directory / f"{name}.checkpoint.bp"
+        tmp = directory / f".{name}.checkpoint.bp.part"
+        adios4dolfinx.write_mesh(tmp, mesh)
+        for r in results:
+            adios4dolfinx.write_function(tmp, r.c, time=r.dP, name="c")
+        tmp_names.append((tmp, final))
+        out["checkpoint"] = final
+    if vtx:
+        final = directory / f"{name}.bp"
+        tmp = directory / f".{name}.bp.part"
+        V = results[0].c.function_space
+        cv = fem.Function(V, name="c")
+        with dolfinx.io.VTXWriter(comm, tmp, [cv], engine="BP4") as w:
+            for r in results:
+                cv.x.array[:] = r.c.x.array
+                w.write(r.dP)
+        tmp_names.append((tmp, final))
+        out["vtx"] = final
+    comm.barrier()
+    if comm.rank == 0:
+        import shutil
+
+        for tmp, final in tmp_names:
+            if final.exists():
+                shutil.rmtree(final) if final.is_dir() else final.unlink()
+            os.replace(tmp, final)
+    comm.barrier()
+    return out
+
+
+__all__ = ["VARIANTS", "TransportProblem", "TransportResult", "SweepPoint", "velocity_on_parent", "max_speed",
+           "full_problem", "flow_limited_problem", "diffusion_limited_problem", "sweep", "write_fields",
+           "ksp_options"]
