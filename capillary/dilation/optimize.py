@@ -1,0 +1,159 @@
+"""Shape optimisation of the dilation (the paper's fmincon/SQP study, Fig 4B-C).
+
+Maximise N(p) / N_straight over the shape parameters p of a ``ShapeFamily``
+(Eqs 9-10) with scipy's SLSQP (sequential quadratic programming, like Matlab's
+fmincon), subject to the linear bounds on the extrema
+``lo <= R(s)/R0 <= hi`` (``shape.extrema_constraints``; lo > 0 keeps the
+channel open).  Gradients are forward finite differences of the forward solves
+(each costs one solve, a fraction of a second; N(p) is smooth to round-off
+because the mesh is mapped smoothly and the solvers are direct).  Global
+checks: at least ``n_starts`` random feasible starts (rejection sampling in a
+box), the 1-DOF sweep (``sweep``) and a contour map over a 2-DOF plane
+(``contour``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from capillary.dilation.shape import ShapeFamily, extrema_constraints, rmax_over_r0, rmin_over_r0
+
+
+class Objective:
+    """N(p)/N_ref with a cache of solves and a finite-difference gradient.
+
+    ``evaluate`` is any callable p -> N (a model's ``lambda p: model.solve(p).N``
+    or a cheap surrogate in tests).
+    """
+
+    def __init__(self, evaluate, n_ref: float = 1.0, fd_step: float = 1e-5):
+        self.evaluate = evaluate
+        self.n_ref = n_ref
+        self.fd_step = fd_step
+        self.cache: dict[tuple, float] = {}
+        self.n_solves = 0
+
+    def value(self, p) -> float:
+        key = tuple(np.round(np.asarray(p, float), 14))
+        if key not in self.cache:
+            self.cache[key] = float(self.evaluate(np.asarray(p, float))) / self.n_ref
+            self.n_solves += 1
+        return self.cache[key]
+
+    def gradient(self, p) -> np.ndarray:
+        p = np.asarray(p, float)
+        f0 = self.value(p)
+        g = np.empty_like(p)
+        for i in range(len(p)):
+            q = p.copy()
+            q[i] += self.fd_step
+            g[i] = (self.value(q) - f0) / self.fd_step
+        return g
+
+
+@dataclass
+class Run:
+    start: list
+    p: list
+    value: float
+    nit: int
+    success: bool
+    message: str
+    R_max_over_R0: float
+    R_min_over_R0: float
+    active_bounds: bool
+
+
+@dataclass
+class OptimumResult:
+    n_dof: int
+    symmetric: bool
+    modes: tuple
+    p: list
+    value: float            # N / N_ref at the optimum
+    R_max_over_R0: float
+    runs: list = field(default_factory=list)
+    n_solves: int = 0
+    seconds: float = 0.0
+    distinct_maxima: int = 1
+
+    def as_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["runs"] = [r.__dict__ for r in self.runs]
+        d["modes"] = list(self.modes)
+        return d
+
+
+def random_starts(family: ShapeFamily, n: int, lo: float, hi: float, rng: np.random.Generator,
+                  n_check: int = 201, max_tries: int = 100000) -> np.ndarray:
+    """n feasible starting points (lo <= R/R0 <= hi, so the channel stays open),
+    uniform in the box |p_j| <= hi - 1 (C2 in [0, hi - 1]) by rejection."""
+    G, g = extrema_constraints(family, lo, hi, n_check)
+    box_lo = np.full(family.n_dof, -(hi - 1.0))
+    box_hi = np.full(family.n_dof, hi - 1.0)
+    if family.modes[0] == "C2":
+        box_lo[0] = 0.0  # a dilation, not a constriction, as in the paper
+    out = []
+    for _ in range(max_tries):
+        p = rng.uniform(box_lo, box_hi)
+        if np.all(G @ p + g >= 0):
+            out.append(p)
+            if len(out) == n:
+                return np.array(out)
+    raise RuntimeError("could not sample feasible starts")
+
+
+def optimize(objective: Objective, family: ShapeFamily, n_starts: int = 10, lo: float = 0.5,
+             hi: float = 3.0, seed: int = 0, ftol: float = 1e-9, maxiter: int = 100,
+             starts: np.ndarray | None = None, n_check: int = 201, log=None) -> OptimumResult:
+    """Maximise ``objective`` over the family by SLSQP from ``n_starts`` random feasible starts."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    if starts is None:
+        starts = random_starts(family, n_starts, lo, hi, rng, n_check)
+    G, g = extrema_constraints(family, lo, hi, n_check)
+    cons = [{"type": "ineq", "fun": lambda p: G @ p + g, "jac": lambda p: G}]
+    runs = []
+    for x0 in starts:
+        res = minimize(lambda p: -objective.value(p), x0, jac=lambda p: -objective.gradient(p),
+                       method="SLSQP", constraints=cons, options={"ftol": ftol, "maxiter": maxiter})
+        p = np.asarray(res.x, float)
+        slack = G @ p + g
+        runs.append(Run(start=[float(v) for v in x0], p=[float(v) for v in p], value=objective.value(p),
+                        nit=int(res.nit), success=bool(res.success), message=str(res.message),
+                        R_max_over_R0=rmax_over_r0(family, p), R_min_over_R0=rmin_over_r0(family, p),
+                        active_bounds=bool(np.min(slack) < 1e-6)))
+        if log:
+            log(f"  start {len(runs)}/{len(starts)}: N/N0 = {runs[-1].value:.6f} "
+                f"R_max/R0 = {runs[-1].R_max_over_R0:.4f} nit = {res.nit} {res.message}")
+    best = max(runs, key=lambda r: r.value)
+    # count distinct local maxima (values differing by > 1e-5 relative)
+    vals = sorted({round(r.value, 5) for r in runs})
+    return OptimumResult(n_dof=family.n_dof, symmetric=family.symmetric, modes=family.modes, p=best.p,
+                         value=best.value, R_max_over_R0=best.R_max_over_R0, runs=runs,
+                         n_solves=objective.n_solves, seconds=time.perf_counter() - t0,
+                         distinct_maxima=len(vals))
+
+
+def sweep(evaluate, p_values) -> list:
+    """Evaluate ``evaluate(p)`` for each p of a list (e.g. the 1-DOF curve)."""
+    return [evaluate(np.atleast_1d(np.asarray(p, float))) for p in p_values]
+
+
+def contour(objective: Objective, family: ShapeFamily, p1: np.ndarray, p2: np.ndarray,
+            lo: float = 0.5, hi: float = 3.0, n_check: int = 201) -> np.ndarray:
+    """N/N_ref on the grid p1 x p2 of a 2-DOF family (NaN where the bounds are violated)."""
+    if family.n_dof != 2:
+        raise ValueError("contour needs a 2-DOF family")
+    G, g = extrema_constraints(family, lo, hi, n_check)
+    out = np.full((len(p2), len(p1)), np.nan)
+    for j, b in enumerate(p2):
+        for i, a in enumerate(p1):
+            p = np.array([a, b])
+            if np.all(G @ p + g >= 0):
+                out[j, i] = objective.value(p)
+    return out
