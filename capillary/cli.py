@@ -19,6 +19,7 @@ from capillary import __version__
 COMMAND_MODULES = (
     "capillary.commands.info",
     "capillary.commands.config",
+    "capillary.commands.dilation",
 )
 
 #: exit code for user errors (bad input, non-convergence)

@@ -61,7 +61,7 @@ import ufl
 from dolfinx import fem, mesh as dmesh
 from petsc4py import PETSc
 
-from capillary.dilation.shape import Dilation, ShapeFamily, radius
+from capillary.dilation.shape import Dilation, ShapeFamily, radius, rmax_over_r0
 from capillary.graetz import poiseuille_dP
 from capillary.params import PhysicalParams
 from capillary.solvers import SolverError
@@ -164,7 +164,8 @@ class AxisymmetricModel:
 
     def __init__(self, geom: Dilation, family: ShapeFamily | None = None,
                  physics: PhysicalParams | None = None, res: MeshResolution | None = None,
-                 u_centre: float = 300.0, variant: str = "eq8", supg: bool = True):
+                 u_centre: float = 300.0, variant: str = "eq8", supg: bool = True,
+                 mesh_method: str = "map"):
         if variant not in ("eq8", "s3"):
             raise ValueError(f"variant must be 'eq8' or 's3', got {variant!r}")
         self.geom = geom
@@ -177,31 +178,48 @@ class AxisymmetricModel:
         comm = MPI.COMM_SELF
         self.comm = comm
 
-        # ---- reference mesh: unit strip (rhat, z), mapped r = rhat R(z)
-        rn = _radial_nodes(self.res)
-        zn = _axial_nodes(geom, self.res)
-        nr, nz = len(rn) - 1, len(zn) - 1
-        msh = dmesh.create_rectangle(comm, [np.array([0.0, 0.0]), np.array([float(nr), float(nz)])],
-                                     [nr, nz], dmesh.CellType.triangle, diagonal=dmesh.DiagonalType.right)
-        x = msh.geometry.x
-        ir = np.rint(x[:, 0]).astype(int)
-        iz = np.rint(x[:, 1]).astype(int)
-        x[:, 0] = rn[ir]
-        x[:, 1] = zn[iz]
+        self.supg = supg
+        self.mesh_method = mesh_method
+        if mesh_method not in ("map", "gmsh"):
+            raise ValueError(f"mesh_method must be 'map' or 'gmsh', got {mesh_method!r}")
+        if mesh_method == "map":
+            # ---- reference mesh: unit strip (rhat, z), mapped r = rhat R(z)
+            rn = _radial_nodes(self.res)
+            zn = _axial_nodes(geom, self.res)
+            nr, nz = len(rn) - 1, len(zn) - 1
+            msh = dmesh.create_rectangle(comm, [np.array([0.0, 0.0]), np.array([float(nr), float(nz)])],
+                                         [nr, nz], dmesh.CellType.triangle,
+                                         diagonal=dmesh.DiagonalType.right)
+            x = msh.geometry.x
+            ir = np.rint(x[:, 0]).astype(int)
+            iz = np.rint(x[:, 1]).astype(int)
+            x[:, 0] = rn[ir]
+            x[:, 1] = zn[iz]
+            self.rhat = x[:, 0].copy()
+            self.zgeo = x[:, 1].copy()
+            self._setup(msh)
+        else:
+            self._setup(gmsh_mesh(geom, self.family, np.zeros(self.family.n_dof), self.res, comm))
+
+    def _setup(self, msh) -> None:
+        """Spaces, forms, boundary conditions, matrices and solvers on ``msh``
+        (once for the mapped mesh; per shape for Gmsh remeshing)."""
+        geom, comm, supg, variant = self.geom, self.comm, self.supg, self.variant
         self.mesh = msh
-        self.rhat = x[:, 0].copy()
-        self.zgeo = x[:, 1].copy()
         self.n_cells = msh.topology.index_map(2).size_local
         tdim = 2
         msh.topology.create_connectivity(tdim - 1, tdim)
-        tol = 1e-9
         L, z0, z1 = geom.L, geom.z0, geom.z1
-        f_axis = dmesh.locate_entities_boundary(msh, 1, lambda X: np.isclose(X[0], 0.0, atol=tol))
-        f_wall = dmesh.locate_entities_boundary(msh, 1, lambda X: np.isclose(X[0], 1.0, atol=tol))
-        f_in = dmesh.locate_entities_boundary(msh, 1, lambda X: np.isclose(X[1], 0.0, atol=tol))
-        f_out = dmesh.locate_entities_boundary(msh, 1, lambda X: np.isclose(X[1], L, atol=tol))
-        f_d = dmesh.locate_entities_boundary(
-            msh, 1, lambda X: np.isclose(X[0], 1.0, atol=tol) & (X[1] >= z0 - tol) & (X[1] <= z1 + tol))
+        ext = dmesh.exterior_facet_indices(msh.topology)
+        mid = dmesh.compute_midpoints(msh, 1, ext)
+        hmin = 1e-6 * L
+        on_axis = np.abs(mid[:, 0]) < hmin
+        on_in = np.abs(mid[:, 1]) < hmin
+        on_out = np.abs(mid[:, 1] - L) < hmin
+        on_wall = ~(on_axis | on_in | on_out)
+        on_d = on_wall & (mid[:, 1] > z0) & (mid[:, 1] < z1)
+        f_axis, f_in, f_out = ext[on_axis], ext[on_in], ext[on_out]
+        f_wall, f_d = ext[on_wall], ext[on_d]
         self._facets = dict(axis=f_axis, wall=f_wall, inlet=f_in, outlet=f_out, dilated=f_d)
         IN, OUT = 1, 2
         fidx = np.concatenate([f_in, f_out]).astype(np.int32)
@@ -305,17 +323,27 @@ class AxisymmetricModel:
     # ------------------------------------------------------------------ shape
 
     def set_shape(self, p) -> None:
-        """Map the reference mesh onto the wall R(z) of parameters p: r = rhat R(z)."""
+        """Map the reference mesh onto the wall R(z) of parameters p: r = rhat R(z)
+        (or, with mesh_method = 'gmsh', build a new mesh and everything on it)."""
+        if self.mesh_method == "gmsh":
+            self._setup(gmsh_mesh(self.geom, self.family, p, self.res, self.comm))
+            return
         Rz = radius(self.zgeo, self.geom, self.family, p)
         if np.min(Rz) <= 0:
             raise ValueError(f"shape {list(p)} occludes the channel (min R = {np.min(Rz):.3g} um)")
         self.mesh.geometry.x[:, 0] = self.rhat * Rz
 
     def wall_points(self) -> np.ndarray:
-        """(z, r) of the mesh vertices on the wall rhat = 1."""
+        """(z, r) of the mesh vertices on the wall (facets of gamma_u and gamma_d)."""
         x = self.mesh.geometry.x
-        on = np.isclose(self.rhat, 1.0)
-        return np.column_stack([x[on, 1], x[on, 0]])
+        f2v = self.mesh.topology.connectivity(1, 0)
+        if f2v is None:
+            self.mesh.topology.create_connectivity(1, 0)
+            f2v = self.mesh.topology.connectivity(1, 0)
+        verts = np.unique(np.concatenate([f2v.links(f) for f in self._facets["wall"]]))
+        self.mesh.topology.create_connectivity(0, 2)
+        geo = dmesh.entities_to_geometry(self.mesh, 0, verts.astype(np.int32)).ravel()
+        return np.column_stack([x[geo, 1], x[geo, 0]])
 
     # ------------------------------------------------------------------ solves
 
@@ -361,10 +389,10 @@ class AxisymmetricModel:
         F = self.F_vec.array_r
         N_wall = 2 * math.pi * float(np.sum(F[self.dofs_wall])) * cm
         N_in = 2 * math.pi * float(np.sum(F[self.dofs_in])) * cm
-        Rz = radius(self.zgeo, self.geom, self.family, p)
+        R_max = self.geom.R0 * rmax_over_r0(self.family, p)
         return Result(params=tuple(float(v) for v in p), dP=self.dP, Q=float(Q),
                       resistance=self.dP / float(Q), N=float(N), N_wall=N_wall, N_inlet=N_in,
-                      balance=(N_wall + N_in - N) / N, R_max=float(np.max(Rz)),
+                      balance=(N_wall + N_in - N) / N, R_max=R_max,
                       time_flow=t1 - t0, time_transport=t2 - t1)
 
     # ------------------------------------------------------------------ output
@@ -409,3 +437,75 @@ class AxisymmetricModel:
             out.append(str(d / name))
         return out
 
+
+
+def gmsh_mesh(geom: Dilation, family: ShapeFamily, p, res: MeshResolution, comm=MPI.COMM_SELF):
+    """Remesh the domain of shape p with Gmsh (the alternative to the smooth map).
+
+    Wall: line (0..z0), a spline through 4 lambda/hz_d points of Eq (9) on gamma_d, line (z1..L);
+    sizes from a Distance/Threshold field toward the wall (about the mapped mesh's wall
+    spacing) and toward the leading and trailing edges of gamma_d.
+    """
+    import gmsh
+    from dolfinx.io import gmsh as gmshio
+
+    s = res.scale
+    R0, L, z0, z1 = geom.R0, geom.L, geom.z0, geom.z1
+    h_wall = R0 * res.wall_frac / (res.nr * s)
+    n_sp = max(8, int(4 * geom.lam / res.hz_d))
+    zs = np.linspace(z0, z1, n_sp + 1)
+    rs = radius(zs, geom, family, p)
+    init = not gmsh.isInitialized()
+    if init:
+        gmsh.initialize()
+    gmsh.option.setNumber("General.Terminal", 0)
+    gmsh.model.add("dilation")
+    try:
+        occ = gmsh.model.geo
+        pa = occ.addPoint(0, 0, 0)
+        pb = occ.addPoint(0, L, 0)
+        pc = occ.addPoint(R0, L, 0)
+        pw = [occ.addPoint(float(r), float(z), 0) for r, z in zip(rs, zs)]
+        pd = occ.addPoint(R0, 0, 0)
+        l_axis = occ.addLine(pa, pb)
+        l_out = occ.addLine(pb, pc)
+        l_down = occ.addLine(pc, pw[-1])
+        l_dil = occ.addSpline(pw[::-1])
+        l_up = occ.addLine(pw[0], pd)
+        l_in = occ.addLine(pd, pa)
+        loop = occ.addCurveLoop([l_axis, l_out, l_down, l_dil, l_up, l_in])
+        surf = occ.addPlaneSurface([loop])
+        occ.synchronize()
+        gmsh.model.addPhysicalGroup(2, [surf], 1)
+        gmsh.model.addPhysicalGroup(1, [l_axis, l_out, l_down, l_dil, l_up, l_in], 1)
+        f1 = gmsh.model.mesh.field.add("Distance")
+        gmsh.model.mesh.field.setNumbers(f1, "CurvesList", [l_down, l_dil, l_up])
+        gmsh.model.mesh.field.setNumber(f1, "Sampling", 400)
+        f2 = gmsh.model.mesh.field.add("Threshold")
+        gmsh.model.mesh.field.setNumber(f2, "InField", f1)
+        gmsh.model.mesh.field.setNumber(f2, "SizeMin", h_wall)
+        gmsh.model.mesh.field.setNumber(f2, "SizeMax", res.hz_d / s)
+        gmsh.model.mesh.field.setNumber(f2, "DistMin", 0.5 * h_wall)
+        gmsh.model.mesh.field.setNumber(f2, "DistMax", 0.5 * R0)
+        f3 = gmsh.model.mesh.field.add("Distance")
+        gmsh.model.mesh.field.setNumbers(f3, "PointsList", [pw[0], pw[-1]])
+        f4 = gmsh.model.mesh.field.add("Threshold")
+        gmsh.model.mesh.field.setNumber(f4, "InField", f3)
+        gmsh.model.mesh.field.setNumber(f4, "SizeMin", res.hz_edge / s * res.wall_frac)
+        gmsh.model.mesh.field.setNumber(f4, "SizeMax", res.hz_u / s)
+        gmsh.model.mesh.field.setNumber(f4, "DistMin", 0.2)
+        gmsh.model.mesh.field.setNumber(f4, "DistMax", 6.0)
+        f5 = gmsh.model.mesh.field.add("Min")
+        gmsh.model.mesh.field.setNumbers(f5, "FieldsList", [f2, f4])
+        gmsh.model.mesh.field.setAsBackgroundMesh(f5)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Algorithm", 6)
+        gmsh.model.mesh.generate(2)
+        data = gmshio.model_to_mesh(gmsh.model, comm, 0, gdim=2)
+        return data.mesh
+    finally:
+        gmsh.model.remove()
+        if init:
+            gmsh.finalize()

@@ -1,0 +1,212 @@
+"""``capillary dilation sweep|optimize``: the idealised axisymmetric dilation
+study (Eqs 8-10, Fig 4).  Figures as PNG, results as JSON, fields as VTX.
+
+    capillary dilation sweep    --out DIR [--definition rav|rmin|both] [--n-shapes 30]
+    capillary dilation optimize --out DIR [--definition rav] [--dofs 1,2,4,6] [--starts 10]
+
+Outputs are written to a temporary directory beside DIR and moved into DIR
+only when everything succeeded (bad input: a message, exit 2, no files).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from capillary.config import ConfigError
+
+
+def _positive_float(name, v, above=0.0):
+    if not (math.isfinite(v) and v > above):
+        raise ConfigError(f"--{name}: expected a finite number > {above}, got {v!r}")
+
+
+def _common(p):
+    p.add_argument("--out", required=True, help="output directory (created; files replaced)")
+    p.add_argument("--config", help="TOML run configuration whose [physics] table is used")
+    p.add_argument("--variant", choices=("eq8", "s3"), default="eq8",
+                   help="eq8: O2 through the dilated wall only (Eq 8); s3: through the whole wall")
+    p.add_argument("--u-centre", type=float, default=300.0,
+                   help="centreline speed of the undilated tube that sets dP (um/s)")
+    p.add_argument("--mesh-scale", type=float, default=1.0, help="refinement factor of the reference mesh")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("dilation", help="idealised axisymmetric capillary dilation (Fig 4)",
+                       description=__doc__.split("\n\n")[0])
+    dsub = p.add_subparsers(dest="dilation_command", metavar="ACTION", required=True)
+    s = dsub.add_parser("sweep", help="1-DOF curve N/N_straight vs R_max with Eq (15) (Fig 4B)")
+    _common(s)
+    s.add_argument("--definition", choices=("rav", "rmin", "both"), default="both",
+                   help="undilated radius: rav (R0 = 4.7, lambda = 31) or rmin (R0 = 2.8, lambda = 23)")
+    s.add_argument("--n-shapes", type=int, default=30, help="shapes in the sweep")
+    s.add_argument("--rmax-max", type=float, default=3.0, help="largest R_max / R0 of the sweep")
+    s.set_defaults(func=run_sweep)
+    o = dsub.add_parser("optimize", help="multistart SQP for several DOF, contour map, fields (Fig 4B-D)")
+    _common(o)
+    o.add_argument("--definition", choices=("rav", "rmin"), default="rav")
+    o.add_argument("--dofs", default="1,2,4,6", help="comma-separated numbers of shape DOF")
+    o.add_argument("--starts", type=int, default=10, help="random starts per DOF count")
+    o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--lo", type=float, default=0.5, help="lower bound of R/R0 (keeps the channel open)")
+    o.add_argument("--hi", type=float, default=3.0, help="upper bound of R/R0")
+    o.add_argument("--asymmetric-from", type=int, default=4,
+                   help="DOF counts from this one on use the asymmetric (general) family")
+    o.add_argument("--contour", type=int, default=15, help="contour grid points per axis for 2 DOF (0: none)")
+    o.add_argument("--sweep-shapes", type=int, default=30, help="1-DOF sweep shapes for the global check")
+    o.add_argument("--convergence", action="store_true", help="mesh convergence of N at the best optimum")
+    o.set_defaults(func=run_optimize)
+
+
+def _physics(args):
+    from capillary.config import load_config
+    from capillary.params import PhysicalParams
+
+    if args.config:
+        return load_config(args.config).physics
+    return PhysicalParams()
+
+
+def _check_common(args):
+    _positive_float("u-centre", args.u_centre)
+    _positive_float("mesh-scale", args.mesh_scale)
+    if args.mesh_scale > 6:
+        raise ConfigError(f"--mesh-scale: at most 6 (a 2D problem; {args.mesh_scale} is very large)")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out: {out} exists and is not a directory")
+
+
+class _Staging:
+    """Write into a temporary sibling directory; move into place on success."""
+
+    def __init__(self, out: str):
+        self.out = Path(out)
+
+    def __enter__(self) -> Path:
+        parent = self.out.resolve().parent
+        parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.tmp-", dir=parent))
+        return self.tmp
+
+    def __exit__(self, et, ev, tb):
+        if et is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            return False
+        self.out.mkdir(parents=True, exist_ok=True)
+        for item in self.tmp.iterdir():
+            dest = self.out / item.name
+            if dest.is_dir():
+                shutil.rmtree(dest)
+            os.replace(item, dest)
+        self.tmp.rmdir()
+        return False
+
+
+def _dump(path: Path, data) -> None:
+    path.write_text(json.dumps(data, indent=1, default=float))
+
+
+def run_sweep(args) -> int:
+    _check_common(args)
+    if args.n_shapes < 3:
+        raise ConfigError(f"--n-shapes: expected an integer >= 3, got {args.n_shapes}")
+    _positive_float("rmax-max", args.rmax_max, above=1.0)
+    phys = _physics(args)
+    from capillary.dilation import figures
+    from capillary.dilation.model import MeshResolution
+    from capillary.dilation.shape import MEASURED_RMAX, RADIUS_DEFINITIONS
+    from capillary.dilation.study import run_sweep as sweep
+    from capillary.log import get_logger
+
+    log = get_logger("dilation")
+    keys = ("rmin", "rav") if args.definition == "both" else (args.definition,)
+    res = MeshResolution(scale=args.mesh_scale)
+    results = {}
+    for k in keys:
+        r = sweep(RADIUS_DEFINITIONS[k], phys, args.n_shapes, args.rmax_max, res, args.variant)
+        st = r["straight"]
+        log.info("%s: straight tube Q/Poiseuille - 1 = %.2e, N/Graetz - 1 = %.4f (x* = %.4f); "
+                 "optimum R_max = %.2f um, N/N0 = %.4f (interior: %s); %d shapes in %.1f s",
+                 k, st["Q_rel_err"], st["N_rel_err"], st["x_star"], r["optimum"]["R_max"],
+                 r["optimum"]["ratio"], r["optimum"]["interior"], args.n_shapes, r["time_sweep_s"])
+        results[k] = r
+    with _Staging(args.out) as tmp:
+        _dump(tmp / "sweep.json", results)
+        curves = {f"{k}: R0 = {RADIUS_DEFINITIONS[k].R0} um, lambda = {RADIUS_DEFINITIONS[k].lam} um":
+                  {"R_max": r["R_max"], "ratio": r["ratio"], "eq15": r["eq15_ratio"]} for k, r in results.items()}
+        marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k} optimum",
+                  "marker": "s"} for k, r in results.items()]
+        figures.fig4b(tmp / "fig4b_sweep.png", curves, marks, MEASURED_RMAX)
+    log.info("wrote %s", args.out)
+    return 0
+
+
+def run_optimize(args) -> int:
+    _check_common(args)
+    try:
+        dofs = tuple(int(x) for x in args.dofs.split(","))
+    except ValueError:
+        raise ConfigError(f"--dofs: expected comma-separated integers, got {args.dofs!r}") from None
+    if not dofs or any(d < 1 or d > 12 for d in dofs):
+        raise ConfigError(f"--dofs: each DOF count must be in 1..12, got {args.dofs!r}")
+    if args.starts < 1:
+        raise ConfigError(f"--starts: expected an integer >= 1, got {args.starts}")
+    if not (0 < args.lo < 1):
+        raise ConfigError(f"--lo: expected 0 < lo < 1 (R/R0; lo > 0 keeps the channel open), got {args.lo}")
+    _positive_float("hi", args.hi, above=1.0)
+    if args.contour < 0 or args.sweep_shapes < 0:
+        raise ConfigError("--contour and --sweep-shapes must be >= 0")
+    phys = _physics(args)
+    import numpy as np
+
+    from capillary.dilation import figures
+    from capillary.dilation.model import MeshResolution
+    from capillary.dilation.shape import MEASURED_RMAX, RADIUS_DEFINITIONS
+    from capillary.dilation.study import family_for, mesh_convergence, run_optimize as opt, run_sweep
+    from capillary.log import get_logger
+
+    log = get_logger("dilation")
+    geom = RADIUS_DEFINITIONS[args.definition]
+    res = MeshResolution(scale=args.mesh_scale)
+    out, models = opt(geom, phys, dofs, args.starts, args.seed, args.lo, args.hi, res, args.variant,
+                      args.asymmetric_from, args.contour if 2 in dofs else 0, log=log.info)
+    for o in out["optima"]:
+        log.info("%d DOF: N/N0 = %.5f, R_max = %.3f um, %d solves, %.1f s, distinct maxima %d",
+                 o["n_dof"], o["value"], o["R_max"], o["n_solves"], o["seconds"], o["distinct_maxima"])
+    if args.sweep_shapes:
+        sw = run_sweep(geom, phys, args.sweep_shapes, args.hi, res, args.variant)
+        out["sweep_1dof"] = {k: sw[k] for k in ("R_max", "ratio", "eq15_ratio", "optimum", "straight")}
+    best = max(out["optima"], key=lambda o: o["value"])
+    if args.convergence:
+        fam = family_for(best["n_dof"], args.asymmetric_from)
+        out["mesh_convergence"] = mesh_convergence(geom, phys, fam, best["p"], variant=args.variant)
+    with _Staging(args.out) as tmp:
+        shapes = [(f"{o['n_dof']} DOF{'' if o['symmetric'] else ' (asymmetric)'}: +{100 * (o['value'] - 1):.2f} %",
+                   family_for(o["n_dof"], args.asymmetric_from), o["p"]) for o in out["optima"]]
+        figures.fig4c(tmp / "fig4c_shapes.png", shapes, geom.lam)
+        if "sweep_1dof" in out:
+            sw = out["sweep_1dof"]
+            marks = [{"R_max": o["R_max"], "ratio": o["value"], "label": f"{o['n_dof']} DOF optimum",
+                      "marker": "s*^v"[i % 4]} for i, o in enumerate(out["optima"])]
+            figures.fig4b(tmp / "fig4b_optima.png",
+                          {f"{args.definition}": {"R_max": sw["R_max"], "ratio": sw["ratio"], "eq15": sw["eq15_ratio"]}},
+                          marks, MEASURED_RMAX)
+        for o in out["optima"]:
+            if "contour" in o:
+                c = o["contour"]
+                vals = np.array([[np.nan if v is None else v for v in row] for row in c["values"]])
+                figures.contour_map(tmp / "contour_2dof.png", np.array(c["p1"]), np.array(c["p2"]), vals,
+                                    [o["p"]], labels=tuple(f"p({m})" for m in o["modes"]))
+        figures.fig4d(tmp / "fig4d_fields_1dof.png", models[dofs[0]])
+        vtx = models[best["n_dof"]].write_vtx(tmp / "fields_best")
+        out["vtx"] = [str(Path(args.out) / "fields_best" / Path(v).name) for v in vtx]
+        if not vtx:
+            out["vtx_note"] = "ADIOS2 python bindings not importable: VTX not written"
+        _dump(tmp / "optimize.json", out)
+    log.info("wrote %s", args.out)
+    return 0

@@ -1,0 +1,90 @@
+"""Figures of the dilation study (Fig 4B-D) with matplotlib (Agg)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.tri as mtri  # noqa: E402
+import numpy as np  # noqa: E402
+
+from capillary.dilation.shape import ShapeFamily, sample_points  # noqa: E402
+
+
+def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float | None = None):
+    """N/N_straight (%) vs R_max.  ``curves``: label -> dict(R_max, ratio, eq15 (optional)).
+    ``markers``: list of dict(R_max, ratio, label, marker)."""
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    styles = ["-", "--", ":", "-."]
+    for i, (label, c) in enumerate(curves.items()):
+        (line,) = ax.plot(c["R_max"], 100 * (np.asarray(c["ratio"]) - 1), styles[i % 4], label=f"{label} (1 DOF)")
+        if c.get("eq15") is not None:
+            ax.plot(c["R_max"], 100 * (np.asarray(c["eq15"]) - 1), "-.", color=line.get_color(), alpha=0.6,
+                    label=f"{label}: Eq (15)")
+    for m in markers or []:
+        ax.plot([m["R_max"]], [100 * (m["ratio"] - 1)], m.get("marker", "s"), ms=8, label=m["label"])
+    if measured_rmax:
+        ax.axvline(measured_rmax, color="k", lw=0.8, ls=":", label=f"measured R_max = {measured_rmax} um")
+    ax.set_xlabel("R_max (um)")
+    ax.set_ylabel("increase in N over a straight tube (%)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def fig4c(path, shapes: list, lam: float):
+    """Optimal shapes R(s)/R0 (%) along the dilation; ``shapes``: list of (label, family, p)."""
+    th = sample_points(401)
+    s = th / np.pi * lam
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, fam, p in shapes:
+        ax.plot(s, 100 * (1 + fam.basis(th) @ np.asarray(p)), label=label)
+    ax.set_xlabel("s = z - z0 (um)")
+    ax.set_ylabel("R / R0 (%)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def contour_map(path, p1, p2, values, optima: list | None = None, labels=("p1", "p2")):
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    cs = ax.contourf(p1, p2, 100 * (values - 1), levels=20, cmap="viridis")
+    ax.contour(p1, p2, 100 * (values - 1), levels=20, colors="k", linewidths=0.3)
+    fig.colorbar(cs, label="increase in N (%)")
+    for o in optima or []:
+        ax.plot(o[0], o[1], "r*", ms=12)
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def fig4d(path, model):
+    """Axial velocity with streamlines (top) and concentration (bottom) of the last solve."""
+    r, z, ur, uz, c, tris = model.fields_p1()
+    tri = mtri.Triangulation(z, r, tris)
+    fig, axs = plt.subplots(2, 1, figsize=(9, 4.5), sharex=True)
+    t0 = axs[0].tripcolor(tri, uz, shading="gouraud", cmap="magma")
+    fig.colorbar(t0, ax=axs[0], label="u_z (um/s)")
+    zg = np.linspace(z.min(), z.max(), 300)
+    rg = np.linspace(0, r.max(), 60)
+    Zg, Rg = np.meshgrid(zg, rg)
+    fz = mtri.LinearTriInterpolator(tri, uz)(Zg, Rg)
+    fr = mtri.LinearTriInterpolator(tri, ur)(Zg, Rg)
+    axs[0].streamplot(zg, rg, np.ma.filled(fz, np.nan), np.ma.filled(fr, np.nan), color="w",
+                      density=1.2, linewidth=0.6, arrowsize=0.5)
+    t1 = axs[1].tripcolor(tri, c, shading="gouraud", cmap="viridis")
+    fig.colorbar(t1, ax=axs[1], label="c / c_mat")
+    for a in axs:
+        a.set_ylabel("r (um)")
+        a.set_aspect("equal")
+    axs[1].set_xlabel("z (um)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

@@ -1,0 +1,130 @@
+"""The Fig 4 studies: the 1-DOF sweep with the Eq (15) overlay, the multistart
+SQP optimisations for increasing DOF, the 2-DOF contour map, the mesh
+convergence of N at the optimum.  Plain inputs, plain (JSON-able) outputs."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from capillary.dilation.model import AxisymmetricModel, MeshResolution
+from capillary.dilation.optimize import Objective, contour, optimize
+from capillary.dilation.shape import Dilation, ShapeFamily
+from capillary.graetz import graetz_uptake, regression_eq15, x_star
+from capillary.params import PhysicalParams
+
+
+def straight_check(model: AxisymmetricModel) -> dict:
+    """Straight tube against Poiseuille and the Graetz series (heated length lambda)."""
+    ph, g = model.phys, model.geom
+    r = model.solve(np.zeros(model.family.n_dof))
+    Q_exact = math.pi * model.dP * g.R0**4 / (8 * ph.mu * g.L)
+    cw = ph.c_mat_ug_um3 if model.variant == "eq8" else ph.c_mat_ug_um3
+    heated = g.lam if model.variant == "eq8" else g.L
+    N_g = graetz_uptake(ph.B, r.Q, cw, ph.D, heated)
+    return {"Q": r.Q, "Q_poiseuille": Q_exact, "Q_rel_err": r.Q / Q_exact - 1,
+            "N": r.N, "N_graetz": N_g, "N_rel_err": r.N / N_g - 1,
+            "x_star": x_star(ph.D, heated, ph.B, r.Q), "N_inlet_loss_rel": r.N_inlet / r.N,
+            "balance": r.balance, "pe_eff": model.pe_eff(), "dP": model.dP,
+            "compared": "advective outflow N vs B Q c_w (1 - theta_m(x*)), x* = pi D lambda/(4 B Q)"}
+
+
+def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_over_r0_max: float = 3.0,
+              res: MeshResolution | None = None, variant: str = "eq8") -> dict:
+    """The 1-DOF curve (Fig 4B): N/N_straight against R_max, and Eq (15)."""
+    t0 = time.perf_counter()
+    model = AxisymmetricModel(geom, ShapeFamily(1, True), physics, res, variant=variant)
+    t_build = time.perf_counter() - t0
+    base = model.solve([0.0])
+    ps = np.linspace(0.0, rmax_over_r0_max - 1.0, n_shapes)
+    t1 = time.perf_counter()
+    results = [model.solve([p]) for p in ps]
+    t_sweep = time.perf_counter() - t1
+    ph = physics
+    eq15_0 = regression_eq15(model.dP, base.resistance, geom.lam, ph.c_mat_ug_um3, ph.B, ph.D)
+    ratio = [r.N / base.N for r in results]
+    eq15 = [regression_eq15(model.dP, r.resistance, geom.lam, ph.c_mat_ug_um3, ph.B, ph.D) / eq15_0
+            for r in results]
+    i = int(np.argmax(ratio))
+    interior = 0 < i < len(ratio) - 1
+    # refine the maximum with a parabola through the 3 points around it
+    p_opt, ratio_opt = float(ps[i]), ratio[i]
+    if interior:
+        a, b, c = np.polyfit(ps[i - 1:i + 2], ratio[i - 1:i + 2], 2)
+        p_opt = float(-b / (2 * a))
+        ratio_opt = model.solve([p_opt]).N / base.N
+    return {
+        "geometry": geom.__dict__, "variant": variant, "dP": model.dP, "n_cells": model.n_cells,
+        "n_dofs": model.n_dofs, "straight": straight_check(model),
+        "p": ps.tolist(), "R_max": [r.R_max for r in results], "ratio": ratio, "eq15_ratio": eq15,
+        "N": [r.N for r in results], "Q": [r.Q for r in results], "balance": [r.balance for r in results],
+        "optimum": {"interior": interior, "p": p_opt, "R_max": geom.R0 * (1 + p_opt), "ratio": ratio_opt},
+        "time_build_s": t_build, "time_sweep_s": t_sweep, "n_shapes": n_shapes,
+    }
+
+
+def family_for(n_dof: int, asymmetric_from: int = 4) -> ShapeFamily:
+    """1, 2 DOF symmetric (as in the paper); from ``asymmetric_from`` on the general family."""
+    return ShapeFamily(n_dof, symmetric=n_dof < asymmetric_from)
+
+
+def run_optimize(geom: Dilation, physics: PhysicalParams, dofs=(1, 2, 4, 6), n_starts: int = 10,
+                 seed: int = 0, lo: float = 0.5, hi: float = 3.0, res: MeshResolution | None = None,
+                 variant: str = "eq8", asymmetric_from: int = 4, contour_n: int = 0,
+                 log=None) -> tuple[dict, dict]:
+    """Multistart SLSQP for each DOF count; returns (JSON results, models by DOF for fields)."""
+    out: dict = {"geometry": geom.__dict__, "variant": variant, "bounds_R_over_R0": [lo, hi],
+                 "n_starts": n_starts, "seed": seed, "optima": []}
+    models = {}
+    n_ref = None
+    for k in dofs:
+        fam = family_for(k, asymmetric_from)
+        model = AxisymmetricModel(geom, fam, physics, res, variant=variant)
+        if n_ref is None:
+            n_ref = model.solve(np.zeros(k)).N
+            out["N_straight"] = n_ref
+            out["dP"] = model.dP
+            out["pe_eff"] = model.pe_eff()
+        obj = Objective(lambda p, m=model: m.solve(p).N, n_ref=n_ref)
+        if log:
+            log(f"{k} DOF ({'symmetric' if fam.symmetric else 'asymmetric'}: {', '.join(fam.modes)})")
+        opt = optimize(obj, fam, n_starts=n_starts, lo=lo, hi=hi, seed=seed + k, log=log)
+        d = opt.as_dict()
+        d["R_max"] = geom.R0 * opt.R_max_over_R0
+        d["fourier"] = [list(np.atleast_1d(v).astype(float)) for v in fam.fourier(opt.p)]
+        if k == 2 and contour_n:
+            half = hi - 1.0
+            p1 = np.linspace(0.0, half, contour_n)
+            p2 = np.linspace(-half / 2, half / 2, contour_n)
+            t0 = time.perf_counter()
+            vals = contour(Objective(lambda p, m=model: m.solve(p).N, n_ref=n_ref), fam, p1, p2, lo, hi)
+            ij = np.unravel_index(np.nanargmax(vals), vals.shape)
+            d["contour"] = {"p1": p1.tolist(), "p2": p2.tolist(),
+                            "values": np.where(np.isnan(vals), None, vals).tolist(),
+                            "grid_max": float(np.nanmax(vals)), "grid_argmax": [float(p1[ij[1]]), float(p2[ij[0]])],
+                            "seconds": time.perf_counter() - t0}
+        model.solve(opt.p)  # leave the optimum's fields in the model
+        out["optima"].append(d)
+        models[k] = model
+    vals = [o["value"] for o in out["optima"]]
+    out["monotone_in_dof"] = bool(all(b >= a - 1e-6 for a, b in zip(vals, vals[1:])))
+    return out, models
+
+
+def mesh_convergence(geom: Dilation, physics: PhysicalParams, family: ShapeFamily, p,
+                     scales=(0.5, 1.0, 1.5, 2.0, 3.0), variant: str = "eq8") -> list[dict]:
+    """N and N/N_straight at shape p on successively refined mapped meshes (and timing)."""
+    rows = []
+    for s in scales:
+        res = MeshResolution(scale=s)
+        t0 = time.perf_counter()
+        m = AxisymmetricModel(geom, family, physics, res, variant=variant)
+        n0 = m.solve(np.zeros(family.n_dof)).N
+        t1 = time.perf_counter()
+        r = m.solve(p)
+        rows.append({"scale": s, "n_cells": m.n_cells, "n_dofs": m.n_dofs, "N": r.N, "ratio": r.N / n0,
+                     "Q": r.Q, "balance": r.balance, "solve_s": time.perf_counter() - t1,
+                     "build_s": t1 - t0})
+    return rows
