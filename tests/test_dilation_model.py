@@ -1,0 +1,92 @@
+"""Axisymmetric model (Eq 8): Poiseuille, Graetz, mesh map, O2 balance."""
+
+import math
+
+import numpy as np
+import pytest
+from mpi4py import MPI  # noqa: F401  (before dolfinx)
+
+from capillary.dilation.model import AxisymmetricModel, MeshResolution
+from capillary.dilation.shape import RADIUS_DEFINITIONS, ShapeFamily, radius
+from capillary.graetz import graetz_uptake, mean_nusselt, theta_m
+from capillary.params import PhysicalParams
+
+RAV = RADIUS_DEFINITIONS["rav"]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return AxisymmetricModel(RAV, ShapeFamily(2, True))
+
+
+def test_graetz_series_reference_table():
+    # verification.md section 2 (converged series, 5 digits)
+    table = [(0.001, 0.94032, 15.384), (0.005, 0.83622, 8.943), (0.01, 0.75111, 7.155),
+             (0.02, 0.62803, 5.815), (0.05, 0.39530, 4.641), (0.1, 0.18971, 4.156), (0.2, 0.04393, 3.906)]
+    for x, th, nu in table:
+        assert abs(theta_m(x) - th) < 2e-5
+        assert abs(mean_nusselt(x) - nu) < 2e-3
+
+
+def test_dP_gives_centreline_speed(model):
+    ph = PhysicalParams()
+    assert math.isclose(model.dP * RAV.R0**2 / (4 * ph.mu * RAV.L), 300.0, rel_tol=1e-14)
+
+
+def test_straight_tube_poiseuille(model):
+    """Taylor-Hood P2 holds the parabola exactly: Q = pi dP R0^4 / (8 mu L) to round-off."""
+    r = model.solve([0.0, 0.0])
+    Q = math.pi * model.dP * RAV.R0**4 / (8 * 1e-3 * RAV.L)
+    assert abs(r.Q / Q - 1) < 1e-10
+    u = model.uh.x.array.reshape(-1, 2)
+    assert abs(np.max(u[:, 1]) / 300.0 - 1) < 1e-10
+
+
+def test_straight_tube_graetz_uptake(model):
+    """Advective outflow N vs B Q c_w (1 - theta_m(x*)), heated length lambda, at Pe_eff = 468 (>= 100).
+    The model keeps axial diffusion, which adds ~0.7 % on converged meshes; the claim is 1 %."""
+    ph = PhysicalParams()
+    assert model.pe_eff()["u0_dP_R0^2/(mu_L)"] > 100
+    r = model.solve([0.0, 0.0])
+    Ng = graetz_uptake(ph.B, r.Q, ph.c_mat_ug_um3, ph.D, RAV.lam)
+    assert abs(r.N / Ng - 1) < 0.01
+    # c = 0 far upstream: the inlet loss is negligible, and the balance is exact for a straight tube
+    assert abs(r.N_inlet) < 1e-8 * r.N
+    assert abs(r.balance) < 1e-10
+
+
+def test_mesh_map_preserves_wall_and_axis(model):
+    p = [0.9, -0.3]
+    model.set_shape(p)
+    wp = model.wall_points()
+    assert len(wp) > 50
+    assert np.allclose(wp[:, 1], radius(wp[:, 0], RAV, model.family, p), rtol=0, atol=1e-12)
+    x = model.mesh.geometry.x
+    assert np.allclose(x[np.isclose(model.rhat, 0.0), 0], 0.0)
+    # the mapped mesh's volume 2 pi int r dA vs pi int R(z)^2 dz (piecewise-linear wall: O(h^2))
+    import dolfinx.fem as fem
+    import ufl
+    X = ufl.SpatialCoordinate(model.mesh)
+    vol = fem.assemble_scalar(fem.form(2 * math.pi * X[0] * ufl.dx(domain=model.mesh)))
+    z = np.linspace(0, RAV.L, 20001)
+    exact = math.pi * np.trapezoid(radius(z, RAV, model.family, p) ** 2, z)
+    assert abs(vol / exact - 1) < 1e-4
+
+
+def test_dilated_shape_balance_and_variants(model):
+    r = model.solve([1.0, 0.0])
+    base = model.solve([0.0, 0.0])
+    assert r.Q > base.Q                        # a dilation lowers the resistance
+    assert abs(r.balance) < 1e-4               # residual flux in = advective flux out
+    s3 = AxisymmetricModel(RAV, ShapeFamily(2, True), variant="s3")
+    r3 = s3.solve([1.0, 0.0])
+    assert r3.N > r.N                          # more wall at c_mat -> more uptake (maximum principle)
+    assert abs(r3.Q / r.Q - 1) < 1e-12         # same flow
+    assert r3.N_inlet < 0                      # c = c_mat next to the inlet: a diffusive loss there
+
+
+def test_uptake_scales_with_c_mat():
+    m1 = AxisymmetricModel(RAV, res=MeshResolution(nr=6, hz_d=2.0, hz_edge=0.5, hz_u=6.0))
+    m2 = AxisymmetricModel(RAV, physics=PhysicalParams(c_mat=0.14),
+                           res=MeshResolution(nr=6, hz_d=2.0, hz_edge=0.5, hz_u=6.0))
+    assert math.isclose(m2.solve([0.5]).N, 2 * m1.solve([0.5]).N, rel_tol=1e-12)

@@ -1,0 +1,87 @@
+"""SLSQP multistart on cheap surrogates with known optima; the CLI's bad input."""
+
+import numpy as np
+import pytest
+
+from capillary.dilation.optimize import Objective, contour, optimize, random_starts
+from capillary.dilation.shape import ShapeFamily, extrema_constraints
+
+
+def test_finds_known_interior_optimum():
+    fam = ShapeFamily(2, True)
+    p_star = np.array([1.2, -0.3])
+    H = np.array([[2.0, 0.4], [0.4, 1.0]])
+
+    def f(p):
+        d = p - p_star
+        return 1.15 - 0.1 * d @ H @ d + 0.02 * np.cos(3 * p[0]) * d[0] ** 2
+
+    obj = Objective(f)
+    res = optimize(obj, fam, n_starts=10, seed=1)
+    assert np.allclose(res.p, p_star, atol=1e-4)
+    assert abs(res.value - 1.15) < 1e-8
+    assert all(r.success for r in res.runs)
+    assert not any(r.active_bounds for r in res.runs)
+
+
+def test_global_maximum_among_local_ones_and_bounds():
+    """Two local maxima; the multistart keeps the larger.  A monotone objective ends on the R/R0 bound."""
+    fam = ShapeFamily(1, True)
+    f = lambda p: np.exp(-((p[0] - 0.3) / 0.15) ** 2) + 1.5 * np.exp(-((p[0] - 1.5) / 0.15) ** 2)
+    res = optimize(Objective(f), fam, n_starts=12, seed=3, hi=3.0)
+    assert abs(res.p[0] - 1.5) < 1e-3
+    assert res.distinct_maxima >= 2
+    mono = optimize(Objective(lambda p: p[0]), fam, n_starts=3, seed=0, hi=2.5)
+    assert abs(mono.R_max_over_R0 - 2.5) < 1e-6 and mono.runs[0].active_bounds
+
+
+def test_random_starts_feasible():
+    fam = ShapeFamily(6, False)
+    P = random_starts(fam, 20, 0.5, 3.0, np.random.default_rng(0))
+    G, g = extrema_constraints(fam, 0.5, 3.0)
+    assert P.shape == (20, 6)
+    assert np.all(P @ G.T + g >= 0)
+
+
+def test_contour_and_cache():
+    fam = ShapeFamily(2, True)
+    calls = []
+    obj = Objective(lambda p: (calls.append(1), 2 - (p[0] - 1) ** 2 - (p[1] - 0.25) ** 2)[1])
+    p1, p2 = np.linspace(0, 2, 9), np.linspace(-1, 1, 9)
+    vals = contour(obj, fam, p1, p2)
+    j, i = np.unravel_index(np.nanargmax(vals), vals.shape)
+    assert (p1[i], p2[j]) == (1.0, 0.25)
+    n = len(calls)
+    contour(obj, fam, p1, p2)
+    assert len(calls) == n  # cached
+
+
+@pytest.mark.parametrize("argv", [
+    ["dilation", "optimize", "--dofs", "a,b"],
+    ["dilation", "optimize", "--dofs", "0"],
+    ["dilation", "optimize", "--lo", "0"],
+    ["dilation", "optimize", "--starts", "0"],
+    ["dilation", "sweep", "--n-shapes", "1"],
+    ["dilation", "sweep", "--rmax-max", "0.9"],
+    ["dilation", "sweep", "--u-centre", "-3"],
+    ["dilation", "sweep", "--config", "/nonexistent/run.toml"],
+])
+def test_cli_bad_input(tmp_path, argv):
+    from capillary.cli import main
+
+    out = tmp_path / "out"
+    assert main(argv + ["--out", str(out)]) == 2
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []  # no temporary leftovers either
+
+
+def test_cli_bad_choice_and_out_is_file(tmp_path):
+    from capillary.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["dilation", "sweep", "--definition", "huge", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["dilation", "sweep", "--out", str(f)]) == 2
+    assert f.read_text() == "x"
