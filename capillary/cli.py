@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "capillary.commands.config",
     "capillary.commands.geometry",
     "capillary.commands.surfaces",
+    "capillary.commands.dilation",
 )
 
 #: exit code for user errors (bad input, non-convergence)
