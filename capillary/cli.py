@@ -19,6 +19,8 @@ from capillary import __version__
 COMMAND_MODULES = (
     "capillary.commands.info",
     "capillary.commands.config",
+    "capillary.commands.run",
+    "capillary.commands.postprocess",
 )
 
 #: exit code for user errors (bad input, non-convergence)
@@ -47,7 +49,8 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from capillary.geometry.model import GeometryError
 
     errs: list[type[BaseException]] = [ConfigError, GeometryError, FileNotFoundError]
-    for mod, name in (("capillary.mesh", "MeshError"), ("capillary.solvers", "SolverError")):
+    for mod, name in (("capillary.mesh", "MeshError"), ("capillary.solvers", "SolverError"),
+                      ("capillary.pipeline", "PipelineError"), ("capillary.report", "SummaryError")):
         try:
             errs.append(getattr(importlib.import_module(mod), name))
         except ImportError:  # pragma: no cover - stack not installed

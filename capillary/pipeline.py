@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import math
 import json
 import os
 import shutil
@@ -53,6 +54,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from mpi4py import MPI
 
+from capillary.fsutil import atomic_write_text, fsync_dir, sha256_file, write_json
 from capillary.log import get_logger
 
 _log = get_logger("pipeline")
@@ -80,14 +82,6 @@ def canonical_json(obj: Any) -> str:
 
 def sha256_json(obj: Any) -> str:
     return hashlib.sha256(canonical_json(obj).encode()).hexdigest()
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def hashable_config(config) -> dict:
@@ -253,31 +247,6 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary name, fsync, rename, fsync dir."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def write_json(path: Path, obj: Any) -> None:
-    """Atomically write ``obj`` as indented JSON (NaN/inf refused)."""
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
-
-
 def _files(root: Path) -> list[Path]:
     return sorted(p for p in root.rglob("*") if p.is_file() or p.is_symlink())
 
@@ -292,7 +261,7 @@ def _seal(root: Path) -> dict[str, dict]:
             os.fsync(f.fileno())
         out[p.relative_to(root).as_posix()] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
     for d in sorted({p.parent for p in _files(root)} | {root}, key=lambda q: -len(q.parts)):
-        _fsync_dir(d)
+        fsync_dir(d)
     return out
 
 
@@ -446,10 +415,11 @@ def plan(stages: Sequence[Stage], config, run_dir: Path, force: bool = False, un
          redo: Iterable[str] = (), only: Iterable[str] | None = None) -> Plan:
     """Decide what to run (serial; rank 0).  Raises :class:`PipelineError`
     for a refused request; reads, never writes."""
-    pl = _plan(stages, config, run_dir, force, until, redo)
+    names = [s.name for s in stages]
+    frozen = set() if only is None else set(names) - set(only)
+    pl = _plan(stages, config, run_dir, force, until, redo, frozen)
     if only is not None:
         only = set(only)
-        names = [s.name for s in stages]
         need = [n for n in pl.run + pl.discard if n not in only]
         if pl.new or need:
             first = names[0] if pl.new else min(need, key=names.index)
@@ -461,7 +431,7 @@ def plan(stages: Sequence[Stage], config, run_dir: Path, force: bool = False, un
 
 
 def _plan(stages: Sequence[Stage], config, run_dir: Path, force: bool, until: str | None,
-          redo: Iterable[str]) -> Plan:
+          redo: Iterable[str], frozen: set[str]) -> Plan:
     run_dir = Path(run_dir)
     names = [s.name for s in stages]
     if until is not None and until not in names:
@@ -499,16 +469,16 @@ def _plan(stages: Sequence[Stage], config, run_dir: Path, force: bool, until: st
         entry = old["stages"].get(st.name)
         in_plan = i <= last
         if entry is None:
-            stale = stale or False
             if in_plan:
                 run.append(st.name)
                 if st.is_sweep:
                     pts_run[st.name] = [p.id for p in points[st.name]]
             stale = stale or in_plan
             continue
-        changed = entry.get("key") != keys[st.name] or stale or st.name in redo
+        key_changed = entry.get("key") != keys[st.name] and st.name not in frozen
+        changed = key_changed or stale or st.name in redo
         if changed:
-            if not force and entry.get("key") != keys[st.name] and not stale and st.name not in redo:
+            if not force and key_changed and not stale and st.name not in redo:
                 raise PipelineError(f"stage {st.name}: its inputs changed but the configuration did not "
                                     "(an input file was modified?); use --force to recompute it")
             discard.append(st.name)
@@ -625,11 +595,11 @@ def _commit_dir(tmp: Path, final: Path) -> dict:
         trash = tmp.parent / f"trash-{uuid.uuid4().hex[:8]}"
         os.replace(final, trash)
         os.replace(tmp, final)
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
         shutil.rmtree(trash)
     else:
         os.replace(tmp, final)
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
     return outputs
 
 
@@ -686,6 +656,7 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
             e = m["stages"].get(name)
             if e is not None and not by_name[name].is_sweep:
                 m["stages"].pop(name)  # recomputed from scratch
+        m["run_dir"] = str(run_dir)
         m["ranks"] = comm.size
         m["versions"] = versions
         m.setdefault("history", []).append({"started": _now(), "ranks": comm.size, "command": command,
@@ -706,7 +677,7 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
                         _rm(run_dir / name / pid)
         _rm(tmp_root)
         tmp_root.mkdir()
-        _fsync_dir(run_dir)
+        fsync_dir(run_dir)
 
     versions = _software_versions()  # on every rank: the first dolfinx/PETSc import is collective
     root(prepare)
@@ -795,3 +766,189 @@ def status(run_dir: str | Path) -> dict[str, str]:
 __all__ = ["Stage", "Point", "StageContext", "Plan", "RunReport", "PipelineError", "run", "plan", "status",
            "read_manifest", "config_hash", "hashable_config", "canonical_json", "sha256_json", "sha256_file",
            "write_json", "atomic_write_text", "verify_outputs", "listing", "on_root", "MANIFEST"]
+
+
+# =================================================================== the run
+#
+# The stages of ``capillary run``.  Each reads only what earlier stages wrote
+# (files in their directories, and their result dicts in the manifest):
+#
+#   geometry/  villus.msh (the tagged Gmsh mesh), geometry.json
+#   mesh/      mesh.bp (adios4dolfinx: mesh, cell_tags, facet_tags), mesh.json
+#   flow/      u, p (adios4dolfinx, on the lumen submesh) and VTX fields
+#   transport/<dP point>/  c for each variant (adios4dolfinx) and VTX fields
+#   postprocess/  summary.json
+#
+# Stage functions must take the same decisions on every rank; serial work
+# (Gmsh) runs on rank 0 through ``ctx.on_root``.
+
+MESH_CHECKPOINT = "mesh.bp"
+VILLUS_MSH = "villus.msh"
+SUMMARY = "summary.json"
+
+
+def _geometry_inputs(config) -> dict:
+    """The user mesh file's SHA-256 (kind = 'msh'): editing it changes the run.
+
+    A missing file hashes as None (``capillary run`` refuses it before
+    planning; ``capillary postprocess`` does not need it)."""
+    g = config.geometry
+    if g.kind == "msh":
+        path = Path(g.msh)
+        return {"msh_sha256": sha256_file(path) if g.msh and path.is_file() else None}
+    return {}
+
+
+def geometry_stage(ctx: StageContext) -> dict:
+    """Make the tagged villus mesh ``geometry/villus.msh`` (rank 0).
+
+    A synthetic ``kind`` (a key of :data:`capillary.geometry.villi.GENERATORS`,
+    its parameters the ``[geometry.<kind>]`` table) is built and meshed with
+    :func:`capillary.geometry.villi.generate_msh`; ``kind = 'msh'`` copies the
+    user's mesh."""
+    from capillary.geometry import villi
+    from capillary.geometry.model import GeometryError
+
+    g, m = ctx.config.geometry, ctx.config.mesh
+    target = ctx.out / VILLUS_MSH
+
+    def make() -> dict:
+        if g.kind == "msh":
+            shutil.copyfile(g.msh, target)
+            return {"kind": "msh", "source": str(g.msh), "source_sha256": sha256_file(target)}
+        if g.kind in villi.GENERATORS:
+            params = getattr(g, g.kind, None)
+            built, n = villi.generate_msh(g.kind, target, params, seed=g.seed, size=m.size, wall_size=m.wall_size,
+                                          wall_distance=m.wall_distance, order=m.order)
+            return {"kind": g.kind, "seed": g.seed, "n_tets": int(n), "exact": built.exact,
+                    "z_planes": list(built.z_planes), "inlet_point": list(built.inlet_point)}
+        raise GeometryError(f"geometry.kind = {g.kind!r} is not available in this version of the pipeline "
+                            f"(available: {', '.join(list(villi.GENERATORS) + ['msh'])})")
+
+    result = ctx.on_root(make)
+    if ctx.comm.rank == 0:
+        (ctx.out / "geometry.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def mesh_measures(vm) -> dict:
+    """Volumes and areas of every physical group (collective), and counts.
+
+    Raises :class:`capillary.mesh.MeshError` if a group has zero measure or
+    the lumen submesh lacks its inlet, an outlet or its wall."""
+    from capillary import mesh as cmesh
+    from capillary.geometry import tags
+
+    comm = vm.comm
+    outlets = vm.outlet_ids()
+    res: dict[str, Any] = {
+        "cells": cmesh.num_cells(vm.mesh),
+        "vertices": comm.allreduce(vm.mesh.topology.index_map(0).size_local, op=MPI.SUM),
+        "lumen_volume": cmesh.volume(vm.mesh, vm.cell_tags, tags.LUMEN),
+        "tissue_volume": cmesh.volume(vm.mesh, vm.cell_tags, tags.TISSUE),
+        "wall_area": cmesh.area(vm.mesh, vm.facet_tags, tags.WALL, interior=True),
+        "villus_area": cmesh.area(vm.mesh, vm.facet_tags, tags.VILLUS),
+        "inlet_area": cmesh.area(vm.mesh, vm.facet_tags, tags.INLET),
+        "cut_area": cmesh.area(vm.mesh, vm.facet_tags, tags.CUT),
+        "outlet_areas": {tags.facet_name(o): cmesh.area(vm.mesh, vm.facet_tags, o) for o in outlets},
+    }
+    res["villus_volume"] = res["lumen_volume"] + res["tissue_volume"]
+    bad = [k for k in ("lumen_volume", "tissue_volume", "wall_area", "villus_area", "inlet_area")
+           if not res[k] > 0] + [k for k, v in res["outlet_areas"].items() if not v > 0]
+    lumen = cmesh.extract(vm, tags.LUMEN)
+    sub_wall = cmesh.area(lumen.mesh, lumen.facet_tags, tags.WALL)
+    sub_inlet = cmesh.area(lumen.mesh, lumen.facet_tags, tags.INLET)
+    if not math.isclose(sub_wall, res["wall_area"], rel_tol=1e-9):
+        bad.append(f"WALL on the lumen submesh ({sub_wall:.6g} um^2 vs {res['wall_area']:.6g} on the villus)")
+    if not math.isclose(sub_inlet, res["inlet_area"], rel_tol=1e-9):
+        bad.append("INLET on the lumen submesh")
+    if bad:
+        raise cmesh.MeshError("mesh check failed: zero or inconsistent measure of " + ", ".join(bad))
+    return res
+
+
+def write_mesh_checkpoint(path: Path, vm) -> None:
+    """adios4dolfinx checkpoint of the villus mesh with its cell and facet tags (collective)."""
+    adios4dolfinx = _needs("adios4dolfinx", "mesh")
+    adios4dolfinx.write_mesh(path, vm.mesh)
+    adios4dolfinx.write_meshtags(path, vm.mesh, vm.cell_tags, meshtag_name="cell_tags")
+    adios4dolfinx.write_meshtags(path, vm.mesh, vm.facet_tags, meshtag_name="facet_tags")
+
+
+def read_mesh_checkpoint(path: Path, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The :class:`capillary.mesh.VillusMesh` of a mesh checkpoint, on any number of ranks (collective)."""
+    from dolfinx.mesh import GhostMode
+
+    from capillary.mesh import MeshError, VillusMesh
+
+    adios4dolfinx = _needs("adios4dolfinx", "reading a mesh checkpoint")
+    path = Path(path)
+    if not comm.bcast(path.exists() if comm.rank == 0 else None, root=0):
+        raise MeshError(f"mesh checkpoint not found: {path}")
+    msh = adios4dolfinx.read_mesh(path, comm, ghost_mode=GhostMode.shared_facet)
+    msh.topology.create_connectivity(msh.topology.dim - 1, msh.topology.dim)
+    ct = adios4dolfinx.read_meshtags(path, msh, meshtag_name="cell_tags")
+    ft = adios4dolfinx.read_meshtags(path, msh, meshtag_name="facet_tags")
+    return VillusMesh(msh, ct, ft)
+
+
+def mesh_stage(ctx: StageContext) -> dict:
+    """Distribute the mesh (:func:`capillary.mesh.load_msh`), check its tags
+    (:func:`mesh_measures`) and write ``mesh/mesh.bp`` and ``mesh/mesh.json``."""
+    from capillary.mesh import load_msh
+
+    vm = load_msh(ctx.input("geometry") / VILLUS_MSH, ctx.comm)
+    res = mesh_measures(vm)
+    write_mesh_checkpoint(ctx.out / MESH_CHECKPOINT, vm)
+    if ctx.comm.rank == 0:
+        (ctx.out / "mesh.json").write_text(json.dumps(res, indent=2) + "\n")
+    return res
+
+
+def _needs(module: str, stage: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise PipelineError(f"stage {stage} needs {module}, which this installation does not have ({exc}); "
+                            f"run the earlier stages with --until") from None
+
+
+def flow_stage(ctx: StageContext) -> dict:
+    """Stokes flow (Eq 1, 7) at dP = 1 Pa on the lumen: ``flow/`` (not wired yet)."""
+    _needs("capillary.flow", "flow")
+    raise PipelineError("stage flow is not wired into the pipeline yet; run with --until mesh")
+
+
+def transport_points(config) -> list[Point]:
+    """One sweep point per pressure drop of ``[sweep]`` (``dP_<value>``)."""
+    return [Point(f"dP_{v:.6g}", {"dP": v}) for v in config.sweep.pressures()]
+
+
+def transport_stage(ctx: StageContext) -> dict:
+    """O2 transport (Eq 6) at one dP: ``transport/dP_<value>/`` (not wired yet)."""
+    _needs("capillary.transport", "transport")
+    raise PipelineError("stage transport is not wired into the pipeline yet; run with --until mesh")
+
+
+def postprocess_stage(ctx: StageContext) -> dict:
+    """Every reported quantity from the checkpoints: ``postprocess/summary.json`` (not wired yet)."""
+    _needs("capillary.fluxes", "postprocess")
+    raise PipelineError("stage postprocess is not wired into the pipeline yet; run with --until mesh")
+
+
+def default_stages() -> list[Stage]:
+    """The stages of ``capillary run``, in order."""
+    return [
+        Stage("geometry", geometry_stage, depends=("geometry", "mesh"), inputs=_geometry_inputs,
+              help="tagged villus mesh (villus.msh)"),
+        Stage("mesh", mesh_stage, help="distributed mesh, tag check, mesh checkpoint"),
+        Stage("flow", flow_stage, depends=("physics.mu", "flow", "output.vtx"), help="Stokes u, p; R, Q, WSS"),
+        Stage("transport", transport_stage, depends=("physics", "transport", "output.vtx"),
+              points=transport_points, help="O2 c for each dP: N, N_flow, N_max"),
+        Stage("postprocess", postprocess_stage, help="summary.json from the checkpoints"),
+    ]
+
+
+STAGE_NAMES = ("geometry", "mesh", "flow", "transport", "postprocess")

@@ -1,0 +1,44 @@
+"""``capillary postprocess RUN_DIR``: recompute every reported quantity from
+the checkpoints of a finished run, on any number of ranks, into
+``RUN_DIR/postprocess/summary.json``, and print the summary.
+
+Refused (exit 2, the run directory untouched) if RUN_DIR is not a run, if a
+stage before post-processing has not been run to completion, or if one of its
+checkpoints is missing or damaged.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def run(args) -> int:
+    from mpi4py import MPI
+
+    from capillary import pipeline
+    from capillary.commands.run import print_outcome
+    from capillary.config import RunConfig, from_dict
+
+    comm = MPI.COMM_WORLD
+    run_dir = Path(args.run_dir)
+
+    def load():
+        m = pipeline.read_manifest(run_dir)
+        if m is None:
+            raise pipeline.PipelineError(f"{run_dir} is not a capillary run directory (no {pipeline.MANIFEST})")
+        return m["config"]
+
+    cfg = pipeline.on_root(comm, load)
+    config = from_dict(RunConfig, cfg)
+    rep = pipeline.run(pipeline.default_stages(), config, run_dir, comm, redo=("postprocess",),
+                       only=("postprocess",), command=" ".join(["capillary"] + sys.argv[1:]))
+    print_outcome(rep, comm)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("postprocess", help="recompute Q, R, WSS, N, N_flow, N_max, balances from a run's "
+                                           "checkpoints (any rank count) into summary.json")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="run directory written by `capillary run`")
+    p.set_defaults(func=run)

@@ -1,0 +1,86 @@
+"""``capillary run CONFIG``: the whole pipeline into one run directory.
+
+    capillary run CONFIG [--out DIR] [--force] [--until STAGE]
+
+geometry -> mesh -> flow -> transport sweep -> postprocess (see
+:mod:`capillary.pipeline`).  Re-running a finished run does nothing; an
+interrupted run resumes; a run directory of another configuration is refused
+unless ``--force``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+
+def prepare_config(path: str, out: str | None):
+    """Load CONFIG; ``--out`` overrides ``output.directory``; a relative
+    ``geometry.msh`` is taken relative to CONFIG's directory (and must exist)."""
+    from capillary.config import ConfigError, load_config
+
+    config = load_config(path)
+    g = config.geometry
+    if g.kind == "msh":
+        if not g.msh:
+            raise ConfigError(f"{path}: geometry.msh: a .msh path is required when geometry.kind = 'msh'")
+        msh = Path(g.msh)
+        if not msh.is_absolute():
+            msh = (Path(path).parent / msh).absolute()
+        if not msh.is_file():
+            raise ConfigError(f"{path}: geometry.msh: mesh file not found: {msh}")
+        config = dataclasses.replace(config, geometry=dataclasses.replace(g, msh=str(msh)))
+    if out is not None:
+        config = dataclasses.replace(config, output=dataclasses.replace(config.output, directory=str(out)))
+    return config
+
+
+def print_outcome(rep, comm) -> None:
+    """Per-stage outcome, then the summary table if there is one (rank 0)."""
+    from capillary import pipeline
+    from capillary.report import print_summary, read_summary
+
+    if comm.rank != 0:
+        return
+    m = rep.manifest
+    for name, entry in m["stages"].items():
+        how = "computed now" if name in rep.computed else "already complete"
+        if entry.get("status") != "complete":
+            how = entry.get("status", "?")
+        extra = ""
+        if name in rep.points:
+            extra = f", points computed now: {', '.join(rep.points[name]) or 'none'}"
+        wall = entry.get("wall_time")
+        print(f"{name:<12} {how}{extra}" + (f" ({wall:.1f} s)" if wall is not None else ""))
+    summary = rep.run_dir / "postprocess" / pipeline.SUMMARY
+    if m["stages"].get("postprocess", {}).get("status") == "complete" and summary.is_file():
+        print_summary(read_summary(summary))
+    print(f"run directory: {rep.run_dir}")
+
+
+def run(args) -> int:
+    from mpi4py import MPI
+
+    from capillary import pipeline
+
+    comm = MPI.COMM_WORLD
+    config = prepare_config(args.config, args.out)
+    rep = pipeline.run(pipeline.default_stages(), config, config.output.directory, comm, force=args.force,
+                       until=args.until, command=" ".join(["capillary"] + sys.argv[1:]))
+    print_outcome(rep, comm)
+    return 0
+
+
+def register(sub) -> None:
+    from capillary.pipeline import STAGE_NAMES
+
+    p = sub.add_parser("run", help="run geometry -> mesh -> flow -> transport sweep -> postprocess into a run "
+                                   "directory (resumes; refuses a changed configuration unless --force)")
+    p.add_argument("config", metavar="CONFIG", help="TOML run configuration (see `capillary config --example`)")
+    p.add_argument("--out", metavar="DIR", help="run directory (default: [output] directory of CONFIG)")
+    p.add_argument("--force", action="store_true",
+                   help="accept a changed configuration or damaged outputs: recompute the stages affected")
+    p.add_argument("--until", metavar="STAGE", choices=STAGE_NAMES,
+                   help=f"stop after STAGE (one of {', '.join(STAGE_NAMES)})")
+    p.set_defaults(func=run)
