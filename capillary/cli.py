@@ -22,6 +22,8 @@ COMMAND_MODULES = (
     "capillary.commands.geometry",
     "capillary.commands.surfaces",
     "capillary.commands.dilation",
+    "capillary.commands.run",
+    "capillary.commands.postprocess",
 )
 
 #: exit code for user errors (bad input, non-convergence)
@@ -50,7 +52,8 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from capillary.geometry.model import GeometryError
 
     errs: list[type[BaseException]] = [ConfigError, GeometryError, FileNotFoundError]
-    for mod, name in (("capillary.mesh", "MeshError"), ("capillary.solvers", "SolverError")):
+    for mod, name in (("capillary.mesh", "MeshError"), ("capillary.solvers", "SolverError"),
+                      ("capillary.pipeline", "PipelineError"), ("capillary.report", "SummaryError")):
         try:
             errs.append(getattr(importlib.import_module(mod), name))
         except ImportError:  # pragma: no cover - stack not installed
