@@ -20,6 +20,7 @@ VENV=${VENV:-$here/.venv}
 ADIOS2_VERSION=2.12.1.1001
 DOLFINX_WHEEL="dolfinx-solver-real==0.11.0.post0"
 A4D="adios4dolfinx==0.11.0"
+PATCHELF_VERSION=0.17.2.4
 CACHE_ROOT=${CAPILLARY_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/capillary}
 
 log() { printf '[install] %s\n' "$*" >&2; }
@@ -104,6 +105,18 @@ else
     fi
     cmake --install "$cdir/build" --prefix "$VENV" > "$VENV/adios2-install.log" 2>&1 \
         || { tail -20 "$VENV/adios2-install.log" >&2; die "ADIOS2 install failed"; }
+    cp "$cdir/build/install_manifest.txt" "$VENV/adios2-install-manifest.txt"
+    # The venv's mpicc links with -rpath <first venv>/lib; the cached build is
+    # shared by every clone, so drop absolute RUNPATH entries and keep the
+    # $ORIGIN-relative ones (every library ADIOS2 needs lives in this venv).
+    "${PIP[@]}" install -q "patchelf==$PATCHELF_VERSION"
+    while IFS= read -r lib; do
+        case "$lib" in *.so|*.so.*) ;; *) continue ;; esac
+        [ -L "$lib" ] || [ ! -f "$lib" ] && continue
+        rp=$("$VENV/bin/patchelf" --print-rpath "$lib" 2>/dev/null) || continue
+        keep=$(printf '%s' "$rp" | tr ':' '\n' | grep -v '^/' | awk '!seen[$0]++' | paste -sd: -)
+        [ "$rp" = "$keep" ] || "$VENV/bin/patchelf" --set-rpath "$keep" "$lib"
+    done < "$VENV/adios2-install-manifest.txt"
     echo "$inputs_hash" > "$stamp"
 fi
 
