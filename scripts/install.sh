@@ -61,15 +61,15 @@ pyver=$("$PY" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]
 
 # Inputs that decide what is installed: the stamp is their hash.
 stamp="$VENV/.capillary-install-stamp"
-inputs_hash=$( { cat pyproject.toml scripts/install.sh; echo "$pyver"; } | sha256sum | cut -d' ' -f1)
+inputs_hash=$( { cat pyproject.toml scripts/install.sh scripts/constraints.txt; echo "$pyver"; } | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$inputs_hash" ] && [ "${FORCE:-0}" != 1 ]; then
     log "stack already installed for these inputs; verifying only"
 else
     # ------------------------------------------------------- wheels ---
     log "installing the DOLFINx wheel stack and pure-Python dependencies"
     "${PIP[@]}" install -q --upgrade pip wheel
-    "${PIP[@]}" install -q -e ".[wheels,test]"
-    "${PIP[@]}" install -q --no-deps "$A4D"
+    "${PIP[@]}" install -q -c scripts/constraints.txt -e ".[wheels,test]"
+    "${PIP[@]}" install -q -c scripts/constraints.txt --no-deps "$A4D"
 
     # ------------------------------------------------------- ADIOS2 ---
     mpich_ver=$("$PY" -c 'from importlib.metadata import version; print(version("mpich"))')
