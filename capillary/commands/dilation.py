@@ -6,6 +6,9 @@ study (Eqs 8-10, Fig 4).  Figures as PNG, results as JSON, fields as VTX.
 
 Outputs are written to a temporary directory beside DIR and moved into DIR
 only when everything succeeded (bad input: a message, exit 2, no files).
+Under ``mpirun -n K`` the shapes of the sweep, the random starts and the
+contour points are dealt over the K ranks (each solves its own small serial
+model); rank 0 writes the outputs.
 """
 
 from __future__ import annotations
@@ -29,7 +32,10 @@ def _common(p):
     p.add_argument("--out", required=True, help="output directory (created; files replaced)")
     p.add_argument("--config", help="TOML run configuration whose [physics] table is used")
     p.add_argument("--variant", choices=("eq8", "s3"), default="eq8",
-                   help="eq8: O2 through the dilated wall only (Eq 8); s3: through the whole wall")
+                   help="eq8: O2 through the dilated wall only (Eq 8); s3: also through the undilated "
+                        "walls, across villous tissue of thickness --villous-thickness (S3 Appendix)")
+    p.add_argument("--villous-thickness", type=float, default=51.0,
+                   help="s3: villous tissue thickness d (um) over the undilated walls; 0: c = c_mat there")
     p.add_argument("--u-centre", type=float, default=300.0,
                    help="centreline speed of the undilated tube that sets dP (um/s)")
     p.add_argument("--mesh-scale", type=float, default=1.0, help="refinement factor of the reference mesh")
@@ -56,6 +62,7 @@ def register(sub) -> None:
     o.add_argument("--hi", type=float, default=3.0, help="upper bound of R/R0")
     o.add_argument("--asymmetric-from", type=int, default=4,
                    help="DOF counts from this one on use the asymmetric (general) family")
+    o.add_argument("--method", choices=("SLSQP", "trust-constr"), default="SLSQP", help="scipy SQP method")
     o.add_argument("--contour", type=int, default=15, help="contour grid points per axis for 2 DOF (0: none)")
     o.add_argument("--sweep-shapes", type=int, default=30, help="1-DOF sweep shapes for the global check")
     o.add_argument("--convergence", action="store_true", help="mesh convergence of N at the best optimum")
@@ -76,13 +83,21 @@ def _check_common(args):
     _positive_float("mesh-scale", args.mesh_scale)
     if args.mesh_scale > 6:
         raise ConfigError(f"--mesh-scale: at most 6 (a 2D problem; {args.mesh_scale} is very large)")
+    if not (math.isfinite(args.villous_thickness) and args.villous_thickness >= 0):
+        raise ConfigError(f"--villous-thickness: expected a finite number >= 0, got {args.villous_thickness!r}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
 
 
+def _comm():
+    from mpi4py import MPI
+
+    return MPI.COMM_WORLD
+
+
 class _Staging:
-    """Write into a temporary sibling directory; move into place on success."""
+    """Write into a temporary sibling directory; move into place on success (rank 0)."""
 
     def __init__(self, out: str):
         self.out = Path(out)
@@ -124,17 +139,22 @@ def run_sweep(args) -> int:
     from capillary.log import get_logger
 
     log = get_logger("dilation")
+    comm = _comm()
     keys = ("rmin", "rav") if args.definition == "both" else (args.definition,)
     res = MeshResolution(scale=args.mesh_scale)
     results = {}
     for k in keys:
-        r = sweep(RADIUS_DEFINITIONS[k], phys, args.n_shapes, args.rmax_max, res, args.variant)
+        r = sweep(RADIUS_DEFINITIONS[k], phys, args.n_shapes, args.rmax_max, res, args.variant, comm=comm,
+                  villous_thickness=args.villous_thickness, u_centre=args.u_centre)
         st = r["straight"]
         log.info("%s: straight tube Q/Poiseuille - 1 = %.2e, N/Graetz - 1 = %.4f (x* = %.4f); "
                  "optimum R_max = %.2f um, N/N0 = %.4f (interior: %s); %d shapes in %.1f s",
                  k, st["Q_rel_err"], st["N_rel_err"], st["x_star"], r["optimum"]["R_max"],
                  r["optimum"]["ratio"], r["optimum"]["interior"], args.n_shapes, r["time_sweep_s"])
         results[k] = r
+    if comm.rank != 0:
+        comm.barrier()
+        return 0
     with _Staging(args.out) as tmp:
         _dump(tmp / "sweep.json", results)
         curves = {f"{k}: R0 = {RADIUS_DEFINITIONS[k].R0} um, lambda = {RADIUS_DEFINITIONS[k].lam} um":
@@ -142,6 +162,7 @@ def run_sweep(args) -> int:
         marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k} optimum",
                   "marker": "s"} for k, r in results.items()]
         figures.fig4b(tmp / "fig4b_sweep.png", curves, marks, MEASURED_RMAX)
+    comm.barrier()
     log.info("wrote %s", args.out)
     return 0
 
@@ -171,20 +192,27 @@ def run_optimize(args) -> int:
     from capillary.log import get_logger
 
     log = get_logger("dilation")
+    comm = _comm()
     geom = RADIUS_DEFINITIONS[args.definition]
     res = MeshResolution(scale=args.mesh_scale)
     out, models = opt(geom, phys, dofs, args.starts, args.seed, args.lo, args.hi, res, args.variant,
-                      args.asymmetric_from, args.contour if 2 in dofs else 0, log=log.info)
+                      args.asymmetric_from, args.contour if 2 in dofs else 0, log=log.info, comm=comm,
+                      method=args.method, villous_thickness=args.villous_thickness, u_centre=args.u_centre)
     for o in out["optima"]:
         log.info("%d DOF: N/N0 = %.5f, R_max = %.3f um, %d solves, %.1f s, distinct maxima %d",
                  o["n_dof"], o["value"], o["R_max"], o["n_solves"], o["seconds"], o["distinct_maxima"])
     if args.sweep_shapes:
-        sw = run_sweep(geom, phys, args.sweep_shapes, args.hi, res, args.variant)
+        sw = run_sweep(geom, phys, args.sweep_shapes, args.hi, res, args.variant, comm=comm,
+                       villous_thickness=args.villous_thickness, u_centre=args.u_centre)
         out["sweep_1dof"] = {k: sw[k] for k in ("R_max", "ratio", "eq15_ratio", "optimum", "straight")}
     best = max(out["optima"], key=lambda o: o["value"])
     if args.convergence:
         fam = family_for(best["n_dof"], args.asymmetric_from)
-        out["mesh_convergence"] = mesh_convergence(geom, phys, fam, best["p"], variant=args.variant)
+        out["mesh_convergence"] = mesh_convergence(geom, phys, fam, best["p"], variant=args.variant,
+                                                   villous_thickness=args.villous_thickness)
+    if comm.rank != 0:
+        comm.barrier()
+        return 0
     with _Staging(args.out) as tmp:
         shapes = [(f"{o['n_dof']} DOF{'' if o['symmetric'] else ' (asymmetric)'}: +{100 * (o['value'] - 1):.2f} %",
                    family_for(o["n_dof"], args.asymmetric_from), o["p"]) for o in out["optima"]]
@@ -208,5 +236,6 @@ def run_optimize(args) -> int:
         if not vtx:
             out["vtx_note"] = "ADIOS2 python bindings not importable: VTX not written"
         _dump(tmp / "optimize.json", out)
+    comm.barrier()
     log.info("wrote %s", args.out)
     return 0

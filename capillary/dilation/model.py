@@ -34,8 +34,13 @@ SUPG::
           the smooth "doubly asymptotic" form of h/(2|b|) (coth Pe_h - 1/Pe_h))
 
 Eq (8): c = 0 on gamma_in, c = c_mat on gamma_d, zero flux on gamma_u and
-gamma_out.  Variant "s3" (S3 Appendix, simplified): c = c_mat on the whole
-wall (gamma_u too).  The equations are linear in c: we solve for
+gamma_out.  Variant "s3" (S3 Appendix; its text is not in our copy of the
+paper, so this is our reading of "oxygen transfer through the surrounding
+villous volume upstream and downstream"): on gamma_u the O2 crosses villous
+tissue of thickness d, modelled by the annulus conductance of Eqs (14, 18),
+``-D dc/dn = h (c - c_mat)``, ``h = D / (R0 ln(1 + d/R0))`` (default d = 51 um,
+Image 1's mean villous distance, Table 3); ``villous_thickness = 0`` gives
+the limit c = c_mat on the whole wall.  The equations are linear in c: we solve for
 chat = c / c_mat and multiply rates by c_mat.
 
 Outputs (``Result``): Q = 2 pi int_out u_z r dr; N = the advective outflow
@@ -64,7 +69,8 @@ from petsc4py import PETSc
 from capillary.dilation.shape import Dilation, ShapeFamily, radius, rmax_over_r0
 from capillary.graetz import poiseuille_dP
 from capillary.params import PhysicalParams
-from capillary.solvers import SolverError
+from capillary.geometry import tags
+from capillary.solvers import check_converged
 
 
 @dataclass(frozen=True)
@@ -144,7 +150,8 @@ class Result:
     N: float                # advective outflow (the paper's N)
     N_wall: float           # consistent residual flux in through the c = c_mat wall
     N_inlet: float          # consistent residual flux through gamma_in (negative: a loss)
-    balance: float          # (N_wall + N_inlet - N) / N
+    N_undilated: float      # S3 (Robin) variant: flux in through gamma_u, int h (c_mat - c) dA
+    balance: float          # (N_wall + N_undilated + N_inlet - N) / N
     R_max: float
     time_flow: float = 0.0
     time_transport: float = 0.0
@@ -165,9 +172,12 @@ class AxisymmetricModel:
     def __init__(self, geom: Dilation, family: ShapeFamily | None = None,
                  physics: PhysicalParams | None = None, res: MeshResolution | None = None,
                  u_centre: float = 300.0, variant: str = "eq8", supg: bool = True,
-                 mesh_method: str = "map"):
+                 mesh_method: str = "map", villous_thickness: float = 51.0):
         if variant not in ("eq8", "s3"):
             raise ValueError(f"variant must be 'eq8' or 's3', got {variant!r}")
+        if not (math.isfinite(villous_thickness) and villous_thickness >= 0):
+            raise ValueError(f"villous_thickness must be a finite number >= 0, got {villous_thickness!r}")
+        self.villous_thickness = float(villous_thickness)
         self.geom = geom
         self.family = family or ShapeFamily(1, True)
         self.phys = physics or PhysicalParams()
@@ -221,9 +231,14 @@ class AxisymmetricModel:
         f_axis, f_in, f_out = ext[on_axis], ext[on_in], ext[on_out]
         f_wall, f_d = ext[on_wall], ext[on_d]
         self._facets = dict(axis=f_axis, wall=f_wall, inlet=f_in, outlet=f_out, dilated=f_d)
-        IN, OUT = 1, 2
-        fidx = np.concatenate([f_in, f_out]).astype(np.int32)
-        fval = np.concatenate([np.full(len(f_in), IN), np.full(len(f_out), OUT)]).astype(np.int32)
+        # facet ids from geometry/tags.py: gamma_in = INLET, gamma_out = OUTLET_1,
+        # gamma_u = WALL, gamma_d = VILLUS (where c = c_mat, the role Gamma_vil plays in Eq 7d)
+        IN, OUT, UND, DIL = tags.INLET, tags.outlet_id(1), tags.WALL, tags.VILLUS
+        f_u = ext[on_wall & ~on_d]
+        self._facets["undilated"] = f_u
+        fidx = np.concatenate([f_in, f_out, f_u, f_d]).astype(np.int32)
+        fval = np.concatenate([np.full(len(f_in), IN), np.full(len(f_out), OUT),
+                               np.full(len(f_u), UND), np.full(len(f_d), DIL)]).astype(np.int32)
         order = np.argsort(fidx)
         ft = dmesh.meshtags(msh, 1, fidx[order], fval[order])
         ds = ufl.Measure("ds", domain=msh, subdomain_data=ft)
@@ -288,11 +303,29 @@ class AxisymmetricModel:
             resid = Bc * ufl.dot(uh, ufl.grad(cc)) - Dc * lap_c(cc)
             return base + tau * resid * Bc * ufl.dot(uh, ufl.grad(wt)) * r * dx
 
-        self.a_c = fem.form(a_transport(c))
-        self.L_c = fem.form(fem.Constant(msh, PETSc.ScalarType(0.0)) * wt * r * dx)
+        # S3 variant (O2 also through the undilated walls gamma_u, across villous tissue of
+        # thickness d): the annulus conductance of Eq (18), -D dc/dn = h (c - c_mat) on gamma_u,
+        # h = D / (R0 ln(1 + d/R0));  d = 0 is the limit c = c_mat on the whole wall.
+        robin = variant == "s3" and self.villous_thickness > 0
+        zero = fem.Constant(msh, PETSc.ScalarType(0.0))
+        if robin:
+            self.h_u = self.phys.D / (geom.R0 * math.log1p(self.villous_thickness / geom.R0))
+            hc = fem.Constant(msh, PETSc.ScalarType(self.h_u))
+            self.a_c = fem.form(a_transport(c) + hc * c * wt * r * ds(UND))
+            self.L_c = fem.form(hc * wt * r * ds(UND) + zero * wt * r * dx)
+        else:
+            self.h_u = None
+            self.a_c = fem.form(a_transport(c))
+            self.L_c = fem.form(zero * wt * r * dx)
         self.ch = fem.Function(C, name="c")
-        self.F_c = fem.form(a_transport(self.ch))  # residual a(c_h, phi_i), consistent fluxes
-        c_wall_facets = f_wall if variant == "s3" else f_d
+        # residual of the discrete equations at c_h (zero at the free dofs; at the Dirichlet
+        # dofs it is the consistent boundary flux)
+        F_c = a_transport(self.ch)
+        if robin:
+            F_c = F_c + hc * (self.ch - 1.0) * wt * r * ds(UND)
+        self.F_c = fem.form(F_c)
+        self.robin_form = (fem.form(2 * math.pi * hc * (1.0 - self.ch) * r * ds(UND)) if robin else None)
+        c_wall_facets = f_wall if (variant == "s3" and not robin) else f_d
         self.dofs_in = fem.locate_dofs_topological(C, 1, f_in)
         dofs_w = fem.locate_dofs_topological(C, 1, c_wall_facets)
         self.dofs_wall = np.setdiff1d(dofs_w, self.dofs_in)  # inlet corner belongs to gamma_in (s3)
@@ -359,9 +392,7 @@ class AxisymmetricModel:
         dolfinx.fem.petsc.set_bc(b, bcs)
         ksp.setOperators(A)
         ksp.solve(b, sol.x.petsc_vec)
-        reason = ksp.getConvergedReason()
-        if reason < 0:
-            raise SolverError(f"{what}: MUMPS failed (KSP reason {reason})")
+        check_converged(ksp, f"dilation {what} (MUMPS)")
         sol.x.scatter_forward()
 
     def solve_flow(self, p) -> None:
@@ -389,10 +420,11 @@ class AxisymmetricModel:
         F = self.F_vec.array_r
         N_wall = 2 * math.pi * float(np.sum(F[self.dofs_wall])) * cm
         N_in = 2 * math.pi * float(np.sum(F[self.dofs_in])) * cm
+        N_u = fem.assemble_scalar(self.robin_form) * cm if self.robin_form is not None else 0.0
         R_max = self.geom.R0 * rmax_over_r0(self.family, p)
         return Result(params=tuple(float(v) for v in p), dP=self.dP, Q=float(Q),
                       resistance=self.dP / float(Q), N=float(N), N_wall=N_wall, N_inlet=N_in,
-                      balance=(N_wall + N_in - N) / N, R_max=R_max,
+                      N_undilated=float(N_u), balance=(N_wall + N_u + N_in - N) / N, R_max=R_max,
                       time_flow=t1 - t0, time_transport=t2 - t1)
 
     # ------------------------------------------------------------------ output

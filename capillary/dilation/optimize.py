@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import LinearConstraint, minimize
 
 from capillary.dilation.shape import ShapeFamily, extrema_constraints, rmax_over_r0, rmin_over_r0
 
@@ -66,6 +66,7 @@ class Run:
     R_max_over_R0: float
     R_min_over_R0: float
     active_bounds: bool
+    n_solves: int = 0
 
 
 @dataclass
@@ -86,6 +87,20 @@ class OptimumResult:
         d["runs"] = [r.__dict__ for r in self.runs]
         d["modes"] = list(self.modes)
         return d
+
+
+def parallel_map(fn, items, comm=None) -> list:
+    """[fn(x) for x in items], the items dealt round-robin over the ranks of ``comm``
+    (each rank solves its own serial model, COMM_SELF); every rank gets the full list.
+    ``comm`` None or of size 1: serial."""
+    items = list(items)
+    if comm is None or comm.size == 1:
+        return [fn(x) for x in items]
+    mine = {i: fn(x) for i, x in enumerate(items) if i % comm.size == comm.rank}
+    merged: dict = {}
+    for part in comm.allgather(mine):
+        merged.update(part)
+    return [merged[i] for i in range(len(items))]
 
 
 def random_starts(family: ShapeFamily, n: int, lo: float, hi: float, rng: np.random.Generator,
@@ -109,51 +124,69 @@ def random_starts(family: ShapeFamily, n: int, lo: float, hi: float, rng: np.ran
 
 def optimize(objective: Objective, family: ShapeFamily, n_starts: int = 10, lo: float = 0.5,
              hi: float = 3.0, seed: int = 0, ftol: float = 1e-9, maxiter: int = 100,
-             starts: np.ndarray | None = None, n_check: int = 201, log=None) -> OptimumResult:
-    """Maximise ``objective`` over the family by SLSQP from ``n_starts`` random feasible starts."""
+             starts: np.ndarray | None = None, n_check: int = 201, log=None, comm=None,
+             method: str = "SLSQP") -> OptimumResult:
+    """Maximise ``objective`` over the family by SQP from ``n_starts`` random feasible starts.
+
+    ``method``: "SLSQP" or "trust-constr" (scipy).  With an MPI ``comm`` the
+    starts are dealt over its ranks (``parallel_map``); each rank's
+    ``objective`` must then evaluate its own serial model.
+    """
+    if method not in ("SLSQP", "trust-constr"):
+        raise ValueError(f"method must be 'SLSQP' or 'trust-constr', got {method!r}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     if starts is None:
         starts = random_starts(family, n_starts, lo, hi, rng, n_check)
     G, g = extrema_constraints(family, lo, hi, n_check)
-    cons = [{"type": "ineq", "fun": lambda p: G @ p + g, "jac": lambda p: G}]
-    runs = []
-    for x0 in starts:
+    if method == "SLSQP":
+        cons = [{"type": "ineq", "fun": lambda p: G @ p + g, "jac": lambda p: G}]
+        options = {"ftol": ftol, "maxiter": maxiter}
+    else:
+        cons = [LinearConstraint(G, -g, np.inf)]
+        options = {"gtol": 1e-8, "xtol": 1e-10, "maxiter": 10 * maxiter}
+
+    def one(item):
+        i, x0 = item
+        n0 = objective.n_solves
         res = minimize(lambda p: -objective.value(p), x0, jac=lambda p: -objective.gradient(p),
-                       method="SLSQP", constraints=cons, options={"ftol": ftol, "maxiter": maxiter})
+                       method=method, constraints=cons, options=options)
         p = np.asarray(res.x, float)
         slack = G @ p + g
-        runs.append(Run(start=[float(v) for v in x0], p=[float(v) for v in p], value=objective.value(p),
-                        nit=int(res.nit), success=bool(res.success), message=str(res.message),
-                        R_max_over_R0=rmax_over_r0(family, p), R_min_over_R0=rmin_over_r0(family, p),
-                        active_bounds=bool(np.min(slack) < 1e-6)))
+        run = Run(start=[float(v) for v in x0], p=[float(v) for v in p], value=objective.value(p),
+                  nit=int(res.nit), success=bool(res.success), message=str(res.message),
+                  R_max_over_R0=rmax_over_r0(family, p), R_min_over_R0=rmin_over_r0(family, p),
+                  active_bounds=bool(np.min(slack) < 1e-6), n_solves=objective.n_solves - n0)
         if log:
-            log(f"  start {len(runs)}/{len(starts)}: N/N0 = {runs[-1].value:.6f} "
-                f"R_max/R0 = {runs[-1].R_max_over_R0:.4f} nit = {res.nit} {res.message}")
+            log(f"  start {i + 1}/{len(starts)}: N/N0 = {run.value:.6f} "
+                f"R_max/R0 = {run.R_max_over_R0:.4f} nit = {res.nit} solves = {run.n_solves} {res.message}")
+        return run
+
+    runs = parallel_map(one, list(enumerate(starts)), comm)
     best = max(runs, key=lambda r: r.value)
-    # count distinct local maxima (values differing by > 1e-5 relative)
+    # distinct local maxima: final values differing by more than 1e-5 (relative to N_ref)
     vals = sorted({round(r.value, 5) for r in runs})
     return OptimumResult(n_dof=family.n_dof, symmetric=family.symmetric, modes=family.modes, p=best.p,
                          value=best.value, R_max_over_R0=best.R_max_over_R0, runs=runs,
-                         n_solves=objective.n_solves, seconds=time.perf_counter() - t0,
+                         n_solves=sum(r.n_solves for r in runs), seconds=time.perf_counter() - t0,
                          distinct_maxima=len(vals))
 
 
-def sweep(evaluate, p_values) -> list:
+def sweep(evaluate, p_values, comm=None) -> list:
     """Evaluate ``evaluate(p)`` for each p of a list (e.g. the 1-DOF curve)."""
-    return [evaluate(np.atleast_1d(np.asarray(p, float))) for p in p_values]
+    return parallel_map(lambda p: evaluate(np.atleast_1d(np.asarray(p, float))), list(p_values), comm)
 
 
 def contour(objective: Objective, family: ShapeFamily, p1: np.ndarray, p2: np.ndarray,
-            lo: float = 0.5, hi: float = 3.0, n_check: int = 201) -> np.ndarray:
+            lo: float = 0.5, hi: float = 3.0, n_check: int = 201, comm=None) -> np.ndarray:
     """N/N_ref on the grid p1 x p2 of a 2-DOF family (NaN where the bounds are violated)."""
     if family.n_dof != 2:
         raise ValueError("contour needs a 2-DOF family")
     G, g = extrema_constraints(family, lo, hi, n_check)
     out = np.full((len(p2), len(p1)), np.nan)
-    for j, b in enumerate(p2):
-        for i, a in enumerate(p1):
-            p = np.array([a, b])
-            if np.all(G @ p + g >= 0):
-                out[j, i] = objective.value(p)
+    pts = [(j, i) for j in range(len(p2)) for i in range(len(p1))
+           if np.all(G @ np.array([p1[i], p2[j]]) + g >= 0)]
+    vals = parallel_map(lambda ji: objective.value(np.array([p1[ji[1]], p2[ji[0]]])), pts, comm)
+    for (j, i), v in zip(pts, vals):
+        out[j, i] = v
     return out

@@ -10,7 +10,9 @@ import time
 import numpy as np
 
 from capillary.dilation.model import AxisymmetricModel, MeshResolution
-from capillary.dilation.optimize import Objective, contour, optimize
+from scipy.optimize import minimize_scalar
+
+from capillary.dilation.optimize import Objective, contour, optimize, sweep
 from capillary.dilation.shape import Dilation, ShapeFamily
 from capillary.graetz import graetz_uptake, regression_eq15, x_star
 from capillary.params import PhysicalParams
@@ -32,15 +34,19 @@ def straight_check(model: AxisymmetricModel) -> dict:
 
 
 def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_over_r0_max: float = 3.0,
-              res: MeshResolution | None = None, variant: str = "eq8") -> dict:
-    """The 1-DOF curve (Fig 4B): N/N_straight against R_max, and Eq (15)."""
+              res: MeshResolution | None = None, variant: str = "eq8", comm=None,
+              villous_thickness: float = 51.0, u_centre: float = 300.0) -> dict:
+    """The 1-DOF curve (Fig 4B): N/N_straight against R_max, and Eq (15).
+
+    The shapes are dealt over the ranks of ``comm`` (each rank its own serial model)."""
     t0 = time.perf_counter()
-    model = AxisymmetricModel(geom, ShapeFamily(1, True), physics, res, variant=variant)
+    model = AxisymmetricModel(geom, ShapeFamily(1, True), physics, res, variant=variant,
+                              villous_thickness=villous_thickness, u_centre=u_centre)
     t_build = time.perf_counter() - t0
     base = model.solve([0.0])
     ps = np.linspace(0.0, rmax_over_r0_max - 1.0, n_shapes)
     t1 = time.perf_counter()
-    results = [model.solve([p]) for p in ps]
+    results = sweep(model.solve, ps, comm)
     t_sweep = time.perf_counter() - t1
     ph = physics
     eq15_0 = regression_eq15(model.dP, base.resistance, geom.lam, ph.c_mat_ug_um3, ph.B, ph.D)
@@ -49,18 +55,20 @@ def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_
             for r in results]
     i = int(np.argmax(ratio))
     interior = 0 < i < len(ratio) - 1
-    # refine the maximum with a parabola through the 3 points around it
-    p_opt, ratio_opt = float(ps[i]), ratio[i]
+    # refine the maximum by Brent's method inside the bracket around the best sample
+    p_opt, ratio_opt, n_refine = float(ps[i]), ratio[i], 0
     if interior:
-        a, b, c = np.polyfit(ps[i - 1:i + 2], ratio[i - 1:i + 2], 2)
-        p_opt = float(-b / (2 * a))
-        ratio_opt = model.solve([p_opt]).N / base.N
+        br = minimize_scalar(lambda q: -model.solve([q]).N / base.N, bounds=(ps[i - 1], ps[i + 1]),
+                             method="bounded", options={"xatol": 1e-5})
+        p_opt, ratio_opt, n_refine = float(br.x), float(-br.fun), int(br.nfev)
     return {
         "geometry": geom.__dict__, "variant": variant, "dP": model.dP, "n_cells": model.n_cells,
         "n_dofs": model.n_dofs, "straight": straight_check(model),
         "p": ps.tolist(), "R_max": [r.R_max for r in results], "ratio": ratio, "eq15_ratio": eq15,
         "N": [r.N for r in results], "Q": [r.Q for r in results], "balance": [r.balance for r in results],
-        "optimum": {"interior": interior, "p": p_opt, "R_max": geom.R0 * (1 + p_opt), "ratio": ratio_opt},
+        "optimum": {"interior": interior, "p": p_opt, "R_max": geom.R0 * (1 + p_opt), "ratio": ratio_opt,
+                    "refine_solves": n_refine},
+        "pe_eff": model.pe_eff(), "villous_thickness": villous_thickness if variant == "s3" else None,
         "time_build_s": t_build, "time_sweep_s": t_sweep, "n_shapes": n_shapes,
     }
 
@@ -73,15 +81,20 @@ def family_for(n_dof: int, asymmetric_from: int = 4) -> ShapeFamily:
 def run_optimize(geom: Dilation, physics: PhysicalParams, dofs=(1, 2, 4, 6), n_starts: int = 10,
                  seed: int = 0, lo: float = 0.5, hi: float = 3.0, res: MeshResolution | None = None,
                  variant: str = "eq8", asymmetric_from: int = 4, contour_n: int = 0,
-                 log=None) -> tuple[dict, dict]:
-    """Multistart SLSQP for each DOF count; returns (JSON results, models by DOF for fields)."""
+                 log=None, comm=None, method: str = "SLSQP", villous_thickness: float = 51.0,
+                 u_centre: float = 300.0) -> tuple[dict, dict]:
+    """Multistart SQP for each DOF count; returns (JSON results, models by DOF for fields).
+    Starts and contour points are dealt over the ranks of ``comm``."""
     out: dict = {"geometry": geom.__dict__, "variant": variant, "bounds_R_over_R0": [lo, hi],
-                 "n_starts": n_starts, "seed": seed, "optima": []}
+                 "n_starts": n_starts, "seed": seed, "method": method, "optima": [],
+                 "ranks": 1 if comm is None else comm.size,
+                 "villous_thickness": villous_thickness if variant == "s3" else None}
     models = {}
     n_ref = None
     for k in dofs:
         fam = family_for(k, asymmetric_from)
-        model = AxisymmetricModel(geom, fam, physics, res, variant=variant)
+        model = AxisymmetricModel(geom, fam, physics, res, variant=variant,
+                                  villous_thickness=villous_thickness, u_centre=u_centre)
         if n_ref is None:
             n_ref = model.solve(np.zeros(k)).N
             out["N_straight"] = n_ref
@@ -90,7 +103,8 @@ def run_optimize(geom: Dilation, physics: PhysicalParams, dofs=(1, 2, 4, 6), n_s
         obj = Objective(lambda p, m=model: m.solve(p).N, n_ref=n_ref)
         if log:
             log(f"{k} DOF ({'symmetric' if fam.symmetric else 'asymmetric'}: {', '.join(fam.modes)})")
-        opt = optimize(obj, fam, n_starts=n_starts, lo=lo, hi=hi, seed=seed + k, log=log)
+        opt = optimize(obj, fam, n_starts=n_starts, lo=lo, hi=hi, seed=seed + k, log=log, comm=comm,
+                       method=method)
         d = opt.as_dict()
         d["R_max"] = geom.R0 * opt.R_max_over_R0
         d["fourier"] = [list(np.atleast_1d(v).astype(float)) for v in fam.fourier(opt.p)]
@@ -99,7 +113,8 @@ def run_optimize(geom: Dilation, physics: PhysicalParams, dofs=(1, 2, 4, 6), n_s
             p1 = np.linspace(0.0, half, contour_n)
             p2 = np.linspace(-half / 2, half / 2, contour_n)
             t0 = time.perf_counter()
-            vals = contour(Objective(lambda p, m=model: m.solve(p).N, n_ref=n_ref), fam, p1, p2, lo, hi)
+            vals = contour(Objective(lambda p, m=model: m.solve(p).N, n_ref=n_ref), fam, p1, p2, lo, hi,
+                           comm=comm)
             ij = np.unravel_index(np.nanargmax(vals), vals.shape)
             d["contour"] = {"p1": p1.tolist(), "p2": p2.tolist(),
                             "values": np.where(np.isnan(vals), None, vals).tolist(),
@@ -114,17 +129,24 @@ def run_optimize(geom: Dilation, physics: PhysicalParams, dofs=(1, 2, 4, 6), n_s
 
 
 def mesh_convergence(geom: Dilation, physics: PhysicalParams, family: ShapeFamily, p,
-                     scales=(0.5, 1.0, 1.5, 2.0, 3.0), variant: str = "eq8") -> list[dict]:
-    """N and N/N_straight at shape p on successively refined mapped meshes (and timing)."""
+                     scales=(0.5, 1.0, 1.5, 2.0, 3.0), variant: str = "eq8",
+                     mesh_method: str = "map", villous_thickness: float = 51.0) -> list[dict]:
+    """N and N/N_straight at shape p on successively refined meshes (mapped reference
+    mesh, or Gmsh remeshing), with timings.  The last row is the reference for the
+    relative differences ``N_rel`` and ``ratio_diff``."""
     rows = []
     for s in scales:
         res = MeshResolution(scale=s)
         t0 = time.perf_counter()
-        m = AxisymmetricModel(geom, family, physics, res, variant=variant)
+        m = AxisymmetricModel(geom, family, physics, res, variant=variant, mesh_method=mesh_method,
+                              villous_thickness=villous_thickness)
         n0 = m.solve(np.zeros(family.n_dof)).N
         t1 = time.perf_counter()
         r = m.solve(p)
-        rows.append({"scale": s, "n_cells": m.n_cells, "n_dofs": m.n_dofs, "N": r.N, "ratio": r.N / n0,
-                     "Q": r.Q, "balance": r.balance, "solve_s": time.perf_counter() - t1,
-                     "build_s": t1 - t0})
+        rows.append({"mesh_method": mesh_method, "scale": s, "n_cells": m.n_cells, "n_dofs": m.n_dofs,
+                     "N": r.N, "N_straight": n0, "ratio": r.N / n0, "Q": r.Q, "balance": r.balance,
+                     "solve_s": time.perf_counter() - t1, "build_s": t1 - t0})
+    for row in rows:
+        row["N_rel"] = row["N"] / rows[-1]["N"] - 1
+        row["ratio_diff"] = row["ratio"] - rows[-1]["ratio"]
     return rows
