@@ -63,14 +63,19 @@ def test_mesh_map_preserves_wall_and_axis(model):
     assert np.allclose(wp[:, 1], radius(wp[:, 0], RAV, model.family, p), rtol=0, atol=1e-12)
     x = model.mesh.geometry.x
     assert np.allclose(x[np.isclose(model.rhat, 0.0), 0], 0.0)
-    # the mapped mesh's volume 2 pi int r dA vs pi int R(z)^2 dz (piecewise-linear wall: O(h^2))
+    # the mapped mesh's volume 2 pi int r dA equals the exact volume of the revolved polygonal
+    # wall (a sum of conical frustums through the wall vertices), and both are within the
+    # O(h^2) chord error of pi int R(z)^2 dz
     import dolfinx.fem as fem
     import ufl
     X = ufl.SpatialCoordinate(model.mesh)
     vol = fem.assemble_scalar(fem.form(2 * math.pi * X[0] * ufl.dx(domain=model.mesh)))
+    zw, rw = wp[np.argsort(wp[:, 0])].T
+    frustums = math.pi / 3 * np.sum(np.diff(zw) * (rw[:-1] ** 2 + rw[:-1] * rw[1:] + rw[1:] ** 2))
+    assert abs(vol / frustums - 1) < 1e-12
     z = np.linspace(0, RAV.L, 20001)
-    exact = math.pi * np.trapezoid(radius(z, RAV, model.family, p) ** 2, z)
-    assert abs(vol / exact - 1) < 1e-4
+    smooth = math.pi * np.trapezoid(radius(z, RAV, model.family, p) ** 2, z)
+    assert 0 < 1 - vol / smooth < 1e-3  # chords lie inside a convex-ish bulge
 
 
 def test_dilated_shape_balance_and_variants(model):
