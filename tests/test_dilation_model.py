@@ -12,6 +12,8 @@ from capillary.graetz import graetz_uptake, mean_nusselt, theta_m
 from capillary.params import PhysicalParams
 
 RAV = RADIUS_DEFINITIONS["rav"]
+RMIN = RADIUS_DEFINITIONS["rmin"]
+COARSE = MeshResolution(nr=6, hz_d=1.6, hz_edge=0.3, hz_u=6.0)
 
 
 @pytest.fixture(scope="module")
@@ -95,3 +97,38 @@ def test_uptake_scales_with_c_mat():
     m2 = AxisymmetricModel(RAV, physics=PhysicalParams(c_mat=0.14),
                            res=MeshResolution(nr=6, hz_d=2.0, hz_edge=0.5, hz_u=6.0))
     assert math.isclose(m2.solve([0.5]).N, 2 * m1.solve([0.5]).N, rel_tol=1e-12)
+
+
+def test_straight_tube_graetz_rmin():
+    """The other radius definition (R0 = 2.8, lambda = 23, Pe_eff = 279) on a coarse mesh."""
+    ph = PhysicalParams()
+    m = AxisymmetricModel(RMIN, res=COARSE)
+    r = m.solve([0.0])
+    Ng = graetz_uptake(ph.B, r.Q, ph.c_mat_ug_um3, ph.D, RMIN.lam)
+    assert abs(r.N / Ng - 1) < 0.01
+
+
+def test_mirror_image_has_same_flow_rate():
+    """Stokes reversibility: the mirror image z -> L - z of an asymmetric dilation (antisymmetric
+    mode C3 flipped) has the same resistance."""
+    m = AxisymmetricModel(RAV, ShapeFamily(4, False), res=COARSE)
+    assert m.family.modes == ("C2", "C3", "S3", "C4")
+    p = np.array([1.0, 0.3, -0.2, 0.1])
+    mirror = p * np.array([1.0, -1.0, 1.0, 1.0])
+    r1, r2 = m.solve(p), m.solve(mirror)
+    assert abs(r1.Q / r2.Q - 1) < 1e-4
+    assert abs(r1.balance) < 1e-3 and abs(r2.balance) < 1e-3
+
+
+def test_s3_robin_limits():
+    """S3 variant: the Robin conductance h = D/(R0 ln(1 + d/R0)) on gamma_u; d -> 0 tends to
+    c = c_mat on the whole wall, and N falls monotonically with d towards the Eq 8 value."""
+    p = [1.0]
+    n = {}
+    for d in (0.0, 1e-6, 10.0, 51.0):
+        n[d] = AxisymmetricModel(RAV, variant="s3", villous_thickness=d, res=COARSE).solve(p)
+    n8 = AxisymmetricModel(RAV, res=COARSE).solve(p)
+    assert abs(n[1e-6].N / n[0.0].N - 1) < 1e-3
+    assert n[0.0].N > n[10.0].N > n[51.0].N > n8.N
+    r = n[51.0]
+    assert r.N_undilated > 0 and abs(r.balance) < 1e-3

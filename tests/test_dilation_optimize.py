@@ -85,3 +85,45 @@ def test_cli_bad_choice_and_out_is_file(tmp_path):
     f.write_text("x")
     assert main(["dilation", "sweep", "--out", str(f)]) == 2
     assert f.read_text() == "x"
+
+
+def test_slsqp_on_the_coarse_model_matches_a_line_search():
+    """SLSQP with finite-difference gradients of real (coarse) forward solves finds the same
+    1-DOF optimum as Brent's method on the same model; the optimum is interior."""
+    from scipy.optimize import minimize_scalar
+
+    from capillary.dilation.model import AxisymmetricModel, MeshResolution
+    from capillary.dilation.shape import RADIUS_DEFINITIONS
+
+    m = AxisymmetricModel(RADIUS_DEFINITIONS["rmin"], res=MeshResolution(nr=6, hz_d=1.6, hz_edge=0.3, hz_u=6.0))
+    n0 = m.solve([0.0]).N
+    obj = Objective(lambda p: m.solve(p).N, n_ref=n0)
+    res = optimize(obj, ShapeFamily(1, True), n_starts=2, seed=0, hi=3.0)
+    br = minimize_scalar(lambda q: -m.solve([q]).N / n0, bounds=(0.5, 2.5), method="bounded",
+                         options={"xatol": 1e-6})
+    assert 0.5 < br.x < 2.5
+    assert abs(res.p[0] - br.x) < 2e-3
+    assert abs(res.value + br.fun) < 1e-7
+    assert res.value > 1.05 and not any(r.active_bounds for r in res.runs)
+
+
+def test_cli_sweep_and_optimize_write_outputs(tmp_path):
+    import json
+
+    from capillary.cli import main
+
+    out = tmp_path / "sweep"
+    assert main(["-q", "dilation", "sweep", "--definition", "rmin", "--n-shapes", "5", "--mesh-scale", "0.5",
+                 "--out", str(out)]) == 0
+    data = json.loads((out / "sweep.json").read_text())
+    assert abs(data["rmin"]["straight"]["N_rel_err"]) < 0.01
+    assert (out / "fig4b_sweep.png").stat().st_size > 1000
+    out2 = tmp_path / "opt"
+    assert main(["-q", "dilation", "optimize", "--definition", "rmin", "--dofs", "1,2", "--starts", "2",
+                 "--contour", "3", "--sweep-shapes", "4", "--mesh-scale", "0.5", "--out", str(out2)]) == 0
+    res = json.loads((out2 / "optimize.json").read_text())
+    assert [o["n_dof"] for o in res["optima"]] == [1, 2]
+    assert res["optima"][1]["value"] >= res["optima"][0]["value"] - 1e-6  # nested families
+    for f in ("fig4b_optima.png", "fig4c_shapes.png", "fig4d_fields_1dof.png", "contour_2dof.png"):
+        assert (out2 / f).stat().st_size > 1000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["opt", "sweep"]  # no staging leftovers
