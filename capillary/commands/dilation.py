@@ -231,6 +231,8 @@ def run_optimize(args) -> int:
                 figures.contour_map(tmp / "contour_2dof.png", np.array(c["p1"]), np.array(c["p2"]), vals,
                                     [o["p"]], labels=tuple(f"p({m})" for m in o["modes"]))
         figures.fig4d(tmp / "fig4d_fields_1dof.png", models[dofs[0]])
+        if best["n_dof"] != dofs[0]:
+            figures.fig4d(tmp / "fig4d_fields_best.png", models[best["n_dof"]])
         vtx = models[best["n_dof"]].write_vtx(tmp / "fields_best")
         out["vtx"] = [str(Path(args.out) / "fields_best" / Path(v).name) for v in vtx]
         if not vtx:
