@@ -62,6 +62,8 @@ def test_contour_and_cache():
     ["dilation", "optimize", "--lo", "0"],
     ["dilation", "optimize", "--starts", "0"],
     ["dilation", "sweep", "--n-shapes", "1"],
+    ["dilation", "sweep", "--starts-2dof", "-1"],
+    ["dilation", "sweep", "--variant", "s3", "--villous-thickness", "-5"],
     ["dilation", "sweep", "--rmax-max", "0.9"],
     ["dilation", "sweep", "--u-centre", "-3"],
     ["dilation", "sweep", "--config", "/nonexistent/run.toml"],

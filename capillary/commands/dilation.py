@@ -1,7 +1,7 @@
 """``capillary dilation sweep|optimize``: the idealised axisymmetric dilation
 study (Eqs 8-10, Fig 4).  Figures as PNG, results as JSON, fields as VTX.
 
-    capillary dilation sweep    --out DIR [--definition rav|rmin|both] [--n-shapes 30]
+    capillary dilation sweep    --out DIR [--definition rav|rmin|both] [--n-shapes 30] [--starts-2dof 10]
     capillary dilation optimize --out DIR [--definition rav] [--dofs 1,2,4,6] [--starts 10]
 
 Outputs are written to a temporary directory beside DIR and moved into DIR
@@ -51,6 +51,9 @@ def register(sub) -> None:
                    help="undilated radius: rav (R0 = 4.7, lambda = 31) or rmin (R0 = 2.8, lambda = 23)")
     s.add_argument("--n-shapes", type=int, default=30, help="shapes in the sweep")
     s.add_argument("--rmax-max", type=float, default=3.0, help="largest R_max / R0 of the sweep")
+    s.add_argument("--starts-2dof", type=int, default=0,
+                   help="also run a 2-DOF multistart SLSQP with this many starts per definition and mark "
+                        "its optimum (the stars of Fig 4B); 0: none")
     s.set_defaults(func=run_sweep)
     o = dsub.add_parser("optimize", help="multistart SQP for several DOF, contour map, fields (Fig 4B-D)")
     _common(o)
@@ -130,12 +133,14 @@ def run_sweep(args) -> int:
     _check_common(args)
     if args.n_shapes < 3:
         raise ConfigError(f"--n-shapes: expected an integer >= 3, got {args.n_shapes}")
+    if args.starts_2dof < 0:
+        raise ConfigError(f"--starts-2dof: expected an integer >= 0, got {args.starts_2dof}")
     _positive_float("rmax-max", args.rmax_max, above=1.0)
     phys = _physics(args)
     from capillary.dilation import figures
     from capillary.dilation.model import MeshResolution
     from capillary.dilation.shape import MEASURED_RMAX, RADIUS_DEFINITIONS
-    from capillary.dilation.study import run_sweep as sweep
+    from capillary.dilation.study import run_optimize as run_opt, run_sweep as sweep
     from capillary.log import get_logger
 
     log = get_logger("dilation")
@@ -151,6 +156,13 @@ def run_sweep(args) -> int:
                  "optimum R_max = %.2f um, N/N0 = %.4f (interior: %s); %d shapes in %.1f s",
                  k, st["Q_rel_err"], st["N_rel_err"], st["x_star"], r["optimum"]["R_max"],
                  r["optimum"]["ratio"], r["optimum"]["interior"], args.n_shapes, r["time_sweep_s"])
+        if args.starts_2dof:
+            o2, _ = run_opt(RADIUS_DEFINITIONS[k], phys, dofs=(2,), n_starts=args.starts_2dof, hi=args.rmax_max,
+                            res=res, variant=args.variant, comm=comm, villous_thickness=args.villous_thickness,
+                            u_centre=args.u_centre)
+            r["optimum_2dof"] = o2["optima"][0]
+            log.info("%s: 2-DOF optimum R_max = %.2f um, N/N0 = %.4f", k, o2["optima"][0]["R_max"],
+                     o2["optima"][0]["value"])
         results[k] = r
     if comm.rank != 0:
         comm.barrier()
@@ -159,8 +171,11 @@ def run_sweep(args) -> int:
         _dump(tmp / "sweep.json", results)
         curves = {f"{k}: R0 = {RADIUS_DEFINITIONS[k].R0} um, lambda = {RADIUS_DEFINITIONS[k].lam} um":
                   {"R_max": r["R_max"], "ratio": r["ratio"], "eq15": r["eq15_ratio"]} for k, r in results.items()}
-        marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k} optimum",
-                  "marker": "s"} for k, r in results.items()]
+        marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k}: 1-DOF optimum",
+                  "marker": "s", "color": f"C{i}"} for i, (k, r) in enumerate(results.items())]
+        marks += [{"R_max": r["optimum_2dof"]["R_max"], "ratio": r["optimum_2dof"]["value"],
+                   "label": f"{k}: 2-DOF optimum", "marker": "*", "color": f"C{i}"}
+                  for i, (k, r) in enumerate(results.items()) if "optimum_2dof" in r]
         figures.fig4b(tmp / "fig4b_sweep.png", curves, marks, MEASURED_RMAX)
     comm.barrier()
     log.info("wrote %s", args.out)

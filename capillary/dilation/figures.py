@@ -23,7 +23,9 @@ def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float 
             ax.plot(c["R_max"], 100 * (np.asarray(c["eq15"]) - 1), "-.", color=line.get_color(), alpha=0.6,
                     label=f"{label}: Eq (15)")
     for m in markers or []:
-        ax.plot([m["R_max"]], [100 * (m["ratio"] - 1)], m.get("marker", "s"), ms=8, label=m["label"])
+        kw = {"color": m["color"]} if m.get("color") else {}
+        ax.plot([m["R_max"]], [100 * (m["ratio"] - 1)], m.get("marker", "s"), ms=9 if m.get("marker") == "*" else 7,
+                label=m["label"], ls="none", **kw)
     if measured_rmax:
         ax.axvline(measured_rmax, color="k", lw=0.8, ls=":", label=f"measured R_max = {measured_rmax} um")
     ax.set_xlabel("R_max (um)")
