@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from capillary.dilation.optimize import Objective, contour, optimize, random_starts
+from capillary.dilation.optimize import Objective, contour, contour_grid, optimize, random_starts
 from capillary.dilation.shape import ShapeFamily, extrema_constraints
 
 
@@ -35,12 +35,26 @@ def test_global_maximum_among_local_ones_and_bounds():
     assert abs(mono.R_max_over_R0 - 2.5) < 1e-6 and mono.runs[0].active_bounds
 
 
-def test_random_starts_feasible():
-    fam = ShapeFamily(6, False)
-    P = random_starts(fam, 20, 0.5, 3.0, np.random.default_rng(0))
+def test_random_starts_feasible_and_spread():
+    """Hit-and-run starts: inside the bounds (the channel stays open), and spread over the polytope."""
+    from capillary.dilation.shape import rmax_over_r0, rmin_over_r0
+
+    for fam in (ShapeFamily(2, True), ShapeFamily(6, False)):
+        P = random_starts(fam, 20, 0.5, 3.0, np.random.default_rng(0))
+        G, g = extrema_constraints(fam, 0.5, 3.0)
+        assert P.shape == (20, fam.n_dof)
+        assert np.all(P @ G.T + g > 0)
+        assert min(rmin_over_r0(fam, p) for p in P) > 0.5 - 1e-3
+        assert max(rmax_over_r0(fam, p) for p in P) > 2.0
+        assert len({round(float(v), 6) for v in P[:, 0]}) == 20
+
+
+def test_contour_grid_covers_the_feasible_polygon():
+    fam = ShapeFamily(2, True)
+    P1, P2 = contour_grid(fam, 20, 0.5, 3.0)
     G, g = extrema_constraints(fam, 0.5, 3.0)
-    assert P.shape == (20, 6)
-    assert np.all(P @ G.T + g >= 0)
+    ok = np.array([[np.all(G @ np.array([a, b]) + g >= 0) for a, b in zip(r1, r2)] for r1, r2 in zip(P1, P2)])
+    assert ok.mean() > 0.3  # a box in (p1, p2) would be < 10 % feasible
 
 
 def test_contour_and_cache():

@@ -66,7 +66,7 @@ def register(sub) -> None:
     o.add_argument("--asymmetric-from", type=int, default=4,
                    help="DOF counts from this one on use the asymmetric (general) family")
     o.add_argument("--method", choices=("SLSQP", "trust-constr"), default="SLSQP", help="scipy SQP method")
-    o.add_argument("--contour", type=int, default=15, help="contour grid points per axis for 2 DOF (0: none)")
+    o.add_argument("--contour", type=int, default=25, help="contour grid points per axis for 2 DOF (0: none)")
     o.add_argument("--sweep-shapes", type=int, default=30, help="1-DOF sweep shapes for the global check")
     o.add_argument("--convergence", action="store_true", help="mesh convergence of N at the best optimum")
     o.set_defaults(func=run_optimize)

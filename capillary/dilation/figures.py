@@ -55,11 +55,15 @@ def fig4c(path, shapes: list, lam: float):
 
 def contour_map(path, p1, p2, values, optima: list | None = None, labels=("p1", "p2")):
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    cs = ax.contourf(p1, p2, 100 * (values - 1), levels=20, cmap="viridis")
-    ax.contour(p1, p2, 100 * (values - 1), levels=20, colors="k", linewidths=0.3)
-    fig.colorbar(cs, label="increase in N (%)")
+    z = np.ma.masked_invalid(100 * (np.asarray(values, float) - 1))
+    cs = ax.contourf(p1, p2, z, levels=24, cmap="viridis")
+    ax.contour(p1, p2, z, levels=24, colors="k", linewidths=0.3)
+    fig.colorbar(cs, label="increase in N over a straight tube (%)")
     for o in optima or []:
-        ax.plot(o[0], o[1], "r*", ms=12)
+        ax.plot(o[0], o[1], "r*", ms=12, label="SQP optimum")
+    if optima:
+        ax.legend(fontsize=8, loc="best")
+    ax.set_title("N over the feasible 2-DOF plane (blank: bounds violated)", fontsize=9)
     ax.set_xlabel(labels[0])
     ax.set_ylabel(labels[1])
     fig.tight_layout()

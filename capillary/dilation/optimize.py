@@ -7,8 +7,8 @@ fmincon), subject to the linear bounds on the extrema
 channel open).  Gradients are forward finite differences of the forward solves
 (each costs one solve, a fraction of a second; N(p) is smooth to round-off
 because the mesh is mapped smoothly and the solvers are direct).  Global
-checks: at least ``n_starts`` random feasible starts (rejection sampling in a
-box), the 1-DOF sweep (``sweep``) and a contour map over a 2-DOF plane
+checks: at least ``n_starts`` random feasible starts (uniform in the feasible
+polytope, by hit-and-run), the 1-DOF sweep (``sweep``) and a contour map over a 2-DOF plane
 (``contour``).
 """
 
@@ -103,23 +103,62 @@ def parallel_map(fn, items, comm=None) -> list:
     return [merged[i] for i in range(len(items))]
 
 
-def random_starts(family: ShapeFamily, n: int, lo: float, hi: float, rng: np.random.Generator,
-                  n_check: int = 201, max_tries: int = 100000) -> np.ndarray:
-    """n feasible starting points (lo <= R/R0 <= hi, so the channel stays open),
-    uniform in the box |p_j| <= hi - 1 (C2 in [0, hi - 1]) by rejection."""
+def _chord(G: np.ndarray, g: np.ndarray, x: np.ndarray, d: np.ndarray) -> tuple[float, float]:
+    """Interval [t0, t1] of t with G (x + t d) + g >= 0 (x feasible)."""
+    a, b = G @ d, G @ x + g
+    with np.errstate(divide="ignore"):
+        t = -b / a
+    t0 = np.max(t[a > 0], initial=-np.inf)
+    t1 = np.min(t[a < 0], initial=np.inf)
+    return float(t0), float(t1)
+
+
+def feasible_samples(family: ShapeFamily, n: int, lo: float, hi: float, rng: np.random.Generator,
+                     n_check: int = 201, thin: int = 20, burn: int = 200) -> np.ndarray:
+    """n samples, uniform in the feasible polytope lo <= R/R0 <= hi of the family's
+    parameters (hit-and-run from the straight tube p = 0, which is interior for
+    lo < 1 < hi).  Every sample keeps the channel open (R >= lo R0 > 0).  The modes
+    are strongly correlated, so the polytope is long and thin in p; hit-and-run
+    samples it uniformly where box rejection sampling almost never hits it."""
+    if not (0 < lo < 1 < hi):
+        raise ValueError(f"need 0 < lo < 1 < hi, got lo = {lo}, hi = {hi}")
     G, g = extrema_constraints(family, lo, hi, n_check)
-    box_lo = np.full(family.n_dof, -(hi - 1.0))
-    box_hi = np.full(family.n_dof, hi - 1.0)
-    if family.modes[0] == "C2":
-        box_lo[0] = 0.0  # a dilation, not a constriction, as in the paper
+    x = np.zeros(family.n_dof)
     out = []
-    for _ in range(max_tries):
-        p = rng.uniform(box_lo, box_hi)
-        if np.all(G @ p + g >= 0):
-            out.append(p)
-            if len(out) == n:
-                return np.array(out)
-    raise RuntimeError("could not sample feasible starts")
+    for k in range(burn + n * thin):
+        d = rng.normal(size=family.n_dof)
+        d /= np.linalg.norm(d)
+        t0, t1 = _chord(G, g, x, d)
+        x = x + rng.uniform(t0, t1) * d
+        if k >= burn and (k - burn) % thin == thin - 1:
+            out.append(x.copy())
+    P = np.array(out)
+    assert np.all(P @ G.T + g >= -1e-12)
+    return P
+
+
+def random_starts(family: ShapeFamily, n: int, lo: float, hi: float, rng: np.random.Generator,
+                  n_check: int = 201) -> np.ndarray:
+    """n random feasible starting points (uniform in the polytope, ``feasible_samples``),
+    strictly inside it (shrunk 2 % toward p = 0 so that no start sits on a bound)."""
+    return 0.98 * feasible_samples(family, n, lo, hi, rng, n_check)
+
+
+def contour_grid(family: ShapeFamily, n: int, lo: float, hi: float, seed: int = 0,
+                 n_check: int = 201) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n grid (P1, P2) covering the feasible polygon of a 2-DOF family, aligned with
+    its principal axes (the polygon is a thin diagonal sliver in (p1, p2))."""
+    if family.n_dof != 2:
+        raise ValueError("contour needs a 2-DOF family")
+    S = feasible_samples(family, 4000, lo, hi, np.random.default_rng(seed), n_check, thin=3)
+    m = S.mean(axis=0)
+    _, _, Vt = np.linalg.svd(S - m, full_matrices=False)
+    U = (S - m) @ Vt.T
+    u = np.linspace(U[:, 0].min(), U[:, 0].max(), n) * 1.03
+    v = np.linspace(U[:, 1].min(), U[:, 1].max(), n) * 1.03
+    Uu, Vv = np.meshgrid(u, v)
+    P = m + np.stack([Uu, Vv], axis=-1) @ Vt
+    return P[..., 0], P[..., 1]
 
 
 def optimize(objective: Objective, family: ShapeFamily, n_starts: int = 10, lo: float = 0.5,
@@ -179,14 +218,16 @@ def sweep(evaluate, p_values, comm=None) -> list:
 
 def contour(objective: Objective, family: ShapeFamily, p1: np.ndarray, p2: np.ndarray,
             lo: float = 0.5, hi: float = 3.0, n_check: int = 201, comm=None) -> np.ndarray:
-    """N/N_ref on the grid p1 x p2 of a 2-DOF family (NaN where the bounds are violated)."""
+    """N/N_ref on the grid of a 2-DOF family (NaN where the bounds are violated).
+    ``p1``, ``p2``: 1-D axes (grid = meshgrid, values[j, i] at (p1[i], p2[j])) or 2-D arrays
+    of the same shape (e.g. from ``contour_grid``)."""
     if family.n_dof != 2:
         raise ValueError("contour needs a 2-DOF family")
+    P1, P2 = (np.meshgrid(p1, p2) if np.ndim(p1) == 1 else (np.asarray(p1), np.asarray(p2)))
     G, g = extrema_constraints(family, lo, hi, n_check)
-    out = np.full((len(p2), len(p1)), np.nan)
-    pts = [(j, i) for j in range(len(p2)) for i in range(len(p1))
-           if np.all(G @ np.array([p1[i], p2[j]]) + g >= 0)]
-    vals = parallel_map(lambda ji: objective.value(np.array([p1[ji[1]], p2[ji[0]]])), pts, comm)
-    for (j, i), v in zip(pts, vals):
-        out[j, i] = v
+    out = np.full(P1.shape, np.nan)
+    pts = [ji for ji in np.ndindex(P1.shape) if np.all(G @ np.array([P1[ji], P2[ji]]) + g >= 0)]
+    vals = parallel_map(lambda ji: objective.value(np.array([P1[ji], P2[ji]])), pts, comm)
+    for ji, v in zip(pts, vals):
+        out[ji] = v
     return out

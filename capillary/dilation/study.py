@@ -12,7 +12,7 @@ import numpy as np
 from capillary.dilation.model import AxisymmetricModel, MeshResolution
 from scipy.optimize import minimize_scalar
 
-from capillary.dilation.optimize import Objective, contour, optimize, sweep
+from capillary.dilation.optimize import Objective, contour, contour_grid, optimize, sweep
 from capillary.dilation.shape import Dilation, ShapeFamily
 from capillary.graetz import graetz_uptake, regression_eq15, x_star
 from capillary.params import PhysicalParams
@@ -109,16 +109,16 @@ def run_optimize(geom: Dilation, physics: PhysicalParams, dofs=(1, 2, 4, 6), n_s
         d["R_max"] = geom.R0 * opt.R_max_over_R0
         d["fourier"] = [list(np.atleast_1d(v).astype(float)) for v in fam.fourier(opt.p)]
         if k == 2 and contour_n:
-            half = hi - 1.0
-            p1 = np.linspace(0.0, half, contour_n)
-            p2 = np.linspace(-half / 2, half / 2, contour_n)
+            P1, P2 = contour_grid(fam, contour_n, lo, hi, seed=seed)
             t0 = time.perf_counter()
-            vals = contour(Objective(lambda p, m=model: m.solve(p).N, n_ref=n_ref), fam, p1, p2, lo, hi,
+            vals = contour(Objective(lambda p, m=model: m.solve(p).N, n_ref=n_ref), fam, P1, P2, lo, hi,
                            comm=comm)
             ij = np.unravel_index(np.nanargmax(vals), vals.shape)
-            d["contour"] = {"p1": p1.tolist(), "p2": p2.tolist(),
+            d["contour"] = {"p1": P1.tolist(), "p2": P2.tolist(),
                             "values": np.where(np.isnan(vals), None, vals).tolist(),
-                            "grid_max": float(np.nanmax(vals)), "grid_argmax": [float(p1[ij[1]]), float(p2[ij[0]])],
+                            "n_feasible": int(np.sum(~np.isnan(vals))),
+                            "grid_max": float(np.nanmax(vals)), "grid_argmax": [float(P1[ij]), float(P2[ij])],
+                            "sqp_minus_grid_max": float(opt.value - np.nanmax(vals)),
                             "seconds": time.perf_counter() - t0}
         model.solve(opt.p)  # leave the optimum's fields in the model
         out["optima"].append(d)
