@@ -214,8 +214,9 @@ def run_optimize(args) -> int:
                       args.asymmetric_from, args.contour if 2 in dofs else 0, log=log.info, comm=comm,
                       method=args.method, villous_thickness=args.villous_thickness, u_centre=args.u_centre)
     for o in out["optima"]:
-        log.info("%d DOF: N/N0 = %.5f, R_max = %.3f um, %d solves, %.1f s, distinct maxima %d",
-                 o["n_dof"], o["value"], o["R_max"], o["n_solves"], o["seconds"], o["distinct_maxima"])
+        log.info("%d DOF: N/N0 = %.5f, R_max = %.3f um, asymmetry %.1e, %d solves, %.1f s, distinct maxima %d",
+                 o["n_dof"], o["value"], o["R_max"], o["asymmetry"], o["n_solves"], o["seconds"],
+                 o["distinct_maxima"])
     if args.sweep_shapes:
         sw = run_sweep(geom, phys, args.sweep_shapes, args.hi, res, args.variant, comm=comm,
                        villous_thickness=args.villous_thickness, u_centre=args.u_centre)
@@ -229,7 +230,12 @@ def run_optimize(args) -> int:
         comm.barrier()
         return 0
     with _Staging(args.out) as tmp:
-        shapes = [(f"{o['n_dof']} DOF{'' if o['symmetric'] else ' (asymmetric)'}: +{100 * (o['value'] - 1):.2f} %",
+        def tag(o):
+            if o["symmetric"]:
+                return ""
+            return " (asymmetric)" if o["asymmetry"] > 1e-3 else " (asym. family, symmetric optimum)"
+
+        shapes = [(f"{o['n_dof']} DOF{tag(o)}: +{100 * (o['value'] - 1):.2f} %, R_max = {o['R_max']:.2f} um",
                    family_for(o["n_dof"], args.asymmetric_from), o["p"]) for o in out["optima"]]
         figures.fig4c(tmp / "fig4c_shapes.png", shapes, geom.lam)
         if "sweep_1dof" in out:

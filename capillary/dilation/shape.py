@@ -239,3 +239,10 @@ def rmax_over_r0(family: ShapeFamily, p, n_check: int = 2001) -> float:
 
 def rmin_over_r0(family: ShapeFamily, p, n_check: int = 2001) -> float:
     return float(1.0 + np.min(family.basis(sample_points(n_check)) @ np.asarray(p, float)))
+
+
+def asymmetry(family: ShapeFamily, p, n_check: int = 2001) -> float:
+    """max_s |R(s) - R(lambda - s)| / R0: 0 for a shape symmetric about the midpoint of the dilation."""
+    th = sample_points(n_check)
+    r = family.basis(th) @ np.asarray(p, float)
+    return float(np.max(np.abs(r - r[::-1])))

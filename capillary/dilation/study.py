@@ -13,7 +13,7 @@ from capillary.dilation.model import AxisymmetricModel, MeshResolution
 from scipy.optimize import minimize_scalar
 
 from capillary.dilation.optimize import Objective, contour, contour_grid, optimize, sweep
-from capillary.dilation.shape import Dilation, ShapeFamily
+from capillary.dilation.shape import Dilation, ShapeFamily, asymmetry
 from capillary.graetz import graetz_uptake, regression_eq15, x_star
 from capillary.params import PhysicalParams
 
@@ -107,6 +107,7 @@ def run_optimize(geom: Dilation, physics: PhysicalParams, dofs=(1, 2, 4, 6), n_s
                        method=method)
         d = opt.as_dict()
         d["R_max"] = geom.R0 * opt.R_max_over_R0
+        d["asymmetry"] = asymmetry(fam, opt.p)
         d["fourier"] = [list(np.atleast_1d(v).astype(float)) for v in fam.fourier(opt.p)]
         if k == 2 and contour_n:
             P1, P2 = contour_grid(fam, contour_n, lo, hi, seed=seed)
