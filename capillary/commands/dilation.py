@@ -50,7 +50,7 @@ def register(sub) -> None:
     s.add_argument("--definition", choices=("rav", "rmin", "both"), default="both",
                    help="undilated radius: rav (R0 = 4.7, lambda = 31) or rmin (R0 = 2.8, lambda = 23)")
     s.add_argument("--n-shapes", type=int, default=30, help="shapes in the sweep")
-    s.add_argument("--rmax-max", type=float, default=3.0, help="largest R_max / R0 of the sweep")
+    s.add_argument("--rmax-max", type=float, default=4.0, help="largest R_max / R0 of the sweep")
     s.add_argument("--starts-2dof", type=int, default=0,
                    help="also run a 2-DOF multistart SLSQP with this many starts per definition and mark "
                         "its optimum (the stars of Fig 4B); 0: none")
@@ -62,7 +62,7 @@ def register(sub) -> None:
     o.add_argument("--starts", type=int, default=10, help="random starts per DOF count")
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--lo", type=float, default=0.5, help="lower bound of R/R0 (keeps the channel open)")
-    o.add_argument("--hi", type=float, default=3.0, help="upper bound of R/R0")
+    o.add_argument("--hi", type=float, default=4.0, help="upper bound of R/R0")
     o.add_argument("--asymmetric-from", type=int, default=4,
                    help="DOF counts from this one on use the asymmetric (general) family")
     o.add_argument("--method", choices=("SLSQP", "trust-constr"), default="SLSQP", help="scipy SQP method")
