@@ -152,9 +152,11 @@ def run_sweep(args) -> int:
         r = sweep(RADIUS_DEFINITIONS[k], phys, args.n_shapes, args.rmax_max, res, args.variant, comm=comm,
                   villous_thickness=args.villous_thickness, u_centre=args.u_centre)
         st = r["straight"]
-        log.info("%s: straight tube Q/Poiseuille - 1 = %.2e, N/Graetz - 1 = %.4f (x* = %.4f); "
+        graetz = (f"N/Graetz - 1 = {st['N_rel_err']:.4f} (x* = {st['x_star']:.4f})" if st["N_rel_err"] is not None
+                  else "Graetz n/a (O2 through gamma_u too)")
+        log.info("%s: straight tube Q/Poiseuille - 1 = %.2e, %s; "
                  "optimum R_max = %.2f um, N/N0 = %.4f (interior: %s); %d shapes in %.1f s",
-                 k, st["Q_rel_err"], st["N_rel_err"], st["x_star"], r["optimum"]["R_max"],
+                 k, st["Q_rel_err"], graetz, r["optimum"]["R_max"],
                  r["optimum"]["ratio"], r["optimum"]["interior"], args.n_shapes, r["time_sweep_s"])
         if args.starts_2dof:
             o2, _ = run_opt(RADIUS_DEFINITIONS[k], phys, dofs=(2,), n_starts=args.starts_2dof, hi=args.rmax_max,

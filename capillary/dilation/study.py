@@ -23,14 +23,15 @@ def straight_check(model: AxisymmetricModel) -> dict:
     ph, g = model.phys, model.geom
     r = model.solve(np.zeros(model.family.n_dof))
     Q_exact = math.pi * model.dP * g.R0**4 / (8 * ph.mu * g.L)
-    cw = ph.c_mat_ug_um3 if model.variant == "eq8" else ph.c_mat_ug_um3
-    heated = g.lam if model.variant == "eq8" else g.L
-    N_g = graetz_uptake(ph.B, r.Q, cw, ph.D, heated)
-    return {"Q": r.Q, "Q_poiseuille": Q_exact, "Q_rel_err": r.Q / Q_exact - 1,
-            "N": r.N, "N_graetz": N_g, "N_rel_err": r.N / N_g - 1,
-            "x_star": x_star(ph.D, heated, ph.B, r.Q), "N_inlet_loss_rel": r.N_inlet / r.N,
-            "balance": r.balance, "pe_eff": model.pe_eff(), "dP": model.dP,
-            "compared": "advective outflow N vs B Q c_w (1 - theta_m(x*)), x* = pi D lambda/(4 B Q)"}
+    out = {"Q": r.Q, "Q_poiseuille": Q_exact, "Q_rel_err": r.Q / Q_exact - 1, "N": r.N,
+           "N_inlet_loss_rel": r.N_inlet / r.N, "balance": r.balance, "pe_eff": model.pe_eff(), "dP": model.dP}
+    if model.variant == "eq8":
+        N_g = graetz_uptake(ph.B, r.Q, ph.c_mat_ug_um3, ph.D, g.lam)
+        out.update({"N_graetz": N_g, "N_rel_err": r.N / N_g - 1, "x_star": x_star(ph.D, g.lam, ph.B, r.Q),
+                    "compared": "advective outflow N vs B Q c_w (1 - theta_m(x*)), x* = pi D lambda/(4 B Q)"})
+    else:  # O2 also enters through gamma_u: no Graetz problem
+        out.update({"N_graetz": None, "N_rel_err": None, "x_star": None})
+    return out
 
 
 def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_over_r0_max: float = 3.0,
