@@ -56,8 +56,10 @@ def fig4c(path, shapes: list, lam: float):
 def contour_map(path, p1, p2, values, optima: list | None = None, labels=("p1", "p2")):
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
     z = np.ma.masked_invalid(100 * (np.asarray(values, float) - 1))
-    cs = ax.contourf(p1, p2, z, levels=24, cmap="viridis")
-    ax.contour(p1, p2, z, levels=24, colors="k", linewidths=0.3)
+    zmax = float(z.max())
+    levels = np.linspace(max(float(z.min()), zmax - 20.0), zmax, 25)  # the top 20 % of the range
+    cs = ax.contourf(p1, p2, z, levels=levels, cmap="viridis", extend="min")
+    ax.contour(p1, p2, z, levels=levels, colors="k", linewidths=0.3)
     fig.colorbar(cs, label="increase in N over a straight tube (%)")
     for o in optima or []:
         ax.plot(o[0], o[1], "r*", ms=12, label="SQP optimum")
