@@ -162,7 +162,8 @@ def main(argv=None) -> int:
     mem = comm.gather(peak_mb(), root=0)
     out["peak_rss_mb_per_rank"] = mem
     out["load_after"] = os.getloadavg()
-    say(f"\npeak RSS per rank (MB): {', '.join(f'{m:.0f}' for m in mem)}; load average {os.getloadavg()[0]:.2f}")
+    if rank0:
+        say(f"\npeak RSS per rank (MB): {', '.join(f'{m:.0f}' for m in mem)}; load average {os.getloadavg()[0]:.2f}")
     if rank0 and args.json:
         Path(args.json).write_text(json.dumps(out, indent=1, default=float))
     return 0
