@@ -235,7 +235,7 @@ def run_optimize(args) -> int:
         def tag(o):
             if o["symmetric"]:
                 return ""
-            return " (asymmetric)" if o["asymmetry"] > 1e-3 else " (asym. family, symmetric optimum)"
+            return " (asymmetric)" if o["asymmetry"] > 1e-2 else " (asym. family, ~symmetric optimum)"
 
         shapes = [(f"{o['n_dof']} DOF{tag(o)}: +{100 * (o['value'] - 1):.2f} %, R_max = {o['R_max']:.2f} um",
                    family_for(o["n_dof"], args.asymmetric_from), o["p"]) for o in out["optima"]]

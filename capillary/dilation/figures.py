@@ -46,7 +46,7 @@ def fig4c(path, shapes: list, lam: float):
         ax.plot(s, 100 * (1 + fam.basis(th) @ np.asarray(p)), label=label)
     ax.set_xlabel("s = z - z0 (um)")
     ax.set_ylabel("R / R0 (%)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="lower center")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
