@@ -56,10 +56,14 @@ def fig4c(path, shapes: list, lam: float):
 def contour_map(path, p1, p2, values, optima: list | None = None, labels=("p1", "p2")):
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
     z = np.ma.masked_invalid(100 * (np.asarray(values, float) - 1))
-    zmax = float(z.max())
-    levels = np.linspace(max(float(z.min()), zmax - 20.0), zmax, 25)  # the top 20 % of the range
-    cs = ax.contourf(p1, p2, z, levels=levels, cmap="viridis", extend="min")
-    ax.contour(p1, p2, z, levels=levels, colors="k", linewidths=0.3)
+    zmax, zmin = float(z.max()), float(z.min())
+    if z.count() >= 4 and zmax - zmin > 1e-9:
+        levels = np.linspace(max(zmin, zmax - 20.0), zmax, 25)  # the top 20 % of the range
+        cs = ax.contourf(p1, p2, z, levels=levels, cmap="viridis", extend="min")
+        ax.contour(p1, p2, z, levels=levels, colors="k", linewidths=0.3)
+    else:  # too few feasible grid points for contours: show the points
+        ok = ~np.ma.getmaskarray(z)
+        cs = ax.scatter(np.asarray(p1)[ok], np.asarray(p2)[ok], c=z.compressed(), cmap="viridis")
     fig.colorbar(cs, label="increase in N over a straight tube (%)")
     for o in optima or []:
         ax.plot(o[0], o[1], "r*", ms=12, label="SQP optimum")
