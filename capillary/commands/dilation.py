@@ -251,8 +251,16 @@ def run_optimize(args) -> int:
             if "contour" in o:
                 c = o["contour"]
                 vals = np.array([[np.nan if v is None else v for v in row] for row in c["values"]])
-                figures.contour_map(tmp / "contour_2dof.png", np.array(c["p1"]), np.array(c["p2"]), vals,
+                P1, P2 = np.array(c["p1"]), np.array(c["p2"])
+                figures.contour_map(tmp / "contour_2dof.png", P1, P2, vals,
                                     [o["p"]], labels=tuple(f"p({m})" for m in o["modes"]))
+                # the same map in shape coordinates (R/R0 at the midpoint and a quarter of the
+                # dilation: a linear, invertible change of the 2 parameters)
+                Phi = family_for(2, args.asymmetric_from).basis(np.array([np.pi / 2, np.pi / 4]))
+                Q = 1.0 + np.stack([P1, P2], axis=-1) @ Phi.T
+                q_opt = 1.0 + Phi @ np.asarray(o["p"])
+                figures.contour_map(tmp / "contour_2dof_shape.png", Q[..., 0], Q[..., 1], vals, [q_opt],
+                                    labels=("R(lambda/2) / R0", "R(lambda/4) / R0"))
         figures.fig4d(tmp / "fig4d_fields_1dof.png", models[dofs[0]])
         if best["n_dof"] != dofs[0]:
             figures.fig4d(tmp / "fig4d_fields_best.png", models[best["n_dof"]])
