@@ -143,3 +143,22 @@ def test_cli_sweep_and_optimize_write_outputs(tmp_path):
     for f in ("fig4b_optima.png", "fig4c_shapes.png", "fig4d_fields_1dof.png", "contour_2dof.png"):
         assert (out2 / f).stat().st_size > 1000
     assert sorted(p.name for p in tmp_path.iterdir()) == ["opt", "sweep"]  # no staging leftovers
+
+
+@pytest.mark.mpi
+def test_multistart_dealt_over_two_ranks():
+    """The random starts are dealt over the ranks; every rank gets all runs, the same as in serial."""
+    from mpi4py import MPI
+
+    from capillary.dilation.optimize import parallel_map
+
+    comm = MPI.COMM_WORLD
+    assert parallel_map(lambda x: (x, comm.rank), range(5), comm) == [(i, i % comm.size) for i in range(5)]
+    fam = ShapeFamily(2, True)
+    p_star = np.array([1.2, -0.3])
+    f = lambda p: 1.1 - 0.1 * np.sum((p - p_star) ** 2)  # noqa: E731
+    par = optimize(Objective(f), fam, n_starts=6, seed=2, comm=comm)
+    ser = optimize(Objective(f), fam, n_starts=6, seed=2)
+    assert [r.p for r in par.runs] == [r.p for r in ser.runs]
+    assert np.allclose(par.p, p_star, atol=1e-4)
+    assert par.n_solves == ser.n_solves
