@@ -132,3 +132,59 @@ def test_s3_robin_limits():
     assert n[0.0].N > n[10.0].N > n[51.0].N > n8.N
     r = n[51.0]
     assert r.N_undilated > 0 and abs(r.balance) < 1e-3
+
+
+def _mms_error(n):
+    """Manufactured axisymmetric Stokes flow with swirl-free u_r != 0 (so the hoop term and the
+    cylindrical divergence matter): stream function psi = r^2 sin z gives
+    u_r = -r cos z, u_z = 2 sin z (div_c u = 0), p = 0, body force f_r = -mu r cos z,
+    f_z = 2 mu sin z (from -mu (lap u_r - u_r/r^2), -mu lap u_z).  Dirichlet on r = 1 and
+    z = 0, u_r = 0 on the axis, traction on z = 1."""
+    import dolfinx.fem.petsc
+    import ufl
+    from basix.ufl import element, mixed_element
+    from dolfinx import fem, mesh as dmesh
+
+    from capillary.dilation.model import stokes_axisym
+
+    msh = dmesh.create_unit_square(MPI.COMM_SELF, n, n)
+    P2 = element("Lagrange", msh.basix_cell(), 2, shape=(2,))
+    P1 = element("Lagrange", msh.basix_cell(), 1)
+    W = fem.functionspace(msh, mixed_element([P2, P1]))
+    (u, p), (v, q) = ufl.TrialFunctions(W), ufl.TestFunctions(W)
+    X = ufl.SpatialCoordinate(msh)
+    r, z = X[0], X[1]
+    mu = 1.3
+    u_ex = ufl.as_vector([-r * ufl.cos(z), 2 * ufl.sin(z)])
+    f = ufl.as_vector([-mu * r * ufl.cos(z), 2 * mu * ufl.sin(z)])
+    # traction sigma.n on z = 1 (n = e_z): (mu (d_z u_r + d_r u_z), -p + 2 mu d_z u_z)
+    t = ufl.as_vector([mu * r * ufl.sin(z), 2 * mu * 2 * ufl.cos(z)])
+    fdim = 1
+    top = dmesh.locate_entities_boundary(msh, fdim, lambda x: np.isclose(x[1], 1.0))
+    ft = dmesh.meshtags(msh, fdim, np.sort(top).astype(np.int32), np.full(len(top), 1, np.int32))
+    ds = ufl.Measure("ds", domain=msh, subdomain_data=ft)
+    a = stokes_axisym(u, p, v, q, r, mu) * ufl.dx
+    L = ufl.dot(f, v) * r * ufl.dx + ufl.dot(t, v) * r * ds(1)
+    V, _ = W.sub(0).collapse()
+    g = fem.Function(V)
+    g.interpolate(lambda x: np.vstack([-x[0] * np.cos(x[1]), 2 * np.sin(x[1])]))
+    dir_f = dmesh.locate_entities_boundary(msh, fdim, lambda x: np.isclose(x[0], 1.0) | np.isclose(x[1], 0.0))
+    axis = dmesh.locate_entities_boundary(msh, fdim, lambda x: np.isclose(x[0], 0.0))
+    bcs = [fem.dirichletbc(g, fem.locate_dofs_topological((W.sub(0), V), fdim, dir_f), W.sub(0)),
+           fem.dirichletbc(0.0, fem.locate_dofs_topological(W.sub(0).sub(0), fdim, axis), W.sub(0).sub(0))]
+    prob = dolfinx.fem.petsc.LinearProblem(a, L, bcs=bcs, petsc_options_prefix="test_mms_",
+                                           petsc_options={"ksp_type": "preonly", "pc_type": "lu",
+                                                          "pc_factor_mat_solver_type": "mumps"})
+    wh = prob.solve()
+    uh = wh.sub(0)
+    err = fem.assemble_scalar(fem.form(ufl.dot(uh - u_ex, uh - u_ex) * r * ufl.dx))
+    nrm = fem.assemble_scalar(fem.form(ufl.dot(u_ex, u_ex) * r * ufl.dx))
+    return math.sqrt(err / nrm)
+
+
+def test_axisymmetric_stokes_manufactured_solution():
+    """The model's weak form (hoop term, cylindrical divergence, r weight) converges at the
+    Taylor-Hood rate h^3 to a flow with u_r != 0; dropping the hoop term would not converge."""
+    e1, e2 = _mms_error(4), _mms_error(8)
+    assert e2 < 1e-4
+    assert math.log2(e1 / e2) > 2.7

@@ -73,6 +73,22 @@ from capillary.geometry import tags
 from capillary.solvers import check_converged
 
 
+def div_cyl(w, r):
+    """Cylindrical divergence of an axisymmetric field w = (w_r, w_z): d_r w_r + w_r / r + d_z w_z."""
+    return w[0].dx(0) + w[0] / r + w[1].dx(1)
+
+
+def stokes_axisym(u, p, v, q, r, mu):
+    """r-weighted integrand of the axisymmetric Stokes form (Eq 1 in (r, z), no swirl)::
+
+        [2 mu (eps(u):eps(v) + u_r v_r / r^2) - p div_c v - q div_c u] r
+
+    eps = symmetric gradient in the (r, z) plane; u_r v_r / r^2 is the hoop (theta theta) strain."""
+    eps = lambda w: ufl.sym(ufl.grad(w))  # noqa: E731
+    return (2 * mu * (ufl.inner(eps(u), eps(v)) + u[0] * v[0] / r**2)
+            - p * div_cyl(v, r) - q * div_cyl(u, r)) * r
+
+
 @dataclass(frozen=True)
 class MeshResolution:
     """Reference mesh of the axisymmetric model (structured, graded).
@@ -256,14 +272,7 @@ class AxisymmetricModel:
         mu = fem.Constant(msh, PETSc.ScalarType(self.phys.mu))
         dPc = fem.Constant(msh, PETSc.ScalarType(self.dP))
 
-        def eps(w):
-            return ufl.sym(ufl.grad(w))
-
-        def div_c(w):
-            return w[0].dx(0) + w[0] / r + w[1].dx(1)
-
-        a_s = (2 * mu * (ufl.inner(eps(u), eps(v)) + u[0] * v[0] / r**2)
-               - p * div_c(v) - q * div_c(u)) * r * dx
+        a_s = stokes_axisym(u, p, v, q, r, mu) * dx
         L_s = dPc * v[1] * r * ds(IN)
         self.a_s = fem.form(a_s)
         self.L_s = fem.form(L_s)
