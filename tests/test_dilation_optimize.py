@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from capillary.dilation.optimize import Objective, contour, optimize, random_starts
+from capillary.dilation.optimize import Objective, contour, contour_grid, optimize, random_starts
 from capillary.dilation.shape import ShapeFamily, extrema_constraints
 
 
@@ -35,12 +35,26 @@ def test_global_maximum_among_local_ones_and_bounds():
     assert abs(mono.R_max_over_R0 - 2.5) < 1e-6 and mono.runs[0].active_bounds
 
 
-def test_random_starts_feasible():
-    fam = ShapeFamily(6, False)
-    P = random_starts(fam, 20, 0.5, 3.0, np.random.default_rng(0))
+def test_random_starts_feasible_and_spread():
+    """Hit-and-run starts: inside the bounds (the channel stays open), and spread over the polytope."""
+    from capillary.dilation.shape import rmax_over_r0, rmin_over_r0
+
+    for fam in (ShapeFamily(2, True), ShapeFamily(6, False)):
+        P = random_starts(fam, 20, 0.5, 3.0, np.random.default_rng(0))
+        G, g = extrema_constraints(fam, 0.5, 3.0)
+        assert P.shape == (20, fam.n_dof)
+        assert np.all(P @ G.T + g > 0)
+        assert min(rmin_over_r0(fam, p) for p in P) > 0.5 - 1e-3
+        assert max(rmax_over_r0(fam, p) for p in P) > 2.0
+        assert len({round(float(v), 6) for v in P[:, 0]}) == 20
+
+
+def test_contour_grid_covers_the_feasible_polygon():
+    fam = ShapeFamily(2, True)
+    P1, P2 = contour_grid(fam, 20, 0.5, 3.0)
     G, g = extrema_constraints(fam, 0.5, 3.0)
-    assert P.shape == (20, 6)
-    assert np.all(P @ G.T + g >= 0)
+    ok = np.array([[np.all(G @ np.array([a, b]) + g >= 0) for a, b in zip(r1, r2)] for r1, r2 in zip(P1, P2)])
+    assert ok.mean() > 0.3  # a box in (p1, p2) would be < 10 % feasible
 
 
 def test_contour_and_cache():
@@ -62,6 +76,8 @@ def test_contour_and_cache():
     ["dilation", "optimize", "--lo", "0"],
     ["dilation", "optimize", "--starts", "0"],
     ["dilation", "sweep", "--n-shapes", "1"],
+    ["dilation", "sweep", "--starts-2dof", "-1"],
+    ["dilation", "sweep", "--variant", "s3", "--villous-thickness", "-5"],
     ["dilation", "sweep", "--rmax-max", "0.9"],
     ["dilation", "sweep", "--u-centre", "-3"],
     ["dilation", "sweep", "--config", "/nonexistent/run.toml"],
@@ -85,3 +101,64 @@ def test_cli_bad_choice_and_out_is_file(tmp_path):
     f.write_text("x")
     assert main(["dilation", "sweep", "--out", str(f)]) == 2
     assert f.read_text() == "x"
+
+
+def test_slsqp_on_the_coarse_model_matches_a_line_search():
+    """SLSQP with finite-difference gradients of real (coarse) forward solves finds the same
+    1-DOF optimum as Brent's method on the same model; the optimum is interior."""
+    from scipy.optimize import minimize_scalar
+
+    from capillary.dilation.model import AxisymmetricModel, MeshResolution
+    from capillary.dilation.shape import RADIUS_DEFINITIONS
+
+    m = AxisymmetricModel(RADIUS_DEFINITIONS["rmin"], res=MeshResolution(nr=6, hz_d=1.6, hz_edge=0.3, hz_u=6.0))
+    n0 = m.solve([0.0]).N
+    obj = Objective(lambda p: m.solve(p).N, n_ref=n0)
+    res = optimize(obj, ShapeFamily(1, True), n_starts=2, seed=0, hi=3.0)
+    br = minimize_scalar(lambda q: -m.solve([q]).N / n0, bounds=(0.5, 2.5), method="bounded",
+                         options={"xatol": 1e-6})
+    assert 0.5 < br.x < 2.5
+    assert abs(res.p[0] - br.x) < 2e-3
+    assert abs(res.value + br.fun) < 1e-7
+    assert res.value > 1.05 and not any(r.active_bounds for r in res.runs)
+
+
+def test_cli_sweep_and_optimize_write_outputs(tmp_path):
+    import json
+
+    from capillary.cli import main
+
+    out = tmp_path / "sweep"
+    assert main(["-q", "dilation", "sweep", "--definition", "rmin", "--n-shapes", "5", "--mesh-scale", "0.5",
+                 "--out", str(out)]) == 0
+    data = json.loads((out / "sweep.json").read_text())
+    assert abs(data["rmin"]["straight"]["N_rel_err"]) < 0.01
+    assert (out / "fig4b_sweep.png").stat().st_size > 1000
+    out2 = tmp_path / "opt"
+    assert main(["-q", "dilation", "optimize", "--definition", "rmin", "--dofs", "1,2", "--starts", "2",
+                 "--contour", "3", "--sweep-shapes", "4", "--mesh-scale", "0.5", "--out", str(out2)]) == 0
+    res = json.loads((out2 / "optimize.json").read_text())
+    assert [o["n_dof"] for o in res["optima"]] == [1, 2]
+    assert res["optima"][1]["value"] >= res["optima"][0]["value"] - 1e-6  # nested families
+    for f in ("fig4b_optima.png", "fig4c_shapes.png", "fig4d_fields_1dof.png", "contour_2dof.png"):
+        assert (out2 / f).stat().st_size > 1000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["opt", "sweep"]  # no staging leftovers
+
+
+@pytest.mark.mpi
+def test_multistart_dealt_over_two_ranks():
+    """The random starts are dealt over the ranks; every rank gets all runs, the same as in serial."""
+    from mpi4py import MPI
+
+    from capillary.dilation.optimize import parallel_map
+
+    comm = MPI.COMM_WORLD
+    assert parallel_map(lambda x: (x, comm.rank), range(5), comm) == [(i, i % comm.size) for i in range(5)]
+    fam = ShapeFamily(2, True)
+    p_star = np.array([1.2, -0.3])
+    f = lambda p: 1.1 - 0.1 * np.sum((p - p_star) ** 2)  # noqa: E731
+    par = optimize(Objective(f), fam, n_starts=6, seed=2, comm=comm)
+    ser = optimize(Objective(f), fam, n_starts=6, seed=2)
+    assert [r.p for r in par.runs] == [r.p for r in ser.runs]
+    assert np.allclose(par.p, p_star, atol=1e-4)
+    assert par.n_solves == ser.n_solves

@@ -1,11 +1,14 @@
 """``capillary dilation sweep|optimize``: the idealised axisymmetric dilation
 study (Eqs 8-10, Fig 4).  Figures as PNG, results as JSON, fields as VTX.
 
-    capillary dilation sweep    --out DIR [--definition rav|rmin|both] [--n-shapes 30]
+    capillary dilation sweep    --out DIR [--definition rav|rmin|both] [--n-shapes 30] [--starts-2dof 10]
     capillary dilation optimize --out DIR [--definition rav] [--dofs 1,2,4,6] [--starts 10]
 
 Outputs are written to a temporary directory beside DIR and moved into DIR
 only when everything succeeded (bad input: a message, exit 2, no files).
+Under ``mpirun -n K`` the shapes of the sweep, the random starts and the
+contour points are dealt over the K ranks (each solves its own small serial
+model); rank 0 writes the outputs.
 """
 
 from __future__ import annotations
@@ -29,7 +32,10 @@ def _common(p):
     p.add_argument("--out", required=True, help="output directory (created; files replaced)")
     p.add_argument("--config", help="TOML run configuration whose [physics] table is used")
     p.add_argument("--variant", choices=("eq8", "s3"), default="eq8",
-                   help="eq8: O2 through the dilated wall only (Eq 8); s3: through the whole wall")
+                   help="eq8: O2 through the dilated wall only (Eq 8); s3: also through the undilated "
+                        "walls, across villous tissue of thickness --villous-thickness (S3 Appendix)")
+    p.add_argument("--villous-thickness", type=float, default=51.0,
+                   help="s3: villous tissue thickness d (um) over the undilated walls; 0: c = c_mat there")
     p.add_argument("--u-centre", type=float, default=300.0,
                    help="centreline speed of the undilated tube that sets dP (um/s)")
     p.add_argument("--mesh-scale", type=float, default=1.0, help="refinement factor of the reference mesh")
@@ -44,7 +50,10 @@ def register(sub) -> None:
     s.add_argument("--definition", choices=("rav", "rmin", "both"), default="both",
                    help="undilated radius: rav (R0 = 4.7, lambda = 31) or rmin (R0 = 2.8, lambda = 23)")
     s.add_argument("--n-shapes", type=int, default=30, help="shapes in the sweep")
-    s.add_argument("--rmax-max", type=float, default=3.0, help="largest R_max / R0 of the sweep")
+    s.add_argument("--rmax-max", type=float, default=4.0, help="largest R_max / R0 of the sweep")
+    s.add_argument("--starts-2dof", type=int, default=0,
+                   help="also run a 2-DOF multistart SLSQP with this many starts per definition and mark "
+                        "its optimum (the stars of Fig 4B); 0: none")
     s.set_defaults(func=run_sweep)
     o = dsub.add_parser("optimize", help="multistart SQP for several DOF, contour map, fields (Fig 4B-D)")
     _common(o)
@@ -53,10 +62,11 @@ def register(sub) -> None:
     o.add_argument("--starts", type=int, default=10, help="random starts per DOF count")
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--lo", type=float, default=0.5, help="lower bound of R/R0 (keeps the channel open)")
-    o.add_argument("--hi", type=float, default=3.0, help="upper bound of R/R0")
+    o.add_argument("--hi", type=float, default=4.0, help="upper bound of R/R0")
     o.add_argument("--asymmetric-from", type=int, default=4,
                    help="DOF counts from this one on use the asymmetric (general) family")
-    o.add_argument("--contour", type=int, default=15, help="contour grid points per axis for 2 DOF (0: none)")
+    o.add_argument("--method", choices=("SLSQP", "trust-constr"), default="SLSQP", help="scipy SQP method")
+    o.add_argument("--contour", type=int, default=25, help="contour grid points per axis for 2 DOF (0: none)")
     o.add_argument("--sweep-shapes", type=int, default=30, help="1-DOF sweep shapes for the global check")
     o.add_argument("--convergence", action="store_true", help="mesh convergence of N at the best optimum")
     o.set_defaults(func=run_optimize)
@@ -76,13 +86,21 @@ def _check_common(args):
     _positive_float("mesh-scale", args.mesh_scale)
     if args.mesh_scale > 6:
         raise ConfigError(f"--mesh-scale: at most 6 (a 2D problem; {args.mesh_scale} is very large)")
+    if not (math.isfinite(args.villous_thickness) and args.villous_thickness >= 0):
+        raise ConfigError(f"--villous-thickness: expected a finite number >= 0, got {args.villous_thickness!r}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
 
 
+def _comm():
+    from mpi4py import MPI
+
+    return MPI.COMM_WORLD
+
+
 class _Staging:
-    """Write into a temporary sibling directory; move into place on success."""
+    """Write into a temporary sibling directory; move into place on success (rank 0)."""
 
     def __init__(self, out: str):
         self.out = Path(out)
@@ -115,33 +133,53 @@ def run_sweep(args) -> int:
     _check_common(args)
     if args.n_shapes < 3:
         raise ConfigError(f"--n-shapes: expected an integer >= 3, got {args.n_shapes}")
+    if args.starts_2dof < 0:
+        raise ConfigError(f"--starts-2dof: expected an integer >= 0, got {args.starts_2dof}")
     _positive_float("rmax-max", args.rmax_max, above=1.0)
     phys = _physics(args)
     from capillary.dilation import figures
     from capillary.dilation.model import MeshResolution
     from capillary.dilation.shape import MEASURED_RMAX, RADIUS_DEFINITIONS
-    from capillary.dilation.study import run_sweep as sweep
+    from capillary.dilation.study import run_optimize as run_opt, run_sweep as sweep
     from capillary.log import get_logger
 
     log = get_logger("dilation")
+    comm = _comm()
     keys = ("rmin", "rav") if args.definition == "both" else (args.definition,)
     res = MeshResolution(scale=args.mesh_scale)
     results = {}
     for k in keys:
-        r = sweep(RADIUS_DEFINITIONS[k], phys, args.n_shapes, args.rmax_max, res, args.variant)
+        r = sweep(RADIUS_DEFINITIONS[k], phys, args.n_shapes, args.rmax_max, res, args.variant, comm=comm,
+                  villous_thickness=args.villous_thickness, u_centre=args.u_centre)
         st = r["straight"]
-        log.info("%s: straight tube Q/Poiseuille - 1 = %.2e, N/Graetz - 1 = %.4f (x* = %.4f); "
+        graetz = (f"N/Graetz - 1 = {st['N_rel_err']:.4f} (x* = {st['x_star']:.4f})" if st["N_rel_err"] is not None
+                  else "Graetz n/a (O2 through gamma_u too)")
+        log.info("%s: straight tube Q/Poiseuille - 1 = %.2e, %s; "
                  "optimum R_max = %.2f um, N/N0 = %.4f (interior: %s); %d shapes in %.1f s",
-                 k, st["Q_rel_err"], st["N_rel_err"], st["x_star"], r["optimum"]["R_max"],
+                 k, st["Q_rel_err"], graetz, r["optimum"]["R_max"],
                  r["optimum"]["ratio"], r["optimum"]["interior"], args.n_shapes, r["time_sweep_s"])
+        if args.starts_2dof:
+            o2, _ = run_opt(RADIUS_DEFINITIONS[k], phys, dofs=(2,), n_starts=args.starts_2dof, hi=args.rmax_max,
+                            res=res, variant=args.variant, comm=comm, villous_thickness=args.villous_thickness,
+                            u_centre=args.u_centre)
+            r["optimum_2dof"] = o2["optima"][0]
+            log.info("%s: 2-DOF optimum R_max = %.2f um, N/N0 = %.4f", k, o2["optima"][0]["R_max"],
+                     o2["optima"][0]["value"])
         results[k] = r
+    if comm.rank != 0:
+        comm.barrier()
+        return 0
     with _Staging(args.out) as tmp:
         _dump(tmp / "sweep.json", results)
         curves = {f"{k}: R0 = {RADIUS_DEFINITIONS[k].R0} um, lambda = {RADIUS_DEFINITIONS[k].lam} um":
                   {"R_max": r["R_max"], "ratio": r["ratio"], "eq15": r["eq15_ratio"]} for k, r in results.items()}
-        marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k} optimum",
-                  "marker": "s"} for k, r in results.items()]
+        marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k}: 1-DOF optimum",
+                  "marker": "s", "color": f"C{i}"} for i, (k, r) in enumerate(results.items())]
+        marks += [{"R_max": r["optimum_2dof"]["R_max"], "ratio": r["optimum_2dof"]["value"],
+                   "label": f"{k}: 2-DOF optimum", "marker": "*", "color": f"C{i}"}
+                  for i, (k, r) in enumerate(results.items()) if "optimum_2dof" in r]
         figures.fig4b(tmp / "fig4b_sweep.png", curves, marks, MEASURED_RMAX)
+    comm.barrier()
     log.info("wrote %s", args.out)
     return 0
 
@@ -171,22 +209,35 @@ def run_optimize(args) -> int:
     from capillary.log import get_logger
 
     log = get_logger("dilation")
+    comm = _comm()
     geom = RADIUS_DEFINITIONS[args.definition]
     res = MeshResolution(scale=args.mesh_scale)
     out, models = opt(geom, phys, dofs, args.starts, args.seed, args.lo, args.hi, res, args.variant,
-                      args.asymmetric_from, args.contour if 2 in dofs else 0, log=log.info)
+                      args.asymmetric_from, args.contour if 2 in dofs else 0, log=log.info, comm=comm,
+                      method=args.method, villous_thickness=args.villous_thickness, u_centre=args.u_centre)
     for o in out["optima"]:
-        log.info("%d DOF: N/N0 = %.5f, R_max = %.3f um, %d solves, %.1f s, distinct maxima %d",
-                 o["n_dof"], o["value"], o["R_max"], o["n_solves"], o["seconds"], o["distinct_maxima"])
+        log.info("%d DOF: N/N0 = %.5f, R_max = %.3f um, asymmetry %.1e, %d solves, %.1f s, distinct maxima %d",
+                 o["n_dof"], o["value"], o["R_max"], o["asymmetry"], o["n_solves"], o["seconds"],
+                 o["distinct_maxima"])
     if args.sweep_shapes:
-        sw = run_sweep(geom, phys, args.sweep_shapes, args.hi, res, args.variant)
+        sw = run_sweep(geom, phys, args.sweep_shapes, args.hi, res, args.variant, comm=comm,
+                       villous_thickness=args.villous_thickness, u_centre=args.u_centre)
         out["sweep_1dof"] = {k: sw[k] for k in ("R_max", "ratio", "eq15_ratio", "optimum", "straight")}
     best = max(out["optima"], key=lambda o: o["value"])
     if args.convergence:
         fam = family_for(best["n_dof"], args.asymmetric_from)
-        out["mesh_convergence"] = mesh_convergence(geom, phys, fam, best["p"], variant=args.variant)
+        out["mesh_convergence"] = mesh_convergence(geom, phys, fam, best["p"], variant=args.variant,
+                                                   villous_thickness=args.villous_thickness)
+    if comm.rank != 0:
+        comm.barrier()
+        return 0
     with _Staging(args.out) as tmp:
-        shapes = [(f"{o['n_dof']} DOF{'' if o['symmetric'] else ' (asymmetric)'}: +{100 * (o['value'] - 1):.2f} %",
+        def tag(o):
+            if o["symmetric"]:
+                return ""
+            return " (asymmetric)" if o["asymmetry"] > 1e-2 else " (asym. family, ~symmetric optimum)"
+
+        shapes = [(f"{o['n_dof']} DOF{tag(o)}: +{100 * (o['value'] - 1):.2f} %, R_max = {o['R_max']:.2f} um",
                    family_for(o["n_dof"], args.asymmetric_from), o["p"]) for o in out["optima"]]
         figures.fig4c(tmp / "fig4c_shapes.png", shapes, geom.lam)
         if "sweep_1dof" in out:
@@ -200,13 +251,24 @@ def run_optimize(args) -> int:
             if "contour" in o:
                 c = o["contour"]
                 vals = np.array([[np.nan if v is None else v for v in row] for row in c["values"]])
-                figures.contour_map(tmp / "contour_2dof.png", np.array(c["p1"]), np.array(c["p2"]), vals,
+                P1, P2 = np.array(c["p1"]), np.array(c["p2"])
+                figures.contour_map(tmp / "contour_2dof.png", P1, P2, vals,
                                     [o["p"]], labels=tuple(f"p({m})" for m in o["modes"]))
+                # the same map in shape coordinates (R/R0 at the midpoint and a quarter of the
+                # dilation: a linear, invertible change of the 2 parameters)
+                Phi = family_for(2, args.asymmetric_from).basis(np.array([np.pi / 2, np.pi / 4]))
+                Q = 1.0 + np.stack([P1, P2], axis=-1) @ Phi.T
+                q_opt = 1.0 + Phi @ np.asarray(o["p"])
+                figures.contour_map(tmp / "contour_2dof_shape.png", Q[..., 0], Q[..., 1], vals, [q_opt],
+                                    labels=("R(lambda/2) / R0", "R(lambda/4) / R0"))
         figures.fig4d(tmp / "fig4d_fields_1dof.png", models[dofs[0]])
+        if best["n_dof"] != dofs[0]:
+            figures.fig4d(tmp / "fig4d_fields_best.png", models[best["n_dof"]])
         vtx = models[best["n_dof"]].write_vtx(tmp / "fields_best")
         out["vtx"] = [str(Path(args.out) / "fields_best" / Path(v).name) for v in vtx]
         if not vtx:
             out["vtx_note"] = "ADIOS2 python bindings not importable: VTX not written"
         _dump(tmp / "optimize.json", out)
+    comm.barrier()
     log.info("wrote %s", args.out)
     return 0

@@ -23,7 +23,9 @@ def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float 
             ax.plot(c["R_max"], 100 * (np.asarray(c["eq15"]) - 1), "-.", color=line.get_color(), alpha=0.6,
                     label=f"{label}: Eq (15)")
     for m in markers or []:
-        ax.plot([m["R_max"]], [100 * (m["ratio"] - 1)], m.get("marker", "s"), ms=8, label=m["label"])
+        kw = {"color": m["color"]} if m.get("color") else {}
+        ax.plot([m["R_max"]], [100 * (m["ratio"] - 1)], m.get("marker", "s"), ms=9 if m.get("marker") == "*" else 7,
+                label=m["label"], ls="none", **kw)
     if measured_rmax:
         ax.axvline(measured_rmax, color="k", lw=0.8, ls=":", label=f"measured R_max = {measured_rmax} um")
     ax.set_xlabel("R_max (um)")
@@ -44,7 +46,7 @@ def fig4c(path, shapes: list, lam: float):
         ax.plot(s, 100 * (1 + fam.basis(th) @ np.asarray(p)), label=label)
     ax.set_xlabel("s = z - z0 (um)")
     ax.set_ylabel("R / R0 (%)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="lower center")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -53,11 +55,21 @@ def fig4c(path, shapes: list, lam: float):
 
 def contour_map(path, p1, p2, values, optima: list | None = None, labels=("p1", "p2")):
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    cs = ax.contourf(p1, p2, 100 * (values - 1), levels=20, cmap="viridis")
-    ax.contour(p1, p2, 100 * (values - 1), levels=20, colors="k", linewidths=0.3)
-    fig.colorbar(cs, label="increase in N (%)")
+    z = np.ma.masked_invalid(100 * (np.asarray(values, float) - 1))
+    zmax, zmin = float(z.max()), float(z.min())
+    if z.count() >= 4 and zmax - zmin > 1e-9:
+        levels = np.linspace(max(zmin, zmax - 20.0), zmax, 25)  # the top 20 % of the range
+        cs = ax.contourf(p1, p2, z, levels=levels, cmap="viridis", extend="min")
+        ax.contour(p1, p2, z, levels=levels, colors="k", linewidths=0.3)
+    else:  # too few feasible grid points for contours: show the points
+        ok = ~np.ma.getmaskarray(z)
+        cs = ax.scatter(np.asarray(p1)[ok], np.asarray(p2)[ok], c=z.compressed(), cmap="viridis")
+    fig.colorbar(cs, label="increase in N over a straight tube (%)")
     for o in optima or []:
-        ax.plot(o[0], o[1], "r*", ms=12)
+        ax.plot(o[0], o[1], "r*", ms=12, label="SQP optimum")
+    if optima:
+        ax.legend(fontsize=8, loc="best")
+    ax.set_title("N over the feasible 2-DOF plane (blank: bounds violated)", fontsize=9)
     ax.set_xlabel(labels[0])
     ax.set_ylabel(labels[1])
     fig.tight_layout()
