@@ -272,11 +272,16 @@ def _cut(mesh, z_planes):
         near = np.abs(v[:, 2] - zp) < snap
         v[near, 2] = zp
     mesh.vertices = v
-    m = mesh.slice_plane([0.0, 0.0, z_planes[0]], [0.0, 0.0, 1.0])
-    if len(z_planes) > 1 and m is not None and len(m.faces):
-        m = m.slice_plane([0.0, 0.0, z_planes[1]], [0.0, 0.0, -1.0])
-    if m is None or len(m.faces) == 0:
-        return None
+    import trimesh
+    from trimesh.intersections import slice_faces_plane
+
+    v, f = mesh.vertices, mesh.faces
+    for k, zp in enumerate(z_planes):  # keep z >= z0, then z <= z1
+        normal = np.array([0.0, 0.0, 1.0 if k == 0 else -1.0])
+        v, f, _ = slice_faces_plane(v, f, normal, np.array([0.0, 0.0, zp]))
+        if len(f) == 0:
+            return None
+    m = trimesh.Trimesh(v, f, process=False)
     m.merge_vertices()
     m.remove_unreferenced_vertices()
     return m
@@ -310,10 +315,44 @@ def _loops(m, z_planes, tol, what):
     return out
 
 
-def _polygon(loop):
-    from shapely.geometry import Polygon
+class _Polygon:
+    """A simple closed polygon in the plane (the xy of a loop on a cut plane):
+    shoelace area and centroid, containment by ``matplotlib.path.Path``."""
 
-    return Polygon(loop[:, :2])
+    def __init__(self, loop):
+        from matplotlib.path import Path as MplPath
+
+        self.xy = np.asarray(loop, float)[:, :2]
+        x, y = self.xy[:, 0], self.xy[:, 1]
+        xs, ys = np.roll(x, -1), np.roll(y, -1)
+        cross = x * ys - xs * y
+        a = 0.5 * float(cross.sum())
+        self.area = abs(a)
+        self.centroid = (float(((x + xs) * cross).sum() / (6 * a)), float(((y + ys) * cross).sum() / (6 * a)))
+        self.path = MplPath(self.xy)
+
+    def contains(self, other: "_Polygon") -> bool:
+        return bool(np.all(self.path.contains_points(other.xy)))
+
+
+def _polygon(loop) -> _Polygon:
+    return _Polygon(loop)
+
+
+def _winding_numbers(mesh, points) -> np.ndarray:
+    """Generalised winding number of the closed surface ``mesh`` at ``points``
+    (1 inside, 0 outside; Van Oosterom-Strackee solid angles), so that no
+    spatial index (rtree) is needed for a few probe points."""
+    tri = np.asarray(mesh.triangles, float)
+    out = []
+    for p in np.atleast_2d(np.asarray(points, float)):
+        a, b, c = (tri[:, k] - p for k in range(3))
+        la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+        num = np.einsum("ij,ij->i", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
+               + np.einsum("ij,ij->i", c, a) * lb)
+        out.append(float(2.0 * np.arctan2(num, den).sum() / (4 * np.pi)))
+    return np.asarray(out)
 
 
 def _mesh_planar_region(loops2d: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -388,7 +427,7 @@ def _add_cap(pieces: _Pieces, loops: list[np.ndarray], loop_ids: list[np.ndarray
 # ------------------------------------------------------------- inlet rule
 
 
-def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach_fraction: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Branch directions of a branched lumen seen from its junction.
 
     ``lumen_mesh``: closed (capped) lumen surface; ``centres``: opening
@@ -435,17 +474,21 @@ def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach_fracti
     total = dist.sum(axis=0)
     j = int(np.argmin(total))
     junction = pts[j]
-    reach = reach_fraction * min(float(np.linalg.norm(pts[k] - junction)) for k in sources)
+    # branch directions just outside the junction: the path points at distance
+    # [r_j, reach * r_j] from it (r_j: distance from the junction to the wall)
+    r_j = float(dt[tuple(ijk[j])])
+    lo, hi = r_j, max(reach * r_j, r_j + 2 * pitch)
     dirs = []
     for k in range(len(sources)):
-        node, target = j, None
+        node, ring = j, []
         while node != sources[k] and node >= 0:
             node = int(pred[k, node])
-            if np.linalg.norm(pts[node] - junction) >= reach:
-                target = pts[node]
+            dist_j = float(np.linalg.norm(pts[node] - junction))
+            if dist_j > hi:
                 break
-        if target is None:
-            target = pts[sources[k]]
+            if dist_j >= lo:
+                ring.append(pts[node])
+        target = np.mean(ring, axis=0) if ring else pts[node]
         v = target - junction
         dirs.append(v / max(np.linalg.norm(v), 1e-300))
     dirs = np.asarray(dirs)
@@ -531,7 +574,7 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
     crossing = _self_intersections(both, justproper=True)
     away = np.all([np.abs(ccut.vertices[:, 2] - zp) > 1e3 * tol for zp in z_planes], axis=0)
     probe = ccut.vertices[np.flatnonzero(away)[:1]] if away.any() else ccut.vertices[:1]
-    if crossing or not bool(vil.contains(probe)[0]):
+    if crossing or not _winding_numbers(vil, probe)[0] > 0.5:
         why = (f"the two surfaces cross ({crossing} intersecting triangles)" if crossing
                else "the capillary surface lies outside the villus surface")
         raise gm.GeometryError(f"the capillary is not inside the villus between the cut plane(s): {why}")
@@ -550,7 +593,7 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
                                        "(the capillary must lie inside the villus)")
             holes[owner[0]].append(c)
             ctr = cp.centroid
-            openings.append(Opening(i, (float(ctr.x), float(ctr.y), zp), float(cp.area), L))
+            openings.append(Opening(i, (ctr[0], ctr[1], zp), float(cp.area), L))
         regions += [(i, k, h) for k, h in holes.items()]
     if len(openings) < 2:
         raise gm.GeometryError(f"found {len(openings)} lumen opening(s) on the cut plane(s); a capillary needs an "
@@ -631,7 +674,7 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
 
 
 def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, size: float = 4.0,
-                    wall_size: float = 1.5, wall_distance: float = 6.0, order: int = 1) -> dict:
+                    wall_size: float = 1.5, wall_distance: float = 6.0, order: int = 1, curvature: int = 30) -> dict:
     """Build, mesh and write ``out_dir/villus.msh`` and ``out_dir/surfaces.json``.
 
     The JSON record holds the transform (input -> model frame and back), the
@@ -646,14 +689,15 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
     planes = [p if isinstance(p, Plane) else Plane(*p) for p in planes]
     with gmsh_session():
         sm = build_surface_model(villus, capillary, planes, inlet)
-        gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"])
+        gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"], curvature=curvature)
         n_tets = gm.generate(order=order)
         out_dir.mkdir(parents=True, exist_ok=True)
         msh = out_dir / "villus.msh"
         tmp = out_dir / "villus.msh.part.msh"
         gm.write_msh(tmp)
     record = _record(sm, planes, inlet, villus, capillary, n_tets,
-                     dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order))
+                     dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order,
+                          curvature=curvature))
     js = out_dir / "surfaces.json"
     jtmp = out_dir / "surfaces.json.part"
     jtmp.write_text(json.dumps(record, indent=2))
@@ -760,7 +804,7 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
             for s in sorted(faces):
                 b = gmsh.model.getBoundingBox(2, s)
                 for zp in built.z_planes:
-                    if abs(b[2] - zp) < 1e-6 and abs(b[5] - zp) < 1e-6:
+                    if abs(b[2] - zp) < 1e-3 and abs(b[5] - zp) < 1e-3:  # OCC boxes are padded
                         dz = -e if abs(zp - zlo) <= abs(zp - zhi) else e
                         out = occ.extrude([(2, s)], 0, 0, dz)
                         tools += [x for x in out if x[0] == 3]
