@@ -132,10 +132,18 @@ class SurfaceModel:
     lumen: list[int]
     tissue: list[int]
     surface_areas: dict[str, float]  #: areas (um^2) of the cut input surfaces, model frame
+    opening_groups: dict[str, int] = field(default_factory=dict)  #: "INLET"/"OUTLET_k" -> index into openings
 
     @property
     def inverse(self) -> np.ndarray:
         return np.linalg.inv(self.transform)
+
+    @property
+    def geometry_transform(self) -> gm.Transform:
+        """The normalisation as the shared :class:`capillary.geometry.model.Transform`
+        (x_model = A x_input + b), the same record the generators carry."""
+        return gm.Transform.from_arrays(self.transform[:3, :3], self.transform[:3, 3],
+                                        "surfaces: rotate and translate so that the cut planes are z = const")
 
 
 # ------------------------------------------------------------------ loading
@@ -552,9 +560,13 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
         for i, zp in enumerate(z_planes):
             if not zmin + tol < zp < zmax - tol:
                 p = planes[i]
+                where = (f"the {what} surface spans [{zmin:.4g}, {zmax:.4g}] um along the normal and the plane "
+                         f"is at {zp:.4g} um")
+                if what == "capillary":
+                    raise gm.GeometryError(f"no lumen opening on cut plane {i + 1} (point {tuple(p.point)}, normal "
+                                           f"{tuple(p.normal)}): the plane misses the capillary surface ({where})")
                 raise gm.GeometryError(f"cut plane {i + 1} (point {tuple(p.point)}, normal {tuple(p.normal)}) misses "
-                                       f"the {what} surface: the surface spans [{zmin:.4g}, {zmax:.4g}] um along the "
-                                       f"normal and the plane is at {zp:.4g} um")
+                                       f"the villus surface ({where})")
     if len(z_planes) == 1 and not vil.bounds[1, 2] > tol:
         raise gm.GeometryError("no villus on the side of the plane its normal points to")
 
@@ -668,9 +680,19 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
     tissue = [geo.addVolume([tissue_loop])]
     geo.synchronize()
     groups = gm.tag_model(lumen, tissue, z_planes, openings[inlet_index].centre, tol=1e3 * tol)
-    # order the openings as tag_model numbered them (inlet, then OUTLET_1, ...)
+    # which opening each of INLET, OUTLET_k is (tag_model numbers the outlets
+    # by distance from the inlet; match its surfaces to the cut loops by centre)
+    centres = np.array([o.centre for o in openings])
+    opening_groups = {}
+    for name, ents in groups.items():
+        if name == "INLET" or name.startswith("OUTLET_"):
+            c = gm._discrete_centre(ents[0])
+            opening_groups[name] = int(np.argmin(np.linalg.norm(centres - c, axis=1)))
+    if opening_groups.get("INLET") != inlet_index or len(set(opening_groups.values())) != len(openings):
+        raise gm.GeometryError("internal: the tagged openings do not match the cut loops")
     areas = {"villus_wall": float(vcut.area), "capillary_wall": float(ccut.area)}
-    return SurfaceModel(T, z_planes, openings, inlet_index, rule, scores, groups, lumen, tissue, areas)
+    return SurfaceModel(T, z_planes, openings, inlet_index, rule, scores, groups, lumen, tissue, areas,
+                        opening_groups)
 
 
 def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, size: float = 4.0,
@@ -685,34 +707,59 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
     """
     from capillary.geometry.villi import gmsh_session
 
+    check_mesh_sizes(size, wall_size, wall_distance, order, curvature)
+    if inlet is not None:
+        inlet = tuple(float(x) for x in inlet)
+        if len(inlet) != 3 or not all(math.isfinite(x) for x in inlet):
+            raise gm.GeometryError(f"the inlet point must be 3 finite numbers (um), got {inlet!r}")
     out_dir = Path(out_dir)
     planes = [p if isinstance(p, Plane) else Plane(*p) for p in planes]
-    with gmsh_session():
-        sm = build_surface_model(villus, capillary, planes, inlet)
-        gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"], curvature=curvature)
-        n_tets = gm.generate(order=order)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        msh = out_dir / "villus.msh"
-        tmp = out_dir / "villus.msh.part.msh"
-        gm.write_msh(tmp)
-    record = _record(sm, planes, inlet, villus, capillary, n_tets,
-                     dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order,
-                          curvature=curvature))
-    js = out_dir / "surfaces.json"
-    jtmp = out_dir / "surfaces.json.part"
-    jtmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(msh)
-    jtmp.replace(js)
+    created = not out_dir.exists()
+    msh, tmp = out_dir / "villus.msh", out_dir / "villus.msh.part.msh"
+    js, jtmp = out_dir / "surfaces.json", out_dir / "surfaces.json.part"
+    try:
+        with gmsh_session():
+            sm = build_surface_model(villus, capillary, planes, inlet)
+            r_min = min(math.sqrt(o.area / math.pi) for o in sm.openings)
+            if not wall_size < r_min:
+                raise gm.GeometryError(f"degenerate mesh size: wall_size {wall_size:g} um is not smaller than the "
+                                       f"radius of the smallest lumen opening ({r_min:.3g} um); the lumen would be "
+                                       "about one element across")
+            gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"], curvature=curvature)
+            n_tets = gm.generate(order=order)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            gm.write_msh(tmp)
+        record = _record(sm, planes, inlet, villus, capillary, n_tets,
+                         dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order,
+                              curvature=curvature))
+        jtmp.write_text(json.dumps(record, indent=2))
+        tmp.replace(msh)
+        jtmp.replace(js)
+    except BaseException:
+        for f in (tmp, jtmp):
+            f.unlink(missing_ok=True)
+        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
     return record
+
+
+def check_mesh_sizes(size, wall_size, wall_distance, order=1, curvature=30) -> None:
+    """Reject a degenerate mesh size before any work: every size a finite
+    number > 0 (um), ``order`` 1 or 2, ``curvature`` an integer >= 0."""
+    for name, v in (("size", size), ("wall_size", wall_size), ("wall_distance", wall_distance)):
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise gm.GeometryError(f"degenerate mesh size: {name} must be a finite number > 0 (um), got {v!r}")
+    if order not in (1, 2):
+        raise gm.GeometryError(f"mesh order must be 1 or 2, got {order!r}")
+    if isinstance(curvature, bool) or not isinstance(curvature, int) or curvature < 0:
+        raise gm.GeometryError(f"mesh curvature must be an integer >= 0 (elements per 2 pi), got {curvature!r}")
 
 
 def _record(sm: SurfaceModel, planes, inlet, villus, capillary, n_tets, mesh) -> dict:
     inv = sm.inverse
     ops = []
-    inlet_c = np.asarray(sm.openings[sm.inlet_index].centre)
-    rest = [k for k in range(len(sm.openings)) if k != sm.inlet_index]
-    rest.sort(key=lambda k: float(np.linalg.norm(np.asarray(sm.openings[k].centre) - inlet_c)))
-    for name, k in [("INLET", sm.inlet_index)] + [(tags.outlet_name(j), k) for j, k in enumerate(rest, start=1)]:
+    for name, k in sorted(sm.opening_groups.items(), key=lambda kv: tags.name_to_id(kv[0])):
         o = sm.openings[k]
         ops.append({"group": name, "id": tags.name_to_id(name), "plane": o.plane + 1,
                     "centre_model": list(o.centre), "centre_input": transform_point(inv, o.centre).tolist(),
@@ -726,6 +773,7 @@ def _record(sm: SurfaceModel, planes, inlet, villus, capillary, n_tets, mesh) ->
         "transform": sm.transform.tolist(),
         "transform_doc": "x_model = T @ [x_input, 1]; x_input = inverse @ [x_model, 1]",
         "inverse": inv.tolist(),
+        "geometry_transform": sm.geometry_transform.to_dict(),
         "inlet_input": None if inlet is None else list(map(float, inlet)),
         "inlet_rule": sm.inlet_rule,
         "branching_angles_deg": sm.inlet_scores,
@@ -777,13 +825,11 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
 
     if kind not in villi.GENERATORS:
         raise gm.GeometryError(f"unknown generator {kind!r}; choose one of {', '.join(villi.GENERATORS)}")
-    pcls, builder = villi.GENERATORS[kind]
-    params = params or pcls()
+    params = params or villi.GENERATORS[kind][0]()
     info = {}
     for what, path in (("villus", villus_path), ("capillary", capillary_path)):
         with villi.gmsh_session():
-            gmsh.model.add(f"export-{what}")
-            built = builder(params, seed)
+            built, _ = villi.build_model(kind, params, seed)  # exact CAD values of every group
             occ = gmsh.model.occ
             vols = built.lumen if what == "capillary" else built.lumen + built.tissue
             e = extend if what == "villus" else 0.5 * extend
