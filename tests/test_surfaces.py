@@ -26,6 +26,9 @@ from capillary.geometry.model import GeometryError
 trimesh = pytest.importorskip("trimesh")
 
 SIZES = dict(size=4.0, wall_size=1.0, wall_distance=6.0)
+#: element sizes of the exported STL surfaces (villus, capillary), um
+EXPORT = dict(size=1.5, capillary_size=0.5)
+KINDS = ("straight", "branched")
 
 
 def on_root(comm, fn, *args, **kwargs):
@@ -43,55 +46,83 @@ def on_root(comm, fn, *args, **kwargs):
 
 
 def measures(path, comm):
-    """Volume of every cell tag and area of every facet tag (WALL over dS)."""
+    """Volume of every cell tag, area of every facet tag (WALL over dS) and
+    the centroid of every opening (INLET, OUTLET_k), on the DOLFINx mesh."""
+    import ufl
+    from dolfinx import fem
+
     vm = cm.load_msh(path, comm)
     out = {"LUMEN": cm.volume(vm.mesh, vm.cell_tags, tags.LUMEN),
            "TISSUE": cm.volume(vm.mesh, vm.cell_tags, tags.TISSUE),
            "WALL": cm.area(vm.mesh, vm.facet_tags, tags.WALL, interior=True)}
+    centres = {}
+    ds = ufl.Measure("ds", domain=vm.mesh, subdomain_data=vm.facet_tags)
+    x = ufl.SpatialCoordinate(vm.mesh)
     for t in (tags.INLET, tags.VILLUS, tags.CUT) + vm.outlet_ids():
-        out[tags.facet_name(t)] = cm.area(vm.mesh, vm.facet_tags, t)
-    return out
+        name = tags.facet_name(t)
+        out[name] = cm.area(vm.mesh, vm.facet_tags, t)
+        if t == tags.INLET or tags.is_outlet(t):
+            centres[name] = np.array([comm.allreduce(fem.assemble_scalar(fem.form(x[i] * ds(t))), op=MPI.SUM)
+                                      for i in range(3)]) / out[name]
+    return out, centres
 
 
-def compare(a: dict, b: dict, rtol: float):
+def rel_errors(a: dict, b: dict) -> dict:
     assert set(a) == set(b), (sorted(a), sorted(b))
-    rel = {k: abs(a[k] - b[k]) / abs(b[k]) for k in b}
-    bad = {k: v for k, v in rel.items() if v > rtol}
-    assert not bad, f"relative differences above {rtol}: {bad}; surfaces {a}; generator {b}"
-    return rel
+    return {k: (a[k] - b[k]) / b[k] for k in b}
+
+
+def _table(kind, what, rel):
+    print(f"{kind} vs {what}: " + ", ".join(f"{k} {100 * r:+.2f} %" for k, r in sorted(rel.items())))
 
 
 # ------------------------------------------------------------------ fixtures
 
-#: tag -> key of the generator's exact values (BuiltVillus.exact)
-EXACT_KEYS = {"LUMEN": "lumen_volume", "TISSUE": "tissue_volume", "WALL": "wall_area", "VILLUS": "villus_area",
-              "INLET": "inlet_area", "OUTLET_1": "outlet_area", "CUT": "cut_area"}
+#: tag -> key of the generator's exact values (BuiltVillus.exact, CAD masses)
+def exact_of(exact: dict, names) -> dict:
+    return {n: exact[f"cad_{n}"] for n in names}
+
+
+_CACHE: dict = {}
+
+
+def _round_trip(kind, shared_tmp, comm):
+    """A generated villus exported as two STL files, fed back through the
+    surface path with the generator's planes and inlet point (the CLI for
+    ``straight``, :func:`surfaces_to_msh` for ``branched``), and the
+    generator's own mesh at the same sizes.  Returns (kind, info, record,
+    (measures, centres) of the surface path, (measures, centres) of the
+    generator mesh, STL paths).  Built once per kind."""
+    if kind in _CACHE:
+        return _CACHE[kind]
+    d = shared_tmp / kind
+    v, c = d / "villus.stl", d / "capillary.stl"
+    info = on_root(comm, su.export_generated, kind, v, c, **EXPORT)
+    gen = d / "generated.msh"
+    on_root(comm, villi.generate_msh, kind, gen, **SIZES)
+    out = d / "rt"
+    if kind == "straight":
+        argv = ["surfaces", str(v), str(c), "--out", str(out), "--inlet", ",".join(map(str, info["inlet_point"])),
+                "--size", str(SIZES["size"]), "--wall-size", str(SIZES["wall_size"]),
+                "--wall-distance", str(SIZES["wall_distance"])]
+        for z in info["z_planes"]:
+            argv += ["--plane", f"0,0,{z},0,0,1"]
+        assert main(argv) == 0
+        rec = json.loads((out / "surfaces.json").read_text())
+    else:
+        rec = on_root(comm, su.surfaces_to_msh, v, c, _planes(info), out, inlet=info["inlet_point"], **SIZES)
+    _CACHE[kind] = (kind, info, rec, measures(out / "villus.msh", comm), measures(gen, comm), (v, c))
+    return _CACHE[kind]
+
+
+@pytest.fixture(scope="module", params=KINDS)
+def round_trip(request, shared_tmp, comm):
+    return _round_trip(request.param, shared_tmp, comm)
 
 
 @pytest.fixture(scope="module")
 def straight(shared_tmp, comm):
-    """The straight villus exported as two STL files, and its generator mesh."""
-    d = shared_tmp / "straight"
-    v, c = d / "villus.stl", d / "capillary.stl"
-    info = on_root(comm, su.export_generated, "straight", v, c, size=1.0, capillary_size=0.5)
-    gen = d / "generated.msh"
-    on_root(comm, villi.generate_msh, "straight", gen, **SIZES)
-    return v, c, info, measures(gen, comm)
-
-
-@pytest.fixture(scope="module")
-def straight_rt(straight, shared_tmp, comm):
-    """The exported STL files fed back through the CLI (planes z = 0, L; inlet (0, 0, 0))."""
-    v, c, info, gen = straight
-    out = shared_tmp / "rt-straight"
-    argv = ["surfaces", str(v), str(c), "--out", str(out), "--inlet", "0,0,0",
-            "--size", str(SIZES["size"]), "--wall-size", str(SIZES["wall_size"]),
-            "--wall-distance", str(SIZES["wall_distance"])]
-    for z in info["z_planes"]:
-        argv += ["--plane", f"0,0,{z},0,0,1"]
-    assert main(argv) == 0
-    rec = json.loads((out / "surfaces.json").read_text())
-    return rec, measures(out / "villus.msh", comm)
+    return _round_trip("straight", shared_tmp, comm)
 
 
 def _planes(info):
@@ -101,59 +132,60 @@ def _planes(info):
 # --------------------------------------------------------------- round trips
 
 
-def test_straight_round_trip_record(straight, straight_rt):
-    info = straight[2]
-    rec, mine = straight_rt
+def test_round_trip_same_tags(round_trip):
+    """The same physical groups as the generator's mesh, each opening at the
+    same place (centroids within 0.1 um), and the record maps them back."""
+    kind, info, rec, (mine, mc), (gen, gc), _ = round_trip
+    assert set(mine) == set(gen), (sorted(mine), sorted(gen))
+    assert set(mc) == set(gc) and "INLET" in mc and "OUTLET_1" in mc
+    assert len(gc) == (2 if kind == "straight" else 3)
+    for name in gc:
+        assert np.linalg.norm(mc[name] - gc[name]) < 0.1, (name, mc[name], gc[name])
     assert rec["inlet_rule"] == "point"
-    assert [o["group"] for o in rec["openings"]] == ["INLET", "OUTLET_1"]
-    np.testing.assert_allclose(rec["openings"][0]["centre_input"], [0, 0, 0], atol=1e-6)
-    np.testing.assert_allclose(rec["openings"][1]["centre_input"], [0, 0, info["z_planes"][1]], atol=1e-6)
+    assert [o["group"] for o in rec["openings"]] == sorted(mc, key=tags.name_to_id)
+    for o in rec["openings"]:
+        # identity transform here: model frame = input frame = generator frame
+        np.testing.assert_allclose(o["centre_input"], mc[o["group"]], atol=0.1)
     np.testing.assert_allclose(rec["transform"], np.eye(4), atol=1e-12)
-    assert set(mine) == set(EXACT_KEYS), sorted(mine)  # the same tags as the generator's mesh
-    assert set(mine) == set(straight[3])
+    assert rec["geometry_transform"]["matrix"] == np.eye(3).tolist()
 
 
-@pytest.mark.parametrize("tag", sorted(EXACT_KEYS))
-def test_straight_round_trip_vs_exact(straight, straight_rt, tag):
-    """Every tag of the surface-path mesh within 1 % of the exact cylinder values."""
-    exact = straight[2]["exact"][EXACT_KEYS[tag]]
-    mine = straight_rt[1][tag]
-    print(f"{tag}: surfaces {mine:.6g}, exact {exact:.6g}, rel {abs(mine - exact) / exact:.2e}")
-    assert abs(mine - exact) <= 0.01 * exact
+def test_round_trip_vs_generator_mesh(round_trip):
+    """Every tag's volume/area within 1 % of the generator's mesh (same sizes)."""
+    kind, _, _, (mine, _), (gen, _), _ = round_trip
+    rel = rel_errors(mine, gen)
+    _table(kind, "generator mesh", rel)
+    bad = {k: r for k, r in rel.items() if abs(r) > 0.01}
+    assert not bad, f"above 1 %: {bad}"
 
 
-# the generator's own mesh under-resolves its inlet circle (3.3 % below pi R0^2 at
-# wall_size 1.0, while its outlet is 0.6 % below): a villi.py meshing issue, not
-# the round trip's; strict, so this flags as soon as it is fixed
-_GEN_INLET = pytest.mark.xfail(strict=True, reason="generator mesh: INLET area 3.3 % below exact (villi.py)")
+def test_round_trip_vs_exact(round_trip):
+    """Every tag's volume/area within 1 % of the generator's exact (CAD) value."""
+    kind, info, _, (mine, _), _, _ = round_trip
+    rel = rel_errors(mine, exact_of(info["exact"], mine))
+    _table(kind, "exact CAD", rel)
+    bad = {k: r for k, r in rel.items() if abs(r) > 0.01}
+    assert not bad, f"above 1 %: {bad}"
 
 
-@pytest.mark.parametrize("tag", [pytest.param(t, marks=_GEN_INLET) if t == "INLET" else t
-                                 for t in sorted(EXACT_KEYS)])
-def test_straight_round_trip_vs_generator_mesh(straight, straight_rt, tag):
-    """Every tag of the surface-path mesh within 1 % of the generator's mesh (same sizes)."""
-    gen = straight[3][tag]
-    mine = straight_rt[1][tag]
-    print(f"{tag}: surfaces {mine:.6g}, generator mesh {gen:.6g}, rel {abs(mine - gen) / gen:.2e}")
-    assert abs(mine - gen) <= 0.01 * gen
-
-
-def test_rotated_round_trip_transform_maps_back(straight, straight_rt, shared_tmp, comm):
-    """A rigid motion of the input is undone by the recorded transform: the
-    volumes and areas of every tag match the unrotated run, and the inverse
-    transform maps the mesh's wall nodes back onto the input capillary."""
-    v, c, info, gen = straight
+def test_rotated_round_trip_transform_maps_back(straight, shared_tmp, comm):
+    """A rigid motion Q of the input is undone by the recorded transform T:
+    T Q is a turn about z (planes normal to z, inlet at the origin), the
+    volumes and areas of every tag match the unrotated run within 1 %, and
+    the inverse transform maps the mesh's WALL nodes back onto the input
+    capillary: Q^-1 of them lies on the cylinder r = R0, 0 <= z <= L (up to
+    the STL's faceting, sagitta h^2 / (8 R0) = 6e-3 um)."""
+    kind, info, rec0, (mine0, _), _, (v, c) = straight
     d = shared_tmp / "rotated"
-    rng = np.random.default_rng(7)
     from scipy.spatial.transform import Rotation
 
     Q = np.eye(4)
     Q[:3, :3] = Rotation.random(random_state=3).as_matrix()
-    Q[:3, 3] = rng.uniform(-50, 50, 3)
+    Q[:3, 3] = np.random.default_rng(7).uniform(-50, 50, 3)
 
     def prepare():
         d.mkdir(parents=True, exist_ok=True)
-        for src, dst in ((v, d / "villus.stl"), (c, d / "capillary.stl")):
+        for src, dst in ((v, d / "villus.stl"), (c, d / "capillary.ply")):  # PLY: the other reader
             m = trimesh.load(str(src), force="mesh")
             m.apply_transform(Q)
             m.export(str(dst))
@@ -161,7 +193,7 @@ def test_rotated_round_trip_transform_maps_back(straight, straight_rt, shared_tm
     on_root(comm, prepare)
     planes = [su.Plane(tuple(su.transform_point(Q, p.point)), tuple(Q[:3, :3] @ p.normal)) for p in _planes(info)]
     inlet = tuple(su.transform_point(Q, info["inlet_point"]))
-    rec = on_root(comm, su.surfaces_to_msh, d / "villus.stl", d / "capillary.stl", planes, d / "out",
+    rec = on_root(comm, su.surfaces_to_msh, d / "villus.stl", d / "capillary.ply", planes, d / "out",
                   inlet=inlet, **SIZES)
     T = np.asarray(rec["transform"])
     M = T @ Q  # generator frame -> model frame: at most a turn about z
@@ -169,26 +201,33 @@ def test_rotated_round_trip_transform_maps_back(straight, straight_rt, shared_tm
     np.testing.assert_allclose(M[:3, 2], [0, 0, 1], atol=1e-9)
     np.testing.assert_allclose(M[:3, 3], 0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(rec["inverse"]) @ T, np.eye(4), atol=1e-12)
+    gt = rec["geometry_transform"]
+    np.testing.assert_allclose(np.asarray(gt["matrix"]), T[:3, :3], atol=1e-15)
+    np.testing.assert_allclose(gt["offset"], T[:3, 3], atol=1e-12)
+    assert rec["z_planes_model"] == pytest.approx([0.0, 100.0], abs=1e-9)
     np.testing.assert_allclose(rec["openings"][0]["centre_input"], inlet, atol=1e-6)
 
-    def wall_nodes_back_on_input():
+    def wall_nodes_in_generator_frame():
         import meshio
 
         m = meshio.read(str(d / "out" / "villus.msh"))
         tri = np.vstack([b.data for b in m.cells if b.type == "triangle"])
         phys = np.concatenate([m.cell_data["gmsh:physical"][i] for i, b in enumerate(m.cells) if b.type == "triangle"])
         nodes = np.unique(tri[phys == tags.WALL])
-        xyz = (np.c_[m.points[nodes], np.ones(len(nodes))] @ np.asarray(rec["inverse"]).T)[:, :3]
-        cap = trimesh.load(str(d / "capillary.stl"), force="mesh")
-        _, dist, _ = trimesh.proximity.closest_point(cap, xyz[:: max(1, len(xyz) // 300)])
-        return float(dist.max())
+        back = np.c_[m.points[nodes], np.ones(len(nodes))] @ np.asarray(rec["inverse"]).T  # input frame
+        return (back @ np.linalg.inv(Q).T)[:, :3]  # generator frame
 
-    dmax = on_root(comm, wall_nodes_back_on_input)
-    print(f"rotated: max distance of mapped-back wall nodes to the input capillary surface {dmax:.2e} um")
-    assert dmax < 1e-6
-    mine = measures(d / "out" / "villus.msh", comm)
-    rel = compare(mine, straight_rt[1], 0.01)
-    print("rotated vs unrotated, relative differences:", {k: f"{r:.2e}" for k, r in rel.items()})
+    xyz = on_root(comm, wall_nodes_in_generator_frame)
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    R0, L = villi.StraightParams().radius, villi.StraightParams().length
+    print(f"rotated: mapped-back WALL nodes: |r - R0| <= {np.abs(r - R0).max():.2e} um, "
+          f"z in [{xyz[:, 2].min():.2e}, {xyz[:, 2].max():.6g}]")
+    assert np.abs(r - R0).max() < 0.01
+    assert xyz[:, 2].min() > -1e-6 and xyz[:, 2].max() < L + 1e-6
+    mine, _ = measures(d / "out" / "villus.msh", comm)
+    rel = rel_errors(mine, mine0)
+    _table("rotated straight", "unrotated", rel)
+    assert max(abs(x) for x in rel.values()) < 0.01, rel
 
 
 # --------------------------------------------------------------- inlet rule
@@ -260,10 +299,29 @@ def test_inlet_rule_explicit_point_and_two_openings():
     assert su.choose_inlet(ops[::-1])[:2] == (1, "deterministic")
 
 
+# --------------------------------------------------------------- input formats
+
+
+def test_obj_and_ply_read_like_stl(tmp_path):
+    """The same closed surface read from STL, OBJ and PLY (trimesh) and from
+    a meshio-only format (VTU): same triangles, same volume."""
+    import meshio
+
+    m = trimesh.creation.cylinder(radius=5, segment=[[0, 0, -5], [0, 0, 105]], sections=32)
+    vols = {}
+    for ext in ("stl", "obj", "ply"):
+        m.export(str(tmp_path / f"c.{ext}"))
+        vols[ext] = su.load_surface(tmp_path / f"c.{ext}", "capillary").volume
+    meshio.write(str(tmp_path / "c.vtu"), meshio.Mesh(m.vertices, [("triangle", m.faces)]))
+    vols["vtu"] = su.load_surface(tmp_path / "c.vtu", "capillary").volume
+    assert vols == pytest.approx({k: m.volume for k in vols}, rel=1e-6)
+
+
 # --------------------------------------------------------------- bad input
 
 
 def _cyl(path, r, z0, z1, x=0.0, sections=48):
+    """A closed faceted cylinder (trimesh: two rings of long triangles)."""
     m = trimesh.creation.cylinder(radius=r, segment=[[x, 0, z0], [x, 0, z1]], sections=sections)
     m.export(str(path))
     return path
@@ -271,18 +329,35 @@ def _cyl(path, r, z0, z1, x=0.0, sections=48):
 
 @pytest.fixture
 def good(tmp_path):
+    """Villus r = 15, capillary r = 5 through both planes z = 0 and z = 100
+    (faceted trimesh cylinders: the bad cases fail before any meshing)."""
     return _cyl(tmp_path / "villus.stl", 15, -10, 110), _cyl(tmp_path / "capillary.stl", 5, -5, 105)
 
 
 TWO = [su.Plane((0, 0, 0), (0, 0, 1)), su.Plane((0, 0, 100), (0, 0, 1))]
 
 
-def _expect(tmp_path, villus, capillary, planes, match):
+def _expect(tmp_path, villus, capillary, planes, match, **kw):
+    """The surface path raises GeometryError matching ``match`` and leaves
+    no output (not even the output directory)."""
     out = tmp_path / "out"
+    kw.setdefault("inlet", (0, 0, 0))
     with pytest.raises(GeometryError, match=match) as info:
-        su.surfaces_to_msh(villus, capillary, planes, out, inlet=(0, 0, 0))
-    assert not out.exists() or not any(out.iterdir()), "bad input must leave no output files"
+        su.surfaces_to_msh(villus, capillary, planes, out, **kw)
+    assert not out.exists(), f"bad input left output: {list(out.iterdir())}"
+    print("message:", info.value)
     return str(info.value)
+
+
+def test_good_input_passes(good):
+    """The reference for the bad cases below: the same surfaces and planes
+    build a tagged model (the meshing of the path is tested by the round
+    trips), with the cut loops of the 48-gon capillary as the openings."""
+    with villi.gmsh_session():
+        sm = su.build_surface_model(*good, TWO, inlet=(0, 0, 0))
+    assert {"LUMEN", "TISSUE", "WALL", "VILLUS", "CUT", "INLET", "OUTLET_1"} == set(sm.groups)
+    assert sm.opening_groups == {"INLET": 0, "OUTLET_1": 1}
+    assert [o.area for o in sm.openings] == pytest.approx([24 * 25 * math.sin(2 * math.pi / 48)] * 2, rel=1e-9)
 
 
 def test_bad_not_closed(tmp_path, good):
@@ -313,12 +388,14 @@ def test_bad_capillary_not_inside(tmp_path, good):
 def test_bad_plane_misses_a_surface(tmp_path, good):
     planes = [su.Plane((0, 0, 0), (0, 0, 1)), su.Plane((0, 0, 500), (0, 0, 1))]
     _expect(tmp_path, good[0], good[1], planes, r"cut plane 2 .* misses the villus surface")
-    short = _cyl(tmp_path / "short.stl", 5, 20, 80)  # inside, but no plane reaches it
-    _expect(tmp_path, good[0], short, TWO, r"cut plane 1 .* misses the capillary surface")
 
 
-def test_bad_fewer_than_two_openings(tmp_path, good):
-    blind = _cyl(tmp_path / "blind.stl", 5, -5, 60)  # crosses z = 0 only: one opening
+def test_bad_no_opening_on_a_plane(tmp_path, good):
+    # inside the villus, but plane 1 (z = 0) does not reach it: no opening there
+    short = _cyl(tmp_path / "short.stl", 5, 20, 105)
+    _expect(tmp_path, good[0], short, TWO, r"no lumen opening on cut plane 1 .* misses the capillary surface")
+    # a blind-ending capillary: one opening only
+    blind = _cyl(tmp_path / "blind.stl", 5, -5, 60)
     _expect(tmp_path, good[0], blind, [TWO[0]], r"found 1 lumen opening\(s\)")
 
 
@@ -327,7 +404,7 @@ def test_bad_planes_not_parallel(tmp_path, good):
     _expect(tmp_path, good[0], good[1], planes, r"not parallel \(angle 5.7\d* deg")
 
 
-def test_bad_degenerate_size(tmp_path, good):
+def test_bad_degenerate_geometry_size(tmp_path, good):
     flat = trimesh.creation.box(bounds=[[-15, -15, -10], [15, 15, -10 + 1e-9]])
     flat.export(str(tmp_path / "flat.stl"))
     _expect(tmp_path, tmp_path / "flat.stl", good[1], TWO, r"degenerate size")
@@ -335,15 +412,32 @@ def test_bad_degenerate_size(tmp_path, good):
     _expect(tmp_path, good[0], good[1], planes, r"degenerate size: the two cut planes coincide")
 
 
-def test_cli_bad_input_exit_code_and_no_files(tmp_path, good, comm):
+@pytest.mark.parametrize("sizes, match", [
+    (dict(size=0.0), r"degenerate mesh size: size must be a finite number > 0"),
+    (dict(wall_size=float("nan")), r"degenerate mesh size: wall_size must be a finite number > 0"),
+    (dict(wall_distance=-1.0), r"degenerate mesh size: wall_distance must be a finite number > 0"),
+    (dict(wall_size=6.0, size=8.0), r"degenerate mesh size: wall_size 6 um is not smaller than the radius of the "
+                                    r"smallest lumen opening \(4\.9\d um\)"),
+])
+def test_bad_degenerate_mesh_size(tmp_path, good, sizes, match):
+    _expect(tmp_path, good[0], good[1], TWO, match, **sizes)
+
+
+def test_cli_bad_input_exit_code_and_no_files(tmp_path, good, comm, capsys):
     if comm.size > 1:
         pytest.skip("tmp_path differs between ranks")
-    missing = tmp_path / "nope.stl"
     out = tmp_path / "cli-out"
-    assert main(["surfaces", str(missing), str(good[1]), "--plane", "0,0,0,0,0,1", "--out", str(out)]) \
-        == EXIT_USER_ERROR
-    assert main(["surfaces", str(good[0]), str(good[1]), "--plane", "0,0,0,0,0,1,2", "--out", str(out)]) \
-        == EXIT_USER_ERROR
-    assert main(["surfaces", str(good[0]), str(good[1]), "--plane", "0,0,0,0,0,1",
-                 "--plane", "0,0,100,1,0,0", "--out", str(out)]) == EXIT_USER_ERROR
-    assert not out.exists() or not any(out.iterdir())
+    base = ["surfaces", str(good[0]), str(good[1]), "--out", str(out)]
+    cases = [
+        (["surfaces", str(tmp_path / "nope.stl"), str(good[1]), "--plane", "0,0,0,0,0,1", "--out", str(out)],
+         "villus surface file not found"),
+        (base + ["--plane", "0,0,0,0,0,1,2"], "a plane is 6 numbers"),
+        (base + ["--plane", "0,0,0,0,0,1", "--plane", "0,0,100,1,0,0"], "not parallel"),
+        (base + ["--plane", "0,0,0,0,0,1", "--plane", "0,0,100,0,0,1", "--size", "0"], "degenerate mesh size"),
+        (base + ["--plane", "0,0,0,0,0,1", "--inlet", "1,2"], "--inlet takes 3 numbers"),
+    ]
+    for argv, msg in cases:
+        assert main(argv) == EXIT_USER_ERROR, argv
+        err = capsys.readouterr()
+        assert msg in err.err + err.out, (msg, err)
+        assert not out.exists()

@@ -1,7 +1,7 @@
 """``capillary surfaces``: user surfaces (villus + capillary) -> tagged villus mesh.
 
     capillary surfaces VILLUS.stl CAPILLARY.stl --plane PX,PY,PZ,NX,NY,NZ [--plane ...]
-                       [--inlet X,Y,Z] --out DIR [--size H --wall-size H --wall-distance D --order 1]
+                       [--inlet X,Y,Z] --out DIR [--size H --wall-size H --wall-distance D --curvature N --order 1]
 
 writes ``DIR/villus.msh`` (physical groups of :mod:`capillary.geometry.tags`)
 and ``DIR/surfaces.json`` (the normalising transform and its inverse, the
@@ -42,7 +42,8 @@ def run(args) -> int:
         try:
             result = surfaces.surfaces_to_msh(args.villus, args.capillary, planes, args.out, inlet=inlet,
                                               size=args.size, wall_size=args.wall_size,
-                                              wall_distance=args.wall_distance, order=args.order)
+                                              wall_distance=args.wall_distance, order=args.order,
+                                              curvature=args.curvature)
         except (GeometryError, FileNotFoundError) as exc:
             error = (type(exc).__name__, str(exc))
     error = comm.bcast(error, root=0)
@@ -67,8 +68,10 @@ def register(sub) -> None:
                    help="a point nearest to the inlet opening (default: the branching-angle rule)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (villus.msh, surfaces.json)")
     p.add_argument("--size", type=float, default=4.0, help="global element size (um) [4]")
-    p.add_argument("--wall-size", type=float, default=1.5, help="element size on the capillary wall (um) [1.5]")
+    p.add_argument("--wall-size", type=float, default=1.0, help="element size on the capillary wall (um) [1]")
     p.add_argument("--wall-distance", type=float, default=6.0,
                    help="distance over which the size grows from wall-size to size (um) [6]")
+    p.add_argument("--curvature", type=int, default=30,
+                   help="elements per 2 pi on curved surfaces (bounds the faceting error; 0: off) [30]")
     p.add_argument("--order", type=int, default=1, choices=(1, 2), help="geometry order [1]")
     p.set_defaults(func=run)

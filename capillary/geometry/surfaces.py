@@ -20,10 +20,13 @@ Pipeline (:func:`build_surface_model`, run on one rank inside a Gmsh session):
    kept villus is z >= 0 for one plane (the normal points into the part to
    model) and 0 <= z <= h for two.  ``T`` and its inverse are recorded, so
    every result maps back to the input frame.
-3. **Cut** both surfaces with ``trimesh.Trimesh.slice_plane``; the boundary
-   loops on the planes (``outline``) are the villus section and the lumen
-   openings.  Checks: each plane meets both surfaces, the capillary lies
-   inside the villus, at least two lumen openings.
+3. **Cut** both surfaces with ``trimesh.intersections.slice_faces_plane``;
+   the boundary loops on the planes (``Trimesh.outline``) are the villus
+   section and the lumen openings.  Checks: each plane meets both surfaces
+   (a plane that misses the capillary: "no lumen opening on cut plane k"),
+   the cut surfaces do not cross (pymeshfix) and a capillary point is inside
+   the villus (generalised winding number), every opening lies inside a
+   villus section (``matplotlib.path.Path``), at least two openings.
 4. **Cap**: every cut-plane region is triangulated by Gmsh (a plane surface
    whose boundary nodes are exactly the loop vertices): the openings (disks
    bounded by capillary loops) and the tissue part of the cut (villus section
@@ -33,11 +36,17 @@ Pipeline (:func:`build_surface_model`, run on one rank inside a Gmsh session):
 5. **Volumes**: Gmsh ``classifySurfaces`` + ``createGeometry`` make the
    triangulation a reparametrisable discrete geometry (so the surfaces are
    remeshed to the requested sizes); each new surface is identified by the
-   element tags it inherited.  LUMEN is bounded by the capillary wall and the
+   piece whose element tags it inherited (Gmsh may split a piece into
+   several patches).  LUMEN is bounded by the capillary wall and the
    openings, TISSUE by the villous wall, the CUT regions and the capillary
    wall: the wall is shared, so the two volumes conform.
-6. **Tag** with :func:`capillary.geometry.model.tag_model` (by topology), mesh
-   with :func:`~capillary.geometry.model.set_mesh_size` /
+6. **Tag** (:func:`_tag_pieces`) with the generators' rules and ids
+   (:mod:`capillary.geometry.tags`, as :func:`capillary.geometry.model.tag_model`):
+   capillary wall ``WALL``, villous wall ``VILLUS``, tissue caps ``CUT``,
+   the inlet opening ``INLET``, the others ``OUTLET_k`` by increasing
+   distance from the inlet; mesh with
+   :func:`~capillary.geometry.model.set_mesh_size` (``curvature``: at most
+   2 pi rho / curvature on curved surfaces, as the generators) and
    :func:`~capillary.geometry.model.generate`.
 
 Inlet rule (paper, Methods: "branched capillaries ... were assumed to have
@@ -45,19 +54,22 @@ one inflow and two outflow boundaries, with blood assumed to flow in the
 direction where the branching angle was smallest"), :func:`choose_inlet`:
 
 * with ``inlet`` given, the opening whose centre is nearest to it;
-* otherwise, with three or more openings: the capped lumen is voxelised, a
-  minimal path weighted toward the centre (edge cost = length / (distance to
-  the wall)^2) is traced from every opening, the junction is the voxel that
-  minimises the sum of the path costs to all openings (geodesic Fermat
-  point), and the branch direction of opening k is the unit vector from the
-  junction to the first point of its path at Euclidean distance
-  0.5 d_min from the junction (d_min = distance from the junction to the
-  nearest opening centre; voxel size = r_min / 4, r_min the smallest
-  equivalent opening radius sqrt(area / pi)).  The branching angle seen
-  by candidate inlet k is the mean angle between the directions of the other
-  branches (for a bifurcation: the angle between the two daughters); the
-  inlet is the opening for which it is smallest, i.e. the two outlets are
-  the pair of branches with the smallest angle between them;
+* otherwise, with three or more openings (:func:`branching_angles`): the
+  capped lumen is voxelised (voxel size r_min / 4, r_min the smallest
+  equivalent opening radius sqrt(area / pi)); a minimal path weighted toward
+  the centre (edge cost = length / (distance to the wall)^2) is traced from
+  every opening; the junction is the voxel that minimises the sum of the
+  path costs to all openings (a geodesic Fermat point); the direction of
+  branch k is the unit vector from the junction to the mean of the points
+  of its path at distances [r_j, 2 r_j] from the junction (r_j: distance from
+  the junction to the wall), i.e. the branch's direction just where it leaves
+  the junction.  The branching angle seen by candidate inlet k is the mean
+  angle between the directions of the other branches (for a bifurcation:
+  the angle between the two daughters); the inlet is the opening for which
+  it is smallest, i.e. the two outlets are the pair of branches that make
+  the smallest angle.  The angles are recorded (``branching_angles_deg``);
+  when they are close (a nearly symmetric junction) the choice is fragile
+  and the inlet point should be given;
 * with two openings and no point (an unbranched capillary): deterministic,
   the opening whose centre (model frame) is lowest in (z, x, y) order.  Stokes
   flow is reversible, and the paper found < 0.01 % difference on reversal.
@@ -650,53 +662,85 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
     gmsh.model.add("villus-surfaces")
     first = gmsh.model.addDiscreteEntity(2)
     gmsh.model.mesh.addNodes(2, first, list(range(1, pieces.n + 1)), allnodes.ravel().tolist())
-    owner = []  # (first element tag, last element tag, kind)
+    owner = []  # (first element tag, kind, index) of every piece
     next_tag = 1
     for n_piece, (kind, index, tri) in enumerate(pieces.tris):
         s = first if n_piece == 0 else gmsh.model.addDiscreteEntity(2)
         etags = list(range(next_tag, next_tag + len(tri)))
         gmsh.model.mesh.addElementsByType(s, 2, etags, (tri + 1).ravel().tolist())
-        owner.append((next_tag, next_tag + len(tri) - 1, kind))
+        owner.append((next_tag, kind, index))
         next_tag += len(tri)
     gmsh.model.mesh.removeDuplicateNodes()
     gmsh.model.mesh.classifySurfaces(math.radians(angle), True, True, math.pi)
     gmsh.model.mesh.createGeometry()
+    # every new surface inherited the elements of exactly one piece (Gmsh may
+    # split a piece into several patches for reparametrisation)
     starts = np.array([o[0] for o in owner])
-    kinds: dict[str, list[int]] = {_VILLUS: [], _CAPILLARY: [], _CUT: [], _OPENING: []}
+    patches: dict[tuple[str, int], list[int]] = {}
     for _, s in gmsh.model.getEntities(2):
         _, et, _ = gmsh.model.mesh.getElements(2, s)
         et = np.concatenate([np.asarray(e) for e in et]) if et else np.array([], dtype=np.int64)
         if len(et) == 0:
             continue
-        k = {owner[int(i)][2] for i in np.unique(np.searchsorted(starts, et, side="right") - 1)}
+        k = {owner[int(i)][1:] for i in np.unique(np.searchsorted(starts, et, side="right") - 1)}
         if len(k) != 1:
-            raise gm.GeometryError(f"Gmsh merged parts of the {' and the '.join(sorted(k))} surfaces into one patch "
-                                   f"(they meet at less than {angle} deg); lower the feature angle")
-        kinds[k.pop()].append(s)
+            raise gm.GeometryError(f"Gmsh merged parts of the {' and the '.join(sorted({x[0] for x in k}))} "
+                                   f"surfaces into one patch (they meet at less than {angle} deg); lower the "
+                                   "feature angle")
+        patches.setdefault(k.pop(), []).append(s)
+
+    def of(kind):
+        return sorted(s for (k, _), ss in patches.items() if k == kind for s in ss)
+
     geo = gmsh.model.geo
-    lumen_loop = geo.addSurfaceLoop(kinds[_CAPILLARY] + kinds[_OPENING])
-    tissue_loop = geo.addSurfaceLoop(kinds[_VILLUS] + kinds[_CUT] + kinds[_CAPILLARY])
+    lumen_loop = geo.addSurfaceLoop(of(_CAPILLARY) + of(_OPENING))
+    tissue_loop = geo.addSurfaceLoop(of(_VILLUS) + of(_CUT) + of(_CAPILLARY))
     lumen = [geo.addVolume([lumen_loop])]
     tissue = [geo.addVolume([tissue_loop])]
     geo.synchronize()
-    groups = gm.tag_model(lumen, tissue, z_planes, openings[inlet_index].centre, tol=1e3 * tol)
-    # which opening each of INLET, OUTLET_k is (tag_model numbers the outlets
-    # by distance from the inlet; match its surfaces to the cut loops by centre)
-    centres = np.array([o.centre for o in openings])
-    opening_groups = {}
-    for name, ents in groups.items():
-        if name == "INLET" or name.startswith("OUTLET_"):
-            c = gm._discrete_centre(ents[0])
-            opening_groups[name] = int(np.argmin(np.linalg.norm(centres - c, axis=1)))
-    if opening_groups.get("INLET") != inlet_index or len(set(opening_groups.values())) != len(openings):
-        raise gm.GeometryError("internal: the tagged openings do not match the cut loops")
+    groups, opening_groups = _tag_pieces(lumen, tissue, patches, openings, inlet_index, of)
     areas = {"villus_wall": float(vcut.area), "capillary_wall": float(ccut.area)}
     return SurfaceModel(T, z_planes, openings, inlet_index, rule, scores, groups, lumen, tissue, areas,
                         opening_groups)
 
 
+def _tag_pieces(lumen, tissue, patches, openings, inlet_index, of) -> tuple[dict[str, list[int]], dict[str, int]]:
+    """Physical groups of :mod:`capillary.geometry.tags` from the pieces the
+    surfaces came from, with the generators' rules (:func:`model.tag_model`):
+    the capillary wall is ``WALL``, the villous wall ``VILLUS``, the tissue
+    caps ``CUT``, the inlet opening ``INLET`` and the other openings
+    ``OUTLET_k``, numbered by increasing distance of their centres from the
+    inlet's (ties: by z, x, y).  The topology is checked as in ``tag_model``:
+    the wall bounds both volumes, an opening only the lumen, villus and cut
+    only the tissue.  Returns (groups, {"INLET"/"OUTLET_k": opening index})."""
+    bl = {abs(t) for v in lumen for d, t in gmsh.model.getBoundary([(3, v)], oriented=False) if d == 2}
+    bt = {abs(t) for v in tissue for d, t in gmsh.model.getBoundary([(3, v)], oriented=False) if d == 2}
+    wall, villus, cut = of(_CAPILLARY), of(_VILLUS), of(_CUT)
+    ops = {i: sorted(patches.get((_OPENING, i), [])) for i in range(len(openings))}
+    if (not set(wall) <= bl & bt or not set(villus) | set(cut) <= bt - bl
+            or not set(of(_OPENING)) <= bl - bt or any(not v for v in ops.values())):
+        raise gm.GeometryError("internal: the lumen and tissue volumes are not bounded as built "
+                               "(capillary wall shared, openings on the lumen only)")
+    if len(openings) - 1 > tags.MAX_OUTLETS:
+        raise gm.GeometryError(f"{len(openings) - 1} outlets; at most {tags.MAX_OUTLETS} are supported")
+    c_in = np.asarray(openings[inlet_index].centre)
+    rest = sorted((i for i in range(len(openings)) if i != inlet_index),
+                  key=lambda i: (round(float(np.linalg.norm(np.asarray(openings[i].centre) - c_in)), 6),
+                                 *np.round(np.asarray(openings[i].centre)[[2, 0, 1]], 6)))
+    opening_groups = {"INLET": inlet_index, **{tags.outlet_name(k): i for k, i in enumerate(rest, start=1)}}
+    groups: dict[str, list[int]] = {"LUMEN": list(lumen), "TISSUE": list(tissue), "WALL": wall,
+                                    "VILLUS": villus, "CUT": cut}
+    groups.update({name: ops[i] for name, i in opening_groups.items()})
+    for name in ("LUMEN", "TISSUE"):
+        gmsh.model.addPhysicalGroup(3, groups[name], tags.name_to_id(name), name)
+    for name, ents in groups.items():
+        if name not in ("LUMEN", "TISSUE") and ents:
+            gmsh.model.addPhysicalGroup(2, ents, tags.name_to_id(name), name)
+    return groups, opening_groups
+
+
 def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, size: float = 4.0,
-                    wall_size: float = 1.5, wall_distance: float = 6.0, order: int = 1, curvature: int = 30) -> dict:
+                    wall_size: float = 1.0, wall_distance: float = 6.0, order: int = 1, curvature: int = 30) -> dict:
     """Build, mesh and write ``out_dir/villus.msh`` and ``out_dir/surfaces.json``.
 
     The JSON record holds the transform (input -> model frame and back), the
