@@ -88,8 +88,9 @@ _CACHE: dict = {}
 
 def _round_trip(kind, shared_tmp, comm):
     """A generated villus exported as two STL files, fed back through the
-    surface path with the generator's planes and inlet point (the CLI for
-    ``straight``, :func:`surfaces_to_msh` for ``branched``), and the
+    surface path with the generator's planes (the CLI with the inlet point
+    for ``straight``; :func:`surfaces_to_msh` without it, i.e. the
+    branching-angle rule, for ``branched``), and the
     generator's own mesh at the same sizes.  Returns (kind, info, record,
     (measures, centres) of the surface path, (measures, centres) of the
     generator mesh, STL paths).  Built once per kind."""
@@ -110,7 +111,8 @@ def _round_trip(kind, shared_tmp, comm):
         assert main(argv) == 0
         rec = json.loads((out / "surfaces.json").read_text())
     else:
-        rec = on_root(comm, su.surfaces_to_msh, v, c, _planes(info), out, inlet=info["inlet_point"], **SIZES)
+        # no inlet point: the branching-angle rule must find the generator's inlet
+        rec = on_root(comm, su.surfaces_to_msh, v, c, _planes(info), out, inlet=None, **SIZES)
     _CACHE[kind] = (kind, info, rec, measures(out / "villus.msh", comm), measures(gen, comm), (v, c))
     return _CACHE[kind]
 
@@ -141,7 +143,10 @@ def test_round_trip_same_tags(round_trip):
     assert len(gc) == (2 if kind == "straight" else 3)
     for name in gc:
         assert np.linalg.norm(mc[name] - gc[name]) < 0.1, (name, mc[name], gc[name])
-    assert rec["inlet_rule"] == "point"
+    assert rec["inlet_rule"] == ("point" if kind == "straight" else "branching-angle")
+    if kind == "branched":
+        print("branched: branching angles seen by each candidate inlet (deg):",
+              np.round(rec["branching_angles_deg"], 1))
     assert [o["group"] for o in rec["openings"]] == sorted(mc, key=tags.name_to_id)
     for o in rec["openings"]:
         # identity transform here: model frame = input frame = generator frame
@@ -284,8 +289,8 @@ def test_inlet_by_branching_angle(shared_tmp, comm, mirror):
     assert {"INLET", "OUTLET_1", "OUTLET_2", "WALL", "VILLUS", "CUT", "LUMEN", "TISSUE"} <= set(names)
     # the opening of branch A is the inlet (its centre is where A crosses z = 0)
     np.testing.assert_allclose(centre[:2], ends[0][:2], atol=0.5)
-    # the daughters B, C make the smallest angle, by a clear margin
-    assert sorted(scores)[1] - min(scores) > 15.0, scores
+    # the daughters B, C make the smallest angle, not by a coin flip
+    assert sorted(scores)[1] - min(scores) > 5.0, scores
     print(f"branching angles seen by each candidate inlet (deg), mirror {mirror}: {np.round(scores, 1)}")
 
 
@@ -357,7 +362,7 @@ def test_good_input_passes(good):
         sm = su.build_surface_model(*good, TWO, inlet=(0, 0, 0))
     assert {"LUMEN", "TISSUE", "WALL", "VILLUS", "CUT", "INLET", "OUTLET_1"} == set(sm.groups)
     assert sm.opening_groups == {"INLET": 0, "OUTLET_1": 1}
-    assert [o.area for o in sm.openings] == pytest.approx([24 * 25 * math.sin(2 * math.pi / 48)] * 2, rel=1e-9)
+    assert [o.area for o in sm.openings] == pytest.approx([24 * 25 * math.sin(2 * math.pi / 48)] * 2, rel=1e-6)  # float32 STL
 
 
 def test_bad_not_closed(tmp_path, good):

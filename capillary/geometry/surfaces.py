@@ -447,7 +447,7 @@ def _add_cap(pieces: _Pieces, loops: list[np.ndarray], loop_ids: list[np.ndarray
 # ------------------------------------------------------------- inlet rule
 
 
-def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach: float = 2.0, flat: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Branch directions of a branched lumen seen from its junction.
 
     ``lumen_mesh``: closed (capped) lumen surface; ``centres``: opening
@@ -492,7 +492,12 @@ def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach: float
     if not np.all(np.isfinite(dist[:, sources])):
         raise gm.GeometryError("the lumen openings are not connected through the lumen")
     total = dist.sum(axis=0)
-    j = int(np.argmin(total))
+    # the junction: the centroid of the voxels whose total cost is within
+    # ``flat`` of the minimum (the cost is flat across a junction blob, so a
+    # single argmin would wander), snapped to the nearest such voxel
+    near = np.flatnonzero(total <= total.min() * (1.0 + flat))
+    c = pts[near].mean(axis=0)
+    j = int(near[np.argmin(np.linalg.norm(pts[near] - c, axis=1))])
     junction = pts[j]
     # branch directions just outside the junction: the path points at distance
     # [r_j, reach * r_j] from it (r_j: distance from the junction to the wall)
