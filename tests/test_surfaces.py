@@ -235,6 +235,26 @@ def test_rotated_round_trip_transform_maps_back(straight, shared_tmp, comm):
     assert max(abs(x) for x in rel.values()) < 0.01, rel
 
 
+def test_pipeline_geometry_from_config(straight, shared_tmp, comm):
+    """``geometry.kind = 'surfaces'``: the config tables drive the same path
+    (coarse sizes here); the summary carries the transform and the inputs' hashes."""
+    import hashlib
+
+    from capillary.config import MeshSettings, SurfacesConfig
+
+    _, info, _, _, _, (v, c) = straight
+    s = SurfacesConfig(villus=str(v), capillary=str(c), planes=[[0, 0, z, 0, 0, 1] for z in info["z_planes"]],
+                       inlet=list(info["inlet_point"]))
+    m = MeshSettings(size=6.0, wall_size=2.0, wall_distance=6.0)
+    out = shared_tmp / "pipeline-surfaces"
+    res = on_root(comm, su.pipeline_geometry, s, m, out)
+    assert res["kind"] == "surfaces" and res["inlet_rule"] == "point" and res["n_tets"] > 0
+    assert res["z_planes"] == [0.0, 100.0]
+    assert res["sources_sha256"]["villus"] == hashlib.sha256(v.read_bytes()).hexdigest()
+    assert (out / "villus.msh").is_file() and (out / "surfaces.json").is_file()
+    assert res["transform"]["matrix"] == np.eye(3).tolist()
+
+
 # --------------------------------------------------------------- inlet rule
 
 

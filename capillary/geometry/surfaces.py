@@ -58,8 +58,10 @@ direction where the branching angle was smallest"), :func:`choose_inlet`:
   capped lumen is voxelised (voxel size r_min / 4, r_min the smallest
   equivalent opening radius sqrt(area / pi)); a minimal path weighted toward
   the centre (edge cost = length / (distance to the wall)^2) is traced from
-  every opening; the junction is the voxel that minimises the sum of the
-  path costs to all openings (a geodesic Fermat point); the direction of
+  every opening; the junction is the centroid of the voxels whose sum of
+  path costs to all openings is within 5 % of the smallest (a geodesic
+  Fermat point, centred in the junction blob where that sum is flat),
+  snapped to the nearest such voxel; the direction of
   branch k is the unit vector from the junction to the mean of the points
   of its path at distances [r_j, 2 r_j] from the junction (r_j: distance from
   the junction to the wall), i.e. the branch's direction just where it leaves
@@ -793,6 +795,28 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
     return record
 
 
+def pipeline_geometry(surfaces_cfg, mesh_cfg, out_dir: str | Path) -> dict:
+    """``geometry.kind = 'surfaces'`` for the pipeline's geometry stage (rank 0).
+
+    ``surfaces_cfg``: a ``SurfacesConfig`` (villus, capillary, planes,
+    inlet), ``mesh_cfg``: a ``MeshSettings`` (size, wall_size, wall_distance,
+    curvature, order); duck-typed, so geometry does not import the config.
+    Writes ``out_dir/villus.msh`` and ``out_dir/surfaces.json``; returns the
+    summary the stage stores in ``geometry.json`` (with the SHA-256 of both
+    input surfaces, so that editing them changes the run)."""
+    import hashlib
+
+    planes = [Plane(tuple(map(float, p[:3])), tuple(map(float, p[3:]))) for p in surfaces_cfg.planes]
+    inlet = tuple(float(x) for x in surfaces_cfg.inlet) if surfaces_cfg.inlet else None
+    rec = surfaces_to_msh(surfaces_cfg.villus, surfaces_cfg.capillary, planes, out_dir, inlet=inlet,
+                          size=mesh_cfg.size, wall_size=mesh_cfg.wall_size, wall_distance=mesh_cfg.wall_distance,
+                          order=mesh_cfg.order, curvature=mesh_cfg.curvature)
+    sha = {k: hashlib.sha256(Path(getattr(surfaces_cfg, k)).read_bytes()).hexdigest() for k in ("villus", "capillary")}
+    return {"kind": "surfaces", "n_tets": rec["mesh"]["tetrahedra"], "z_planes": rec["z_planes_model"],
+            "inlet_point": rec["openings"][0]["centre_model"], "inlet_rule": rec["inlet_rule"],
+            "transform": rec["geometry_transform"], "sources_sha256": sha, "record": "surfaces.json"}
+
+
 def check_mesh_sizes(size, wall_size, wall_distance, order=1, curvature=30) -> None:
     """Reject a degenerate mesh size before any work: every size a finite
     number > 0 (um), ``order`` 1 or 2, ``curvature`` an integer >= 0."""
@@ -913,4 +937,5 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
 
 
 __all__ = ["Plane", "Opening", "SurfaceModel", "load_surface", "normalising_transform", "transform_point",
-           "branching_angles", "choose_inlet", "build_surface_model", "surfaces_to_msh", "export_generated", "write_occ_surface"]
+           "branching_angles", "choose_inlet", "build_surface_model", "surfaces_to_msh", "export_generated",
+           "write_occ_surface", "pipeline_geometry", "check_mesh_sizes"]
