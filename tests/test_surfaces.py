@@ -382,7 +382,8 @@ def test_good_input_passes(good):
         sm = su.build_surface_model(*good, TWO, inlet=(0, 0, 0))
     assert {"LUMEN", "TISSUE", "WALL", "VILLUS", "CUT", "INLET", "OUTLET_1"} == set(sm.groups)
     assert sm.opening_groups == {"INLET": 0, "OUTLET_1": 1}
-    assert [o.area for o in sm.openings] == pytest.approx([24 * 25 * math.sin(2 * math.pi / 48)] * 2, rel=1e-6)  # float32 STL
+    prism = 24 * 25 * math.sin(2 * math.pi / 48)  # the 48-gon's area
+    assert [o.area for o in sm.openings] == pytest.approx([prism] * 2, rel=1e-6)  # float32 STL
 
 
 def test_bad_not_closed(tmp_path, good):

@@ -237,7 +237,8 @@ def load_surface(path: str | Path, what: str = "surface"):
 # ------------------------------------------------------------ normalising
 
 
-def normalising_transform(planes: list[Plane] | tuple[Plane, ...], scale: float = 1.0) -> tuple[np.ndarray, tuple[float, ...]]:
+def normalising_transform(planes: list[Plane] | tuple[Plane, ...],
+                          scale: float = 1.0) -> tuple[np.ndarray, tuple[float, ...]]:
     """Rigid motion (4x4, input -> model frame) putting the planes on z = const.
 
     Plane 1 goes to z = 0 with its normal along +z (its point to the origin);
@@ -449,15 +450,18 @@ def _add_cap(pieces: _Pieces, loops: list[np.ndarray], loop_ids: list[np.ndarray
 # ------------------------------------------------------------- inlet rule
 
 
-def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach: float = 2.0, flat: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach: float = 2.0,
+                     flat: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Branch directions of a branched lumen seen from its junction.
 
     ``lumen_mesh``: closed (capped) lumen surface; ``centres``: opening
     centres; ``pitch``: voxel size.  Returns (junction point, unit branch
     directions (k, 3), branching angle in degrees seen by each candidate
     inlet k = mean angle between the other branches' directions).
-    ``reach_fraction``: the direction is taken to the path point at
-    ``reach_fraction`` x (distance from the junction to the nearest opening).
+    ``reach``: the direction of a branch is taken to the mean of its path
+    points at distances [r_j, reach r_j] from the junction (r_j: distance from
+    the junction to the wall); ``flat``: the junction is the centre of the
+    voxels whose total path cost is within (1 + flat) of the minimum.
     See the module docstring for the construction.
     """
     from scipy import ndimage
