@@ -186,8 +186,10 @@ def load_surface(path: str | Path, what: str = "surface"):
     if not path.is_file():
         raise FileNotFoundError(f"{what} surface file not found: {path}")
     try:
+        if path.suffix.lower() not in (".stl", ".ply", ".obj", ".off"):
+            raise ValueError(f"not a trimesh format: {path.suffix}")  # meshio reads the others
         mesh = trimesh.load(str(path), force="mesh", process=True)
-    except Exception as exc:  # unknown extension: try meshio
+    except Exception as exc:  # other formats: meshio
         try:
             import meshio
 
