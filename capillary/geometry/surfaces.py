@@ -290,6 +290,9 @@ def _cut(mesh, z_planes):
 
     Vertices closer to a plane than 1e-3 of the median edge length are first
     moved onto it, so that slicing makes no sliver triangles."""
+    import trimesh
+    from trimesh.intersections import slice_faces_plane
+
     mesh = mesh.copy()
     v = mesh.vertices.copy()
     snap = 1e-3 * float(np.median(mesh.edges_unique_length))
@@ -297,9 +300,6 @@ def _cut(mesh, z_planes):
         near = np.abs(v[:, 2] - zp) < snap
         v[near, 2] = zp
     mesh.vertices = v
-    import trimesh
-    from trimesh.intersections import slice_faces_plane
-
     v, f = mesh.vertices, mesh.faces
     for k, zp in enumerate(z_planes):  # keep z >= z0, then z <= z1
         normal = np.array([0.0, 0.0, 1.0 if k == 0 else -1.0])
