@@ -20,10 +20,13 @@ Pipeline (:func:`build_surface_model`, run on one rank inside a Gmsh session):
    kept villus is z >= 0 for one plane (the normal points into the part to
    model) and 0 <= z <= h for two.  ``T`` and its inverse are recorded, so
    every result maps back to the input frame.
-3. **Cut** both surfaces with ``trimesh.Trimesh.slice_plane``; the boundary
-   loops on the planes (``outline``) are the villus section and the lumen
-   openings.  Checks: each plane meets both surfaces, the capillary lies
-   inside the villus, at least two lumen openings.
+3. **Cut** both surfaces with ``trimesh.intersections.slice_faces_plane``;
+   the boundary loops on the planes (``Trimesh.outline``) are the villus
+   section and the lumen openings.  Checks: each plane meets both surfaces
+   (a plane that misses the capillary: "no lumen opening on cut plane k"),
+   the cut surfaces do not cross (pymeshfix) and a capillary point is inside
+   the villus (generalised winding number), every opening lies inside a
+   villus section (``matplotlib.path.Path``), at least two openings.
 4. **Cap**: every cut-plane region is triangulated by Gmsh (a plane surface
    whose boundary nodes are exactly the loop vertices): the openings (disks
    bounded by capillary loops) and the tissue part of the cut (villus section
@@ -33,11 +36,17 @@ Pipeline (:func:`build_surface_model`, run on one rank inside a Gmsh session):
 5. **Volumes**: Gmsh ``classifySurfaces`` + ``createGeometry`` make the
    triangulation a reparametrisable discrete geometry (so the surfaces are
    remeshed to the requested sizes); each new surface is identified by the
-   element tags it inherited.  LUMEN is bounded by the capillary wall and the
+   piece whose element tags it inherited (Gmsh may split a piece into
+   several patches).  LUMEN is bounded by the capillary wall and the
    openings, TISSUE by the villous wall, the CUT regions and the capillary
    wall: the wall is shared, so the two volumes conform.
-6. **Tag** with :func:`capillary.geometry.model.tag_model` (by topology), mesh
-   with :func:`~capillary.geometry.model.set_mesh_size` /
+6. **Tag** (:func:`_tag_pieces`) with the generators' rules and ids
+   (:mod:`capillary.geometry.tags`, as :func:`capillary.geometry.model.tag_model`):
+   capillary wall ``WALL``, villous wall ``VILLUS``, tissue caps ``CUT``,
+   the inlet opening ``INLET``, the others ``OUTLET_k`` by increasing
+   distance from the inlet; mesh with
+   :func:`~capillary.geometry.model.set_mesh_size` (``curvature``: at most
+   2 pi rho / curvature on curved surfaces, as the generators) and
    :func:`~capillary.geometry.model.generate`.
 
 Inlet rule (paper, Methods: "branched capillaries ... were assumed to have
@@ -45,19 +54,24 @@ one inflow and two outflow boundaries, with blood assumed to flow in the
 direction where the branching angle was smallest"), :func:`choose_inlet`:
 
 * with ``inlet`` given, the opening whose centre is nearest to it;
-* otherwise, with three or more openings: the capped lumen is voxelised, a
-  minimal path weighted toward the centre (edge cost = length / (distance to
-  the wall)^2) is traced from every opening, the junction is the voxel that
-  minimises the sum of the path costs to all openings (geodesic Fermat
-  point), and the branch direction of opening k is the unit vector from the
-  junction to the first point of its path at Euclidean distance
-  0.5 d_min from the junction (d_min = distance from the junction to the
-  nearest opening centre; voxel size = r_min / 4, r_min the smallest
-  equivalent opening radius sqrt(area / pi)).  The branching angle seen
-  by candidate inlet k is the mean angle between the directions of the other
-  branches (for a bifurcation: the angle between the two daughters); the
-  inlet is the opening for which it is smallest, i.e. the two outlets are
-  the pair of branches with the smallest angle between them;
+* otherwise, with three or more openings (:func:`branching_angles`): the
+  capped lumen is voxelised (voxel size r_min / 4, r_min the smallest
+  equivalent opening radius sqrt(area / pi)); a minimal path weighted toward
+  the centre (edge cost = length / (distance to the wall)^2) is traced from
+  every opening; the junction is the centroid of the voxels whose sum of
+  path costs to all openings is within 5 % of the smallest (a geodesic
+  Fermat point, centred in the junction blob where that sum is flat),
+  snapped to the nearest such voxel; the direction of
+  branch k is the unit vector from the junction to the mean of the points
+  of its path at distances [r_j, 2 r_j] from the junction (r_j: distance from
+  the junction to the wall), i.e. the branch's direction just where it leaves
+  the junction.  The branching angle seen by candidate inlet k is the mean
+  angle between the directions of the other branches (for a bifurcation:
+  the angle between the two daughters); the inlet is the opening for which
+  it is smallest, i.e. the two outlets are the pair of branches that make
+  the smallest angle.  The angles are recorded (``branching_angles_deg``);
+  when they are close (a nearly symmetric junction) the choice is fragile
+  and the inlet point should be given;
 * with two openings and no point (an unbranched capillary): deterministic,
   the opening whose centre (model frame) is lowest in (z, x, y) order.  Stokes
   flow is reversible, and the paper found < 0.01 % difference on reversal.
@@ -132,10 +146,18 @@ class SurfaceModel:
     lumen: list[int]
     tissue: list[int]
     surface_areas: dict[str, float]  #: areas (um^2) of the cut input surfaces, model frame
+    opening_groups: dict[str, int] = field(default_factory=dict)  #: "INLET"/"OUTLET_k" -> index into openings
 
     @property
     def inverse(self) -> np.ndarray:
         return np.linalg.inv(self.transform)
+
+    @property
+    def geometry_transform(self) -> gm.Transform:
+        """The normalisation as the shared :class:`capillary.geometry.model.Transform`
+        (x_model = A x_input + b), the same record the generators carry."""
+        return gm.Transform.from_arrays(self.transform[:3, :3], self.transform[:3, 3],
+                                        "surfaces: rotate and translate so that the cut planes are z = const")
 
 
 # ------------------------------------------------------------------ loading
@@ -164,8 +186,10 @@ def load_surface(path: str | Path, what: str = "surface"):
     if not path.is_file():
         raise FileNotFoundError(f"{what} surface file not found: {path}")
     try:
+        if path.suffix.lower() not in (".stl", ".ply", ".obj", ".off"):
+            raise ValueError(f"not a trimesh format: {path.suffix}")  # meshio reads the others
         mesh = trimesh.load(str(path), force="mesh", process=True)
-    except Exception as exc:  # unknown extension: try meshio
+    except Exception as exc:  # other formats: meshio
         try:
             import meshio
 
@@ -215,7 +239,8 @@ def load_surface(path: str | Path, what: str = "surface"):
 # ------------------------------------------------------------ normalising
 
 
-def normalising_transform(planes: list[Plane] | tuple[Plane, ...], scale: float = 1.0) -> tuple[np.ndarray, tuple[float, ...]]:
+def normalising_transform(planes: list[Plane] | tuple[Plane, ...],
+                          scale: float = 1.0) -> tuple[np.ndarray, tuple[float, ...]]:
     """Rigid motion (4x4, input -> model frame) putting the planes on z = const.
 
     Plane 1 goes to z = 0 with its normal along +z (its point to the origin);
@@ -265,6 +290,9 @@ def _cut(mesh, z_planes):
 
     Vertices closer to a plane than 1e-3 of the median edge length are first
     moved onto it, so that slicing makes no sliver triangles."""
+    import trimesh
+    from trimesh.intersections import slice_faces_plane
+
     mesh = mesh.copy()
     v = mesh.vertices.copy()
     snap = 1e-3 * float(np.median(mesh.edges_unique_length))
@@ -272,11 +300,13 @@ def _cut(mesh, z_planes):
         near = np.abs(v[:, 2] - zp) < snap
         v[near, 2] = zp
     mesh.vertices = v
-    m = mesh.slice_plane([0.0, 0.0, z_planes[0]], [0.0, 0.0, 1.0])
-    if len(z_planes) > 1 and m is not None and len(m.faces):
-        m = m.slice_plane([0.0, 0.0, z_planes[1]], [0.0, 0.0, -1.0])
-    if m is None or len(m.faces) == 0:
-        return None
+    v, f = mesh.vertices, mesh.faces
+    for k, zp in enumerate(z_planes):  # keep z >= z0, then z <= z1
+        normal = np.array([0.0, 0.0, 1.0 if k == 0 else -1.0])
+        v, f, _ = slice_faces_plane(v, f, normal, np.array([0.0, 0.0, zp]))
+        if len(f) == 0:
+            return None
+    m = trimesh.Trimesh(v, f, process=False)
     m.merge_vertices()
     m.remove_unreferenced_vertices()
     return m
@@ -310,10 +340,44 @@ def _loops(m, z_planes, tol, what):
     return out
 
 
-def _polygon(loop):
-    from shapely.geometry import Polygon
+class _Polygon:
+    """A simple closed polygon in the plane (the xy of a loop on a cut plane):
+    shoelace area and centroid, containment by ``matplotlib.path.Path``."""
 
-    return Polygon(loop[:, :2])
+    def __init__(self, loop):
+        from matplotlib.path import Path as MplPath
+
+        self.xy = np.asarray(loop, float)[:, :2]
+        x, y = self.xy[:, 0], self.xy[:, 1]
+        xs, ys = np.roll(x, -1), np.roll(y, -1)
+        cross = x * ys - xs * y
+        a = 0.5 * float(cross.sum())
+        self.area = abs(a)
+        self.centroid = (float(((x + xs) * cross).sum() / (6 * a)), float(((y + ys) * cross).sum() / (6 * a)))
+        self.path = MplPath(self.xy)
+
+    def contains(self, other: "_Polygon") -> bool:
+        return bool(np.all(self.path.contains_points(other.xy)))
+
+
+def _polygon(loop) -> _Polygon:
+    return _Polygon(loop)
+
+
+def _winding_numbers(mesh, points) -> np.ndarray:
+    """Generalised winding number of the closed surface ``mesh`` at ``points``
+    (1 inside, 0 outside; Van Oosterom-Strackee solid angles), so that no
+    spatial index (rtree) is needed for a few probe points."""
+    tri = np.asarray(mesh.triangles, float)
+    out = []
+    for p in np.atleast_2d(np.asarray(points, float)):
+        a, b, c = (tri[:, k] - p for k in range(3))
+        la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+        num = np.einsum("ij,ij->i", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
+               + np.einsum("ij,ij->i", c, a) * lb)
+        out.append(float(2.0 * np.arctan2(num, den).sum() / (4 * np.pi)))
+    return np.asarray(out)
 
 
 def _mesh_planar_region(loops2d: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -388,15 +452,18 @@ def _add_cap(pieces: _Pieces, loops: list[np.ndarray], loop_ids: list[np.ndarray
 # ------------------------------------------------------------- inlet rule
 
 
-def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach_fraction: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach: float = 2.0,
+                     flat: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Branch directions of a branched lumen seen from its junction.
 
     ``lumen_mesh``: closed (capped) lumen surface; ``centres``: opening
     centres; ``pitch``: voxel size.  Returns (junction point, unit branch
     directions (k, 3), branching angle in degrees seen by each candidate
     inlet k = mean angle between the other branches' directions).
-    ``reach_fraction``: the direction is taken to the path point at
-    ``reach_fraction`` x (distance from the junction to the nearest opening).
+    ``reach``: the direction of a branch is taken to the mean of its path
+    points at distances [r_j, reach r_j] from the junction (r_j: distance from
+    the junction to the wall); ``flat``: the junction is the centre of the
+    voxels whose total path cost is within (1 + flat) of the minimum.
     See the module docstring for the construction.
     """
     from scipy import ndimage
@@ -433,19 +500,28 @@ def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach_fracti
     if not np.all(np.isfinite(dist[:, sources])):
         raise gm.GeometryError("the lumen openings are not connected through the lumen")
     total = dist.sum(axis=0)
-    j = int(np.argmin(total))
+    # the junction: the centroid of the voxels whose total cost is within
+    # ``flat`` of the minimum (the cost is flat across a junction blob, so a
+    # single argmin would wander), snapped to the nearest such voxel
+    near = np.flatnonzero(total <= total.min() * (1.0 + flat))
+    c = pts[near].mean(axis=0)
+    j = int(near[np.argmin(np.linalg.norm(pts[near] - c, axis=1))])
     junction = pts[j]
-    reach = reach_fraction * min(float(np.linalg.norm(pts[k] - junction)) for k in sources)
+    # branch directions just outside the junction: the path points at distance
+    # [r_j, reach * r_j] from it (r_j: distance from the junction to the wall)
+    r_j = float(dt[tuple(ijk[j])])
+    lo, hi = r_j, max(reach * r_j, r_j + 2 * pitch)
     dirs = []
     for k in range(len(sources)):
-        node, target = j, None
+        node, ring = j, []
         while node != sources[k] and node >= 0:
             node = int(pred[k, node])
-            if np.linalg.norm(pts[node] - junction) >= reach:
-                target = pts[node]
+            dist_j = float(np.linalg.norm(pts[node] - junction))
+            if dist_j > hi:
                 break
-        if target is None:
-            target = pts[sources[k]]
+            if dist_j >= lo:
+                ring.append(pts[node])
+        target = np.mean(ring, axis=0) if ring else pts[node]
         v = target - junction
         dirs.append(v / max(np.linalg.norm(v), 1e-300))
     dirs = np.asarray(dirs)
@@ -509,9 +585,13 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
         for i, zp in enumerate(z_planes):
             if not zmin + tol < zp < zmax - tol:
                 p = planes[i]
+                where = (f"the {what} surface spans [{zmin:.4g}, {zmax:.4g}] um along the normal and the plane "
+                         f"is at {zp:.4g} um")
+                if what == "capillary":
+                    raise gm.GeometryError(f"no lumen opening on cut plane {i + 1} (point {tuple(p.point)}, normal "
+                                           f"{tuple(p.normal)}): the plane misses the capillary surface ({where})")
                 raise gm.GeometryError(f"cut plane {i + 1} (point {tuple(p.point)}, normal {tuple(p.normal)}) misses "
-                                       f"the {what} surface: the surface spans [{zmin:.4g}, {zmax:.4g}] um along the "
-                                       f"normal and the plane is at {zp:.4g} um")
+                                       f"the villus surface ({where})")
     if len(z_planes) == 1 and not vil.bounds[1, 2] > tol:
         raise gm.GeometryError("no villus on the side of the plane its normal points to")
 
@@ -531,7 +611,7 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
     crossing = _self_intersections(both, justproper=True)
     away = np.all([np.abs(ccut.vertices[:, 2] - zp) > 1e3 * tol for zp in z_planes], axis=0)
     probe = ccut.vertices[np.flatnonzero(away)[:1]] if away.any() else ccut.vertices[:1]
-    if crossing or not bool(vil.contains(probe)[0]):
+    if crossing or not _winding_numbers(vil, probe)[0] > 0.5:
         why = (f"the two surfaces cross ({crossing} intersecting triangles)" if crossing
                else "the capillary surface lies outside the villus surface")
         raise gm.GeometryError(f"the capillary is not inside the villus between the cut plane(s): {why}")
@@ -550,7 +630,7 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
                                        "(the capillary must lie inside the villus)")
             holes[owner[0]].append(c)
             ctr = cp.centroid
-            openings.append(Opening(i, (float(ctr.x), float(ctr.y), zp), float(cp.area), L))
+            openings.append(Opening(i, (ctr[0], ctr[1], zp), float(cp.area), L))
         regions += [(i, k, h) for k, h in holes.items()]
     if len(openings) < 2:
         raise gm.GeometryError(f"found {len(openings)} lumen opening(s) on the cut plane(s); a capillary needs an "
@@ -595,43 +675,85 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
     gmsh.model.add("villus-surfaces")
     first = gmsh.model.addDiscreteEntity(2)
     gmsh.model.mesh.addNodes(2, first, list(range(1, pieces.n + 1)), allnodes.ravel().tolist())
-    owner = []  # (first element tag, last element tag, kind)
+    owner = []  # (first element tag, kind, index) of every piece
     next_tag = 1
     for n_piece, (kind, index, tri) in enumerate(pieces.tris):
         s = first if n_piece == 0 else gmsh.model.addDiscreteEntity(2)
         etags = list(range(next_tag, next_tag + len(tri)))
         gmsh.model.mesh.addElementsByType(s, 2, etags, (tri + 1).ravel().tolist())
-        owner.append((next_tag, next_tag + len(tri) - 1, kind))
+        owner.append((next_tag, kind, index))
         next_tag += len(tri)
     gmsh.model.mesh.removeDuplicateNodes()
     gmsh.model.mesh.classifySurfaces(math.radians(angle), True, True, math.pi)
     gmsh.model.mesh.createGeometry()
+    # every new surface inherited the elements of exactly one piece (Gmsh may
+    # split a piece into several patches for reparametrisation)
     starts = np.array([o[0] for o in owner])
-    kinds: dict[str, list[int]] = {_VILLUS: [], _CAPILLARY: [], _CUT: [], _OPENING: []}
+    patches: dict[tuple[str, int], list[int]] = {}
     for _, s in gmsh.model.getEntities(2):
         _, et, _ = gmsh.model.mesh.getElements(2, s)
         et = np.concatenate([np.asarray(e) for e in et]) if et else np.array([], dtype=np.int64)
         if len(et) == 0:
             continue
-        k = {owner[int(i)][2] for i in np.unique(np.searchsorted(starts, et, side="right") - 1)}
+        k = {owner[int(i)][1:] for i in np.unique(np.searchsorted(starts, et, side="right") - 1)}
         if len(k) != 1:
-            raise gm.GeometryError(f"Gmsh merged parts of the {' and the '.join(sorted(k))} surfaces into one patch "
-                                   f"(they meet at less than {angle} deg); lower the feature angle")
-        kinds[k.pop()].append(s)
+            raise gm.GeometryError(f"Gmsh merged parts of the {' and the '.join(sorted({x[0] for x in k}))} "
+                                   f"surfaces into one patch (they meet at less than {angle} deg); lower the "
+                                   "feature angle")
+        patches.setdefault(k.pop(), []).append(s)
+
+    def of(kind):
+        return sorted(s for (k, _), ss in patches.items() if k == kind for s in ss)
+
     geo = gmsh.model.geo
-    lumen_loop = geo.addSurfaceLoop(kinds[_CAPILLARY] + kinds[_OPENING])
-    tissue_loop = geo.addSurfaceLoop(kinds[_VILLUS] + kinds[_CUT] + kinds[_CAPILLARY])
+    lumen_loop = geo.addSurfaceLoop(of(_CAPILLARY) + of(_OPENING))
+    tissue_loop = geo.addSurfaceLoop(of(_VILLUS) + of(_CUT) + of(_CAPILLARY))
     lumen = [geo.addVolume([lumen_loop])]
     tissue = [geo.addVolume([tissue_loop])]
     geo.synchronize()
-    groups = gm.tag_model(lumen, tissue, z_planes, openings[inlet_index].centre, tol=1e3 * tol)
-    # order the openings as tag_model numbered them (inlet, then OUTLET_1, ...)
+    groups, opening_groups = _tag_pieces(lumen, tissue, patches, openings, inlet_index, of)
     areas = {"villus_wall": float(vcut.area), "capillary_wall": float(ccut.area)}
-    return SurfaceModel(T, z_planes, openings, inlet_index, rule, scores, groups, lumen, tissue, areas)
+    return SurfaceModel(T, z_planes, openings, inlet_index, rule, scores, groups, lumen, tissue, areas,
+                        opening_groups)
+
+
+def _tag_pieces(lumen, tissue, patches, openings, inlet_index, of) -> tuple[dict[str, list[int]], dict[str, int]]:
+    """Physical groups of :mod:`capillary.geometry.tags` from the pieces the
+    surfaces came from, with the generators' rules (:func:`model.tag_model`):
+    the capillary wall is ``WALL``, the villous wall ``VILLUS``, the tissue
+    caps ``CUT``, the inlet opening ``INLET`` and the other openings
+    ``OUTLET_k``, numbered by increasing distance of their centres from the
+    inlet's (ties: by z, x, y).  The topology is checked as in ``tag_model``:
+    the wall bounds both volumes, an opening only the lumen, villus and cut
+    only the tissue.  Returns (groups, {"INLET"/"OUTLET_k": opening index})."""
+    bl = {abs(t) for v in lumen for d, t in gmsh.model.getBoundary([(3, v)], oriented=False) if d == 2}
+    bt = {abs(t) for v in tissue for d, t in gmsh.model.getBoundary([(3, v)], oriented=False) if d == 2}
+    wall, villus, cut = of(_CAPILLARY), of(_VILLUS), of(_CUT)
+    ops = {i: sorted(patches.get((_OPENING, i), [])) for i in range(len(openings))}
+    if (not set(wall) <= bl & bt or not set(villus) | set(cut) <= bt - bl
+            or not set(of(_OPENING)) <= bl - bt or any(not v for v in ops.values())):
+        raise gm.GeometryError("internal: the lumen and tissue volumes are not bounded as built "
+                               "(capillary wall shared, openings on the lumen only)")
+    if len(openings) - 1 > tags.MAX_OUTLETS:
+        raise gm.GeometryError(f"{len(openings) - 1} outlets; at most {tags.MAX_OUTLETS} are supported")
+    c_in = np.asarray(openings[inlet_index].centre)
+    rest = sorted((i for i in range(len(openings)) if i != inlet_index),
+                  key=lambda i: (round(float(np.linalg.norm(np.asarray(openings[i].centre) - c_in)), 6),
+                                 *np.round(np.asarray(openings[i].centre)[[2, 0, 1]], 6)))
+    opening_groups = {"INLET": inlet_index, **{tags.outlet_name(k): i for k, i in enumerate(rest, start=1)}}
+    groups: dict[str, list[int]] = {"LUMEN": list(lumen), "TISSUE": list(tissue), "WALL": wall,
+                                    "VILLUS": villus, "CUT": cut}
+    groups.update({name: ops[i] for name, i in opening_groups.items()})
+    for name in ("LUMEN", "TISSUE"):
+        gmsh.model.addPhysicalGroup(3, groups[name], tags.name_to_id(name), name)
+    for name, ents in groups.items():
+        if name not in ("LUMEN", "TISSUE") and ents:
+            gmsh.model.addPhysicalGroup(2, ents, tags.name_to_id(name), name)
+    return groups, opening_groups
 
 
 def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, size: float = 4.0,
-                    wall_size: float = 1.5, wall_distance: float = 6.0, order: int = 1) -> dict:
+                    wall_size: float = 1.0, wall_distance: float = 6.0, order: int = 1, curvature: int = 30) -> dict:
     """Build, mesh and write ``out_dir/villus.msh`` and ``out_dir/surfaces.json``.
 
     The JSON record holds the transform (input -> model frame and back), the
@@ -642,33 +764,81 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
     """
     from capillary.geometry.villi import gmsh_session
 
+    check_mesh_sizes(size, wall_size, wall_distance, order, curvature)
+    if inlet is not None:
+        inlet = tuple(float(x) for x in inlet)
+        if len(inlet) != 3 or not all(math.isfinite(x) for x in inlet):
+            raise gm.GeometryError(f"the inlet point must be 3 finite numbers (um), got {inlet!r}")
     out_dir = Path(out_dir)
     planes = [p if isinstance(p, Plane) else Plane(*p) for p in planes]
-    with gmsh_session():
-        sm = build_surface_model(villus, capillary, planes, inlet)
-        gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"])
-        n_tets = gm.generate(order=order)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        msh = out_dir / "villus.msh"
-        tmp = out_dir / "villus.msh.part.msh"
-        gm.write_msh(tmp)
-    record = _record(sm, planes, inlet, villus, capillary, n_tets,
-                     dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order))
-    js = out_dir / "surfaces.json"
-    jtmp = out_dir / "surfaces.json.part"
-    jtmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(msh)
-    jtmp.replace(js)
+    created = not out_dir.exists()
+    msh, tmp = out_dir / "villus.msh", out_dir / "villus.msh.part.msh"
+    js, jtmp = out_dir / "surfaces.json", out_dir / "surfaces.json.part"
+    try:
+        with gmsh_session():
+            sm = build_surface_model(villus, capillary, planes, inlet)
+            r_min = min(math.sqrt(o.area / math.pi) for o in sm.openings)
+            if not wall_size < r_min:
+                raise gm.GeometryError(f"degenerate mesh size: wall_size {wall_size:g} um is not smaller than the "
+                                       f"radius of the smallest lumen opening ({r_min:.3g} um); the lumen would be "
+                                       "about one element across")
+            gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"], curvature=curvature)
+            n_tets = gm.generate(order=order)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            gm.write_msh(tmp)
+        record = _record(sm, planes, inlet, villus, capillary, n_tets,
+                         dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order,
+                              curvature=curvature))
+        jtmp.write_text(json.dumps(record, indent=2))
+        tmp.replace(msh)
+        jtmp.replace(js)
+    except BaseException:
+        for f in (tmp, jtmp):
+            f.unlink(missing_ok=True)
+        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
     return record
+
+
+def pipeline_geometry(surfaces_cfg, mesh_cfg, out_dir: str | Path) -> dict:
+    """``geometry.kind = 'surfaces'`` for the pipeline's geometry stage (rank 0).
+
+    ``surfaces_cfg``: a ``SurfacesConfig`` (villus, capillary, planes,
+    inlet), ``mesh_cfg``: a ``MeshSettings`` (size, wall_size, wall_distance,
+    curvature, order); duck-typed, so geometry does not import the config.
+    Writes ``out_dir/villus.msh`` and ``out_dir/surfaces.json``; returns the
+    summary the stage stores in ``geometry.json`` (with the SHA-256 of both
+    input surfaces, so that editing them changes the run)."""
+    import hashlib
+
+    planes = [Plane(tuple(map(float, p[:3])), tuple(map(float, p[3:]))) for p in surfaces_cfg.planes]
+    inlet = tuple(float(x) for x in surfaces_cfg.inlet) if surfaces_cfg.inlet else None
+    rec = surfaces_to_msh(surfaces_cfg.villus, surfaces_cfg.capillary, planes, out_dir, inlet=inlet,
+                          size=mesh_cfg.size, wall_size=mesh_cfg.wall_size, wall_distance=mesh_cfg.wall_distance,
+                          order=mesh_cfg.order, curvature=mesh_cfg.curvature)
+    sha = {k: hashlib.sha256(Path(getattr(surfaces_cfg, k)).read_bytes()).hexdigest() for k in ("villus", "capillary")}
+    return {"kind": "surfaces", "n_tets": rec["mesh"]["tetrahedra"], "z_planes": rec["z_planes_model"],
+            "inlet_point": rec["openings"][0]["centre_model"], "inlet_rule": rec["inlet_rule"],
+            "transform": rec["geometry_transform"], "sources_sha256": sha, "record": "surfaces.json"}
+
+
+def check_mesh_sizes(size, wall_size, wall_distance, order=1, curvature=30) -> None:
+    """Reject a degenerate mesh size before any work: every size a finite
+    number > 0 (um), ``order`` 1 or 2, ``curvature`` an integer >= 0."""
+    for name, v in (("size", size), ("wall_size", wall_size), ("wall_distance", wall_distance)):
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise gm.GeometryError(f"degenerate mesh size: {name} must be a finite number > 0 (um), got {v!r}")
+    if order not in (1, 2):
+        raise gm.GeometryError(f"mesh order must be 1 or 2, got {order!r}")
+    if isinstance(curvature, bool) or not isinstance(curvature, int) or curvature < 0:
+        raise gm.GeometryError(f"mesh curvature must be an integer >= 0 (elements per 2 pi), got {curvature!r}")
 
 
 def _record(sm: SurfaceModel, planes, inlet, villus, capillary, n_tets, mesh) -> dict:
     inv = sm.inverse
     ops = []
-    inlet_c = np.asarray(sm.openings[sm.inlet_index].centre)
-    rest = [k for k in range(len(sm.openings)) if k != sm.inlet_index]
-    rest.sort(key=lambda k: float(np.linalg.norm(np.asarray(sm.openings[k].centre) - inlet_c)))
-    for name, k in [("INLET", sm.inlet_index)] + [(tags.outlet_name(j), k) for j, k in enumerate(rest, start=1)]:
+    for name, k in sorted(sm.opening_groups.items(), key=lambda kv: tags.name_to_id(kv[0])):
         o = sm.openings[k]
         ops.append({"group": name, "id": tags.name_to_id(name), "plane": o.plane + 1,
                     "centre_model": list(o.centre), "centre_input": transform_point(inv, o.centre).tolist(),
@@ -682,6 +852,7 @@ def _record(sm: SurfaceModel, planes, inlet, villus, capillary, n_tets, mesh) ->
         "transform": sm.transform.tolist(),
         "transform_doc": "x_model = T @ [x_input, 1]; x_input = inverse @ [x_model, 1]",
         "inverse": inv.tolist(),
+        "geometry_transform": sm.geometry_transform.to_dict(),
         "inlet_input": None if inlet is None else list(map(float, inlet)),
         "inlet_rule": sm.inlet_rule,
         "branching_angles_deg": sm.inlet_scores,
@@ -733,13 +904,11 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
 
     if kind not in villi.GENERATORS:
         raise gm.GeometryError(f"unknown generator {kind!r}; choose one of {', '.join(villi.GENERATORS)}")
-    pcls, builder = villi.GENERATORS[kind]
-    params = params or pcls()
+    params = params or villi.GENERATORS[kind][0]()
     info = {}
     for what, path in (("villus", villus_path), ("capillary", capillary_path)):
         with villi.gmsh_session():
-            gmsh.model.add(f"export-{what}")
-            built = builder(params, seed)
+            built, _ = villi.build_model(kind, params, seed)  # exact CAD values of every group
             occ = gmsh.model.occ
             vols = built.lumen if what == "capillary" else built.lumen + built.tissue
             e = extend if what == "villus" else 0.5 * extend
@@ -760,7 +929,7 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
             for s in sorted(faces):
                 b = gmsh.model.getBoundingBox(2, s)
                 for zp in built.z_planes:
-                    if abs(b[2] - zp) < 1e-6 and abs(b[5] - zp) < 1e-6:
+                    if abs(b[2] - zp) < 1e-3 and abs(b[5] - zp) < 1e-3:  # OCC boxes are padded
                         dz = -e if abs(zp - zlo) <= abs(zp - zhi) else e
                         out = occ.extrude([(2, s)], 0, 0, dz)
                         tools += [x for x in out if x[0] == 3]
@@ -774,4 +943,5 @@ def export_generated(kind: str, villus_path: str | Path, capillary_path: str | P
 
 
 __all__ = ["Plane", "Opening", "SurfaceModel", "load_surface", "normalising_transform", "transform_point",
-           "branching_angles", "choose_inlet", "build_surface_model", "surfaces_to_msh", "export_generated", "write_occ_surface"]
+           "branching_angles", "choose_inlet", "build_surface_model", "surfaces_to_msh", "export_generated",
+           "write_occ_surface", "pipeline_geometry", "check_mesh_sizes"]
