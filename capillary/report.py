@@ -30,7 +30,7 @@ class SummaryError(ValueError):
 @dataclass(frozen=True)
 class Field:
     key: str          #: dotted key in summary.json
-    kind: str         #: number | int | str | map (name -> number) | fraction
+    kind: str         #: number | int | str | map (name -> number) | fraction (in [0, 1]) | ratio (printed as %)
     unit: str
     label: str        #: row label of the printed table (Table 3 wording)
     nullable: bool = False
@@ -40,33 +40,46 @@ class Field:
 SUMMARY_FIELDS: tuple[Field, ...] = (
     Field("schema_version", "int", "", "schema version"),
     Field("run.config_sha256", "str", "", "configuration SHA-256"),
-    Field("run.run_ranks", "int", "", "MPI ranks of the run"),
+    Field("run.run_ranks", "int", "", "MPI ranks of the run (transport stage)"),
     Field("run.postprocess_ranks", "int", "", "MPI ranks of the post-processing"),
-    Field("run.created", "str", "", "written (UTC, ISO 8601)"),
+    Field("run.created", "str", "", "run directory created (UTC, ISO 8601)"),
     Field("run.capillary", "str", "", "capillary version"),
     Field("geometry.villous_volume", "number", "um^3", "Villous volume"),
     Field("geometry.villous_surface_area", "number", "um^2", "Villous surface area"),
     Field("geometry.capillary_volume", "number", "um^3", "Capillary volume"),
     Field("geometry.capillary_surface_area", "number", "um^2", "Capillary surface area"),
     Field("geometry.capillary_volume_fraction", "fraction", "1", "Capillary volume / villous volume"),
-    Field("geometry.capillary_area_fraction", "number", "1", "Capillary area / villous surface area"),
+    Field("geometry.capillary_area_fraction", "ratio", "1", "Capillary area / villous surface area"),
     Field("geometry.capillary_length", "number", "um", "Total capillary length L", nullable=True),
     Field("geometry.longest_path", "number", "um", "Longest path inflow -> outflow", nullable=True),
+    Field("geometry.capillary_radius_mean", "number", "um", "Capillary radius along the centreline, mean",
+          nullable=True),
+    Field("geometry.capillary_radius_sd", "number", "um", "Capillary radius along the centreline, s.d.",
+          nullable=True),
     Field("geometry.villous_distance_mean", "number", "um", "Mean villous distance d", nullable=True),
     Field("geometry.villous_distance_sd", "number", "um", "s.d. of the villous distance", nullable=True),
-    Field("flow.dP_ref", "number", "Pa", "Reference pressure drop of the flow rows"),
-    Field("flow.u_max", "number", "um/s", "Maximum velocity u_max at dP_ref"),
+    Field("geometry.equivalent_radius", "number", "um", "Equivalent radius R0 = sqrt(V/(pi L))"),
+    Field("geometry.inlet_area", "number", "um^2", "Inlet area"),
+    Field("geometry.n_outlets", "int", "", "Number of outlets"),
+    Field("flow.dP_ref", "number", "Pa", "Pressure drop of the flow rows dP_ref"),
+    Field("flow.u_max", "number", "um/s", "Maximum velocity magnitude u_max at dP_ref"),
     Field("flow.R", "number", "Pa s/um^3", "Vascular resistance R = dP/Q"),
     Field("flow.Q", "map", "um^3/s", "Flow rate per opening at dP_ref (outward > 0)"),
+    Field("flow.Q_balance", "number", "1", "Sum of outward flow rates / Q (mass balance)"),
     Field("flow.L2_over_R", "number", "um^5/(Pa s)", "Ratio L^2/R", nullable=True),
     Field("flow.R_cap", "number", "Pa s/um^6", "R per unit capillary volume R_cap"),
     Field("flow.R_vil", "number", "Pa s/um^6", "R per unit villous volume R_vil"),
     Field("flow.wall_shear_stress.mean", "number", "Pa", "Wall shear stress at dP_ref: area mean"),
     Field("flow.wall_shear_stress.sd", "number", "Pa", "Wall shear stress at dP_ref: area s.d."),
     Field("flow.wall_shear_stress.min", "number", "Pa", "Wall shear stress at dP_ref: min"),
+    Field("flow.wall_shear_stress.p5", "number", "Pa", "Wall shear stress at dP_ref: 5th percentile"),
+    Field("flow.wall_shear_stress.p50", "number", "Pa", "Wall shear stress at dP_ref: median"),
+    Field("flow.wall_shear_stress.p95", "number", "Pa", "Wall shear stress at dP_ref: 95th percentile"),
     Field("flow.wall_shear_stress.max", "number", "Pa", "Wall shear stress at dP_ref: max"),
+    Field("oxygen.c_mat", "number", "ug/um^3", "Maternal O2 concentration c_mat"),
     Field("oxygen.N_max", "number", "ug/s", "Upper bound on O2 transfer N_max"),
     Field("oxygen.N_max_eq14", "number", "ug/s", "N_max predicted by Eq (14)", nullable=True),
+    Field("oxygen.N_max_balance_error", "number", "1", "O2 balance error of the N_max problem"),
 )
 
 #: fields of each row of ``sweep`` (one per pressure drop, ascending dP)
@@ -77,10 +90,17 @@ SWEEP_FIELDS: tuple[Field, ...] = (
     Field("Pe_eff", "number", "1", "Pe_eff"),
     Field("N", "number", "ug/s", "N"),
     Field("N_flow", "number", "ug/s", "N_flow"),
-    Field("N_ratio", "fraction", "1", "N/N_flow"),
+    Field("N_ratio", "ratio", "1", "N/N_flow"),
+    Field("villus_inflow", "number", "ug/s", "diffusive inflow VILLUS"),
+    Field("inlet_inflow", "number", "ug/s", "diffusive inflow INLET"),
+    Field("wall_inflow_flow", "number", "ug/s", "N_flow problem: inflow WALL"),
+    Field("inlet_inflow_flow", "number", "ug/s", "N_flow problem: inflow INLET"),
     Field("balance_error", "number", "1", "balance error (N)"),
     Field("balance_error_flow", "number", "1", "balance error (N_flow)"),
 )
+
+#: the sweep columns of the printed table
+PRINTED_SWEEP = ("dP", "Q", "u_max", "Pe_eff", "N", "N_flow", "N_ratio", "balance_error", "balance_error_flow")
 
 
 def _get(d: dict, dotted: str) -> tuple[bool, Any]:
@@ -97,7 +117,7 @@ def _check_value(where: str, f: Field, v: Any) -> None:
         if not f.nullable:
             raise SummaryError(f"{where}: must not be null")
         return
-    if f.kind in ("number", "fraction"):
+    if f.kind in ("number", "fraction", "ratio"):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise SummaryError(f"{where}: expected a finite number ({f.unit}), got {v!r}")
         if f.kind == "fraction" and not 0 <= v <= 1:
@@ -171,10 +191,10 @@ def read_summary(path: str | Path) -> dict:
 
 
 def fmt(v: Any, kind: str = "number") -> str:
-    """3 significant digits (Table 3 style); fractions as percentages; null as '-'."""
+    """3 significant digits (Table 3 style); fractions and ratios as percentages; null as '-'."""
     if v is None:
         return "-"
-    if kind == "fraction":
+    if kind in ("fraction", "ratio"):
         return f"{100 * v:.1f}%"
     if isinstance(v, int) and not isinstance(v, bool):
         return str(v)
@@ -198,12 +218,13 @@ def table3_rows(summary: dict) -> list[tuple[str, str, str]]:
             continue
         rows.append((f.label, fmt(v, f.kind), f.unit))
     for r in summary["sweep"]:
-        rows.append((f"O2 transfer ratio N/N_flow at dP = {fmt(r['dP'])} Pa", fmt(r["N_ratio"], "fraction"), "1"))
+        rows.append((f"O2 transfer ratio N/N_flow at dP = {fmt(r['dP'])} Pa", fmt(r["N_ratio"], "ratio"), "1"))
     return rows
 
 
 def tables(summary: dict):
     """The rich Tables: the Table-3-like one, and one row per dP."""
+    from rich.markup import escape
     from rich.table import Table
 
     s = validate_summary(summary)
@@ -213,11 +234,12 @@ def tables(summary: dict):
     t.add_column("unit")
     for label, value, unit in table3_rows(s):
         t.add_row(label, value, unit)
-    sw = Table(title="pressure sweep")
-    for f in SWEEP_FIELDS:
-        sw.add_column(f"{f.label} [{f.unit}]" if f.unit != "1" else f.label, justify="right")
+    sw = Table(title="pressure sweep (all fields: summary.json)")
+    shown = [f for f in SWEEP_FIELDS if f.key in PRINTED_SWEEP]
+    for f in shown:
+        sw.add_column(escape(f"{f.label} [{f.unit}]") if f.unit != "1" else f.label, justify="right")
     for r in s["sweep"]:
-        sw.add_row(*(fmt(r[f.key], f.kind) for f in SWEEP_FIELDS))
+        sw.add_row(*(fmt(r[f.key], f.kind) for f in shown))
     return t, sw
 
 
@@ -225,7 +247,10 @@ def print_summary(summary: dict, console=None) -> None:
     """Print the Table-3-like summary and the sweep table (call on rank 0 only)."""
     from rich.console import Console
 
-    console = console or Console()
+    if console is None:
+        console = Console()
+        if not console.is_terminal:  # piped or logged: wide enough for the sweep table
+            console = Console(width=150)
     for t in tables(summary):
         console.print(t)
 

@@ -409,6 +409,34 @@ class TransportProblem:
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
         return self._finish(dP, its, t0, residual, N)
 
+    def evaluate(self, c: fem.Function | np.ndarray, dP: float | None = None) -> TransportResult:
+        """The fluxes of a given concentration at dP without solving (linear law).
+
+        ``c`` (a Function on this problem's space, e.g. read from a
+        checkpoint, or its array) replaces the current one; N and the
+        consistent residual fluxes are computed exactly as :meth:`solve`
+        does at its solution (post-processing from checkpoints)."""
+        dP = self.dP_ref if dP is None else float(dP)
+        t0 = time.perf_counter()
+        s = dP / self.dP_ref
+        self._operator(s)  # sets the scale and assembles the SUPG matrix at s
+        self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
+        self.c.x.scatter_forward()
+        residual = self._residual(self.c.x.petsc_vec, s)
+        N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
+        return self._finish(dP, 0, t0, residual, N)
+
+    def destroy(self) -> None:
+        """Free the PETSc objects and clear this problem's PETSc options
+        (a problem that never solved, e.g. one only :meth:`evaluate` d,
+        would otherwise leave unused options behind)."""
+        for obj in (self.ksp, self.K, self.A1, self.S, self.A, self.b, self.r):
+            if obj is not None:
+                obj.destroy()
+        opts = PETSc.Options()
+        for k in ksp_options(self.settings):
+            opts.delValue(f"{self._prefix}{k}")
+
     # ------------------------------------------------------------ nonlinear solve
 
     def _build_nonlinear(self, law) -> None:

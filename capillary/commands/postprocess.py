@@ -16,7 +16,7 @@ from pathlib import Path
 def run(args) -> int:
     from mpi4py import MPI
 
-    from capillary import pipeline
+    from capillary import pipeline, stages
     from capillary.commands.run import print_outcome
     from capillary.config import RunConfig, from_dict
 
@@ -31,7 +31,7 @@ def run(args) -> int:
 
     cfg = pipeline.on_root(comm, load)
     config = from_dict(RunConfig, cfg)
-    rep = pipeline.run(pipeline.default_stages(), config, run_dir, comm, redo=("postprocess",),
+    rep = pipeline.run(stages.default_stages(), config, run_dir, comm, redo=("postprocess",),
                        only=("postprocess",), command=" ".join(["capillary"] + sys.argv[1:]))
     print_outcome(rep, comm)
     return 0

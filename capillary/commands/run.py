@@ -22,15 +22,26 @@ def prepare_config(path: str, out: str | None):
 
     config = load_config(path)
     g = config.geometry
+
+    def resolve(key: str, value: str) -> str:
+        f = Path(value)
+        if not f.is_absolute():
+            f = (Path(path).parent / f).absolute()
+        if not f.is_file():
+            raise ConfigError(f"{path}: {key}: file not found: {f}")
+        return str(f)
+
     if g.kind == "msh":
         if not g.msh:
             raise ConfigError(f"{path}: geometry.msh: a .msh path is required when geometry.kind = 'msh'")
-        msh = Path(g.msh)
-        if not msh.is_absolute():
-            msh = (Path(path).parent / msh).absolute()
-        if not msh.is_file():
-            raise ConfigError(f"{path}: geometry.msh: mesh file not found: {msh}")
-        config = dataclasses.replace(config, geometry=dataclasses.replace(g, msh=str(msh)))
+        config = dataclasses.replace(config, geometry=dataclasses.replace(g, msh=resolve("geometry.msh", g.msh)))
+    elif g.kind == "surfaces":
+        s = dataclasses.replace(g.surfaces, villus=resolve("geometry.surfaces.villus", g.surfaces.villus),
+                                capillary=resolve("geometry.surfaces.capillary", g.surfaces.capillary))
+        config = dataclasses.replace(config, geometry=dataclasses.replace(g, surfaces=s))
+    if config.transport.nonlinear:
+        raise ConfigError(f"{path}: transport.nonlinear: `capillary run` supports the linear law only "
+                          "(set it to false)")
     if out is not None:
         config = dataclasses.replace(config, output=dataclasses.replace(config.output, directory=str(out)))
     return config
@@ -38,7 +49,7 @@ def prepare_config(path: str, out: str | None):
 
 def print_outcome(rep, comm) -> None:
     """Per-stage outcome, then the summary table if there is one (rank 0)."""
-    from capillary import pipeline
+    from capillary import stages
     from capillary.report import print_summary, read_summary
 
     if comm.rank != 0:
@@ -53,7 +64,7 @@ def print_outcome(rep, comm) -> None:
             extra = f", points computed now: {', '.join(rep.points[name]) or 'none'}"
         wall = entry.get("wall_time")
         print(f"{name:<12} {how}{extra}" + (f" ({wall:.1f} s)" if wall is not None else ""))
-    summary = rep.run_dir / "postprocess" / pipeline.SUMMARY
+    summary = rep.run_dir / "postprocess" / stages.SUMMARY
     if m["stages"].get("postprocess", {}).get("status") == "complete" and summary.is_file():
         print_summary(read_summary(summary))
     print(f"run directory: {rep.run_dir}")
@@ -62,18 +73,18 @@ def print_outcome(rep, comm) -> None:
 def run(args) -> int:
     from mpi4py import MPI
 
-    from capillary import pipeline
+    from capillary import pipeline, stages
 
     comm = MPI.COMM_WORLD
     config = prepare_config(args.config, args.out)
-    rep = pipeline.run(pipeline.default_stages(), config, config.output.directory, comm, force=args.force,
+    rep = pipeline.run(stages.default_stages(), config, config.output.directory, comm, force=args.force,
                        until=args.until, command=" ".join(["capillary"] + sys.argv[1:]))
     print_outcome(rep, comm)
     return 0
 
 
 def register(sub) -> None:
-    from capillary.pipeline import STAGE_NAMES
+    from capillary.stages import STAGE_NAMES
 
     p = sub.add_parser("run", help="run geometry -> mesh -> flow -> transport sweep -> postprocess into a run "
                                    "directory (resumes; refuses a changed configuration unless --force)")

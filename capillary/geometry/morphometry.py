@@ -158,15 +158,40 @@ def _distances(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
 
     if len(points) == 0:
         return np.zeros(0)
-    _, d, _ = trimesh.proximity.closest_point(_trimesh(tri), points)
-    return np.asarray(d)
+    return _closest(points, _trimesh(tri))[1]
 
 
 def _closest(points: np.ndarray, tri) -> tuple[np.ndarray, np.ndarray]:
+    """Exact closest points on a triangle mesh and their distances.
+
+    (trimesh.proximity.closest_point needs the optional rtree package.)  A
+    k-d tree of the triangle centroids gives, for each point, an upper bound
+    ub (the distance to the triangle of the nearest centroid); every triangle
+    closer than ub has its centroid within ub + r_max (r_max: the largest
+    centroid-vertex distance), so those candidates are checked exactly
+    (trimesh.triangles.closest_point)."""
+    import scipy.spatial
     import trimesh
 
-    c, d, _ = trimesh.proximity.closest_point(tri, points)
-    return np.asarray(c), np.asarray(d)
+    T = np.asarray(tri.triangles if hasattr(tri, "triangles") else tri, dtype=float)
+    points = np.asarray(points, dtype=float)
+    cen = T.mean(axis=1)
+    rmax = float(np.linalg.norm(T - cen[:, None, :], axis=2).max())
+    tree = scipy.spatial.cKDTree(cen)
+    _, near = tree.query(points)
+    c = trimesh.triangles.closest_point(T[near], points)
+    d = np.linalg.norm(c - points, axis=1)
+    cands = tree.query_ball_point(points, d + rmax + 1e-12)
+    idx = np.repeat(np.arange(len(points)), [len(k) for k in cands])
+    tri_idx = np.concatenate([np.asarray(k, dtype=np.int64) for k in cands]) if len(points) else np.zeros(0, int)
+    cc = trimesh.triangles.closest_point(T[tri_idx], points[idx])
+    dd = np.linalg.norm(cc - points[idx], axis=1)
+    order = np.lexsort((dd, idx))
+    first = order[np.r_[True, idx[order][1:] != idx[order][:-1]]]
+    better = dd[first] < d[idx[first]]
+    sel = idx[first][better]
+    c[sel], d[sel] = cc[first][better], dd[first][better]
+    return c, d
 
 
 def _inscribed_radius(lines: list[np.ndarray], wall: np.ndarray, h: float, iterations: int = 8) -> list[np.ndarray]:

@@ -1,0 +1,576 @@
+"""The stages of ``capillary run`` (run by :func:`capillary.pipeline.run`).
+
+Each stage reads only what earlier stages wrote (files in their directories,
+their result dicts in the manifest) and writes into its own (temporary,
+committed atomically) directory::
+
+    geometry/   villus.msh (the tagged Gmsh mesh), geometry.json
+    mesh/       mesh.bp   adios4dolfinx: villus mesh, cell_tags, facet_tags
+                mesh.json, morphometry.json (Table 3 geometry rows)
+    flow/       flow.bp      lumen submesh, facet_tags, u (P2), p (P1), dP, mu
+                velocity.bp  villus mesh, cell_tags, facet_tags, u (DG2 on
+                             the whole villus, zero in the tissue)
+                vtx/u.bp, vtx/p.bp, vtx/wss.bp (ParaView)
+    transport/max/       c_max.bp   tissue submesh, facet_tags, c (N_max problem)
+    transport/dP_<v>/    c_full.bp  villus mesh, tags, u, c    (N)
+                         c_flow.bp  lumen submesh, facet_tags, u, c  (N_flow)
+                         vtx/c_*.bp
+    postprocess/ summary.json (docs/summary-schema.md)
+
+Every checkpoint holds its own mesh (adios4dolfinx: one mesh per file, the
+mesh before the functions), so it is read back on any number of ranks
+(N-to-M) without reference to another file.  The velocity is stored at the
+reference pressure drop :data:`FLOW_DP_REF`; Stokes is linear, so
+u(dP) = dP / FLOW_DP_REF * u.
+
+Post-processing (:func:`postprocess_stage`) recomputes every reported
+quantity from these checkpoints alone, by boundary integrals (Q per opening,
+WSS, N = int_out B c u.n ds) and consistent residual fluxes (the diffusive
+fluxes through the Dirichlet boundaries, N_max, N_flow's wall inflow, the
+O2 balance), on any number of ranks.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mpi4py import MPI
+
+from capillary.fsutil import sha256_file
+from capillary.log import get_logger
+from capillary.pipeline import PipelineError, Point, Stage, StageContext
+
+_log = get_logger("stages")
+
+VILLUS_MSH = "villus.msh"
+MESH_CHECKPOINT = "mesh.bp"
+FLOW_CHECKPOINT = "flow.bp"
+VELOCITY_CHECKPOINT = "velocity.bp"
+SUMMARY = "summary.json"
+ENGINE = "BP4"
+#: pressure drop of the stored flow solution (Pa): Table 3 gives u_max at 0.5 Pa
+FLOW_DP_REF = 0.5
+#: id of the diffusion-limited (N_max) point of the transport sweep
+MAX_POINT = "max"
+
+STAGE_NAMES = ("geometry", "mesh", "flow", "transport", "postprocess")
+
+
+def _needs(module: str, stage: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise PipelineError(f"stage {stage} needs {module}, which this installation does not have ({exc}); "
+                            f"run the earlier stages with --until") from None
+
+
+# ------------------------------------------------------------- checkpoints
+
+
+def write_checkpoint(path: Path, mesh, meshtags: dict | None = None, functions: dict | None = None,
+                     attrs: dict | None = None) -> None:
+    """One self-contained adios4dolfinx checkpoint: the mesh, then named
+    meshtags, named functions and numeric attributes (collective)."""
+    adios4dolfinx = _needs("adios4dolfinx", "checkpoint")
+    path = Path(path)
+    adios4dolfinx.write_mesh(path, mesh, engine=ENGINE)
+    for name, mt in (meshtags or {}).items():
+        adios4dolfinx.write_meshtags(path, mesh, mt, engine=ENGINE, meshtag_name=name)
+    for name, f in (functions or {}).items():
+        adios4dolfinx.write_function(path, f, engine=ENGINE, name=name)
+    if attrs:
+        adios4dolfinx.write_attributes(path, mesh.comm, "capillary",
+                                       {k: np.atleast_1d(np.asarray(v, dtype=np.float64)) for k, v in attrs.items()},
+                                       engine=ENGINE)
+
+
+def _check_readable(path: Path, comm: MPI.Comm) -> None:
+    ok = comm.bcast(Path(path).is_dir() if comm.rank == 0 else None, root=0)
+    if not ok:
+        raise PipelineError(f"checkpoint not found: {path}")
+
+
+def read_checkpoint(path: Path, comm: MPI.Comm, meshtags: tuple[str, ...] = (),
+                    functions: dict[str, tuple] | None = None, attrs: bool = False) -> dict[str, Any]:
+    """Read a checkpoint of :func:`write_checkpoint` on ``comm`` (any size).
+
+    ``functions`` maps a name to its element (``("Lagrange", 1)``); returns
+    {"mesh", <meshtag names>, <function names>, "attrs"}.  An unreadable
+    (damaged) file raises :class:`PipelineError` on every rank."""
+    from dolfinx import fem
+    from dolfinx.mesh import GhostMode
+
+    adios4dolfinx = _needs("adios4dolfinx", "reading a checkpoint")
+    path = Path(path)
+    _check_readable(path, comm)
+    out: dict[str, Any] = {}
+    error = None
+    try:
+        msh = adios4dolfinx.read_mesh(path, comm, engine=ENGINE, ghost_mode=GhostMode.shared_facet)
+        tdim = msh.topology.dim
+        msh.topology.create_connectivity(tdim - 1, tdim)
+        out["mesh"] = msh
+        for name in meshtags:
+            out[name] = adios4dolfinx.read_meshtags(path, msh, meshtag_name=name, engine=ENGINE)
+        for name, element in (functions or {}).items():
+            f = fem.Function(fem.functionspace(msh, element), name=name)
+            adios4dolfinx.read_function(path, f, engine=ENGINE, name=name)
+            f.x.scatter_forward()
+            out[name] = f
+        if attrs:
+            out["attrs"] = {k: np.asarray(v) for k, v in
+                            adios4dolfinx.read_attributes(path, comm, "capillary", engine=ENGINE).items()}
+    except Exception as exc:  # ADIOS2 raises plain RuntimeErrors/KeyErrors on damaged files
+        error = f"{type(exc).__name__}: {exc}"
+    errors = comm.allgather(error)
+    first = next((e for e in errors if e is not None), None)
+    if first is not None:
+        raise PipelineError(f"checkpoint {path} cannot be read ({first}); it is damaged: rerun with --force")
+    return out
+
+
+def _vm(ck: dict):
+    from capillary.mesh import VillusMesh
+
+    return VillusMesh(ck["mesh"], ck["cell_tags"], ck["facet_tags"])
+
+
+def _sub(ck: dict):
+    """A SubDomain without parent maps (a submesh read back as its own mesh)."""
+    from capillary.mesh import SubDomain
+
+    return SubDomain(ck["mesh"], ck["facet_tags"], None, None, None)
+
+
+def _velocity_element(deg: int = 2) -> tuple:
+    return ("Discontinuous Lagrange", deg, (3,))
+
+
+def velocity_on_lumen(lumen, w):
+    """The lumen part of the villus velocity ``w`` (DG on the parent mesh, as
+    made by :func:`capillary.transport.velocity_on_parent`) as the same DG
+    field on the lumen submesh: an exact cell-by-cell copy of coefficients."""
+    from dolfinx import fem
+
+    W = w.function_space
+    deg = W.ufl_element().basix_element.degree
+    Vl = fem.functionspace(lumen.mesh, _velocity_element(deg))
+    ul = fem.Function(Vl, name="u")
+    tdim = lumen.mesh.topology.dim
+    imap = lumen.mesh.topology.index_map(tdim)
+    sub_cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
+    parent_cells = np.asarray(lumen.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
+    bs = W.dofmap.index_map_bs
+    ul.x.array.reshape(-1, bs)[Vl.dofmap.list[sub_cells].ravel()] = \
+        w.x.array.reshape(-1, bs)[W.dofmap.list[parent_cells].ravel()]
+    ul.x.scatter_forward()
+    return ul
+
+
+# ------------------------------------------------------------------ geometry
+
+
+def _geometry_inputs(config) -> dict:
+    """SHA-256 of the user's files (kind = 'msh' or 'surfaces'): editing one
+    changes the run.  A missing file hashes as None (``capillary run``
+    refuses it before planning; ``capillary postprocess`` does not need it)."""
+    g = config.geometry
+
+    def h(p):
+        return sha256_file(p) if p and Path(p).is_file() else None
+
+    if g.kind == "msh":
+        return {"msh_sha256": h(g.msh)}
+    if g.kind == "surfaces":
+        return {"villus_sha256": h(g.surfaces.villus), "capillary_sha256": h(g.surfaces.capillary)}
+    return {}
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    return obj
+
+
+def geometry_stage(ctx: StageContext) -> dict:
+    """Make the tagged villus mesh ``geometry/villus.msh`` (rank 0, Gmsh).
+
+    A synthetic ``kind`` (:data:`capillary.geometry.villi.GENERATORS`) is
+    built and meshed by :func:`capillary.geometry.villi.generate_msh`;
+    ``surfaces`` by :func:`capillary.geometry.surfaces.surfaces_to_msh`;
+    ``msh`` copies the user's mesh."""
+    from capillary.geometry import villi
+    from capillary.geometry.model import GeometryError
+
+    g, m = ctx.config.geometry, ctx.config.mesh
+    target = ctx.out / VILLUS_MSH
+
+    def make() -> dict:
+        if g.kind == "msh":
+            shutil.copyfile(g.msh, target)
+            rec = {"kind": "msh", "source": str(g.msh), "source_sha256": sha256_file(target)}
+        elif g.kind == "surfaces":
+            from capillary.geometry.surfaces import surfaces_to_msh
+
+            s = g.surfaces
+            rec = surfaces_to_msh(s.villus, s.capillary, s.plane_tuples(), ctx.out, inlet=s.inlet or None,
+                                  size=m.size, wall_size=m.wall_size, wall_distance=m.wall_distance, order=m.order)
+            rec = {"kind": "surfaces", "n_tets": int(rec["mesh"]["tetrahedra"]), "surfaces": "surfaces.json"}
+        elif g.kind in villi.GENERATORS:
+            built, n = villi.generate_msh(g.kind, target, g.generator_params(), seed=g.seed, size=m.size,
+                                          wall_size=m.wall_size, wall_distance=m.wall_distance, order=m.order,
+                                          curvature=m.curvature)
+            rec = {"kind": g.kind, "seed": g.seed, "n_tets": int(n), "exact": _jsonable(built.exact),
+                   "z_planes": list(built.z_planes), "inlet_point": list(built.inlet_point)}
+        else:
+            raise GeometryError(f"geometry.kind = {g.kind!r} is not available (available: "
+                                f"{', '.join(list(villi.GENERATORS) + ['surfaces', 'msh'])})")
+        (ctx.out / "geometry.json").write_text(json.dumps(rec, indent=2) + "\n")
+        return {k: v for k, v in rec.items() if k != "exact"}
+
+    return ctx.on_root(make)
+
+
+# ---------------------------------------------------------------------- mesh
+
+
+def mesh_measures(vm) -> dict:
+    """Volumes and areas of every physical group (collective), and counts.
+
+    Raises :class:`capillary.mesh.MeshError` if a group has zero measure or
+    the lumen submesh lacks its inlet, an outlet or its wall."""
+    from capillary import mesh as cmesh
+    from capillary.geometry import tags
+
+    comm = vm.comm
+    outlets = vm.outlet_ids()
+    res: dict[str, Any] = {
+        "cells": cmesh.num_cells(vm.mesh),
+        "vertices": comm.allreduce(vm.mesh.topology.index_map(0).size_local, op=MPI.SUM),
+        "lumen_volume": cmesh.volume(vm.mesh, vm.cell_tags, tags.LUMEN),
+        "tissue_volume": cmesh.volume(vm.mesh, vm.cell_tags, tags.TISSUE),
+        "wall_area": cmesh.area(vm.mesh, vm.facet_tags, tags.WALL, interior=True),
+        "villus_area": cmesh.area(vm.mesh, vm.facet_tags, tags.VILLUS),
+        "inlet_area": cmesh.area(vm.mesh, vm.facet_tags, tags.INLET),
+        "cut_area": cmesh.area(vm.mesh, vm.facet_tags, tags.CUT),
+        "outlet_areas": {tags.facet_name(o): cmesh.area(vm.mesh, vm.facet_tags, o) for o in outlets},
+    }
+    res["villus_volume"] = res["lumen_volume"] + res["tissue_volume"]
+    bad = [k for k in ("lumen_volume", "tissue_volume", "wall_area", "villus_area", "inlet_area")
+           if not res[k] > 0] + [k for k, v in res["outlet_areas"].items() if not v > 0]
+    lumen = cmesh.extract(vm, tags.LUMEN)
+    sub_wall = cmesh.area(lumen.mesh, lumen.facet_tags, tags.WALL)
+    sub_inlet = cmesh.area(lumen.mesh, lumen.facet_tags, tags.INLET)
+    if not math.isclose(sub_wall, res["wall_area"], rel_tol=1e-9):
+        bad.append(f"WALL on the lumen submesh ({sub_wall:.6g} um^2 vs {res['wall_area']:.6g} on the villus)")
+    if not math.isclose(sub_inlet, res["inlet_area"], rel_tol=1e-9):
+        bad.append("INLET on the lumen submesh")
+    if bad:
+        raise cmesh.MeshError("mesh check failed: zero or inconsistent measure of " + ", ".join(bad))
+    return res
+
+
+def read_mesh_checkpoint(path: Path, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The :class:`capillary.mesh.VillusMesh` of a mesh checkpoint, on any number of ranks (collective)."""
+    return _vm(read_checkpoint(path, comm, ("cell_tags", "facet_tags")))
+
+
+def mesh_stage(ctx: StageContext) -> dict:
+    """Distribute the mesh (:func:`capillary.mesh.load_msh`), check its tags
+    (:func:`mesh_measures`), measure it (:func:`capillary.geometry.morphometry.measure`:
+    capillary length, longest path, radius, villous distance) and write
+    ``mesh/mesh.bp``, ``mesh/mesh.json`` and ``mesh/morphometry.json``."""
+    from capillary.geometry import morphometry
+    from capillary.mesh import load_msh
+
+    vm = load_msh(ctx.input("geometry") / VILLUS_MSH, ctx.comm)
+    res = mesh_measures(vm)
+    morph = morphometry.measure(vm)
+    md = _jsonable(morph.to_dict())
+    write_checkpoint(ctx.out / MESH_CHECKPOINT, vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags})
+    if ctx.comm.rank == 0:
+        (ctx.out / "mesh.json").write_text(json.dumps(res, indent=2) + "\n")
+        (ctx.out / "morphometry.json").write_text(json.dumps(md, indent=2) + "\n")
+    res["morphometry"] = {k: v for k, v in md.items() if k != "radius_profile"}
+    return res
+
+
+# ---------------------------------------------------------------------- flow
+
+
+def flow_stage(ctx: StageContext) -> dict:
+    """Stokes flow (Eq 1, 7) on the lumen at dP = :data:`FLOW_DP_REF`
+    (:func:`capillary.flow.solve_stokes`), from ``mesh/mesh.bp``; writes
+    ``flow/flow.bp`` (:func:`capillary.checkpoint.write_flow`), the velocity
+    on the whole villus ``flow/velocity.bp`` and VTX fields."""
+    flow = _needs("capillary.flow", "flow")
+    from capillary import checkpoint
+    from capillary.geometry import tags
+    from capillary.mesh import extract
+    from capillary.transport import velocity_on_parent
+
+    cfg = ctx.config
+    vm = read_mesh_checkpoint(ctx.input("mesh") / MESH_CHECKPOINT, ctx.comm)
+    lumen = extract(vm, tags.LUMEN)
+    sol = flow.solve_stokes(lumen, FLOW_DP_REF, cfg.physics.mu, cfg.flow)
+    checkpoint.write_flow(ctx.out / FLOW_CHECKPOINT, sol)
+    w = velocity_on_parent(vm, lumen, sol.u)
+    write_checkpoint(ctx.out / VELOCITY_CHECKPOINT, vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags},
+                     {"u": w}, {"dP": FLOW_DP_REF, "mu": cfg.physics.mu})
+    q = flow.flow_rates(sol)
+    if cfg.output.vtx:
+        wss, _ = flow.wall_shear_stress(sol)
+        checkpoint.write_flow_vtx(ctx.out / "vtx", sol, wss)
+    Q = -q[tags.facet_name(sol.inlet)]
+    return {"dP_ref": FLOW_DP_REF, "Q": Q, "R": FLOW_DP_REF / Q, "flow_rates": q, "iterations": sol.iterations,
+            "ksp_reason": sol.ksp_reason, "solver": sol.solver, "dofs": sol.info.get("dofs"),
+            "solve_time": sol.solve_time, "setup_time": sol.setup_time}
+
+
+# ----------------------------------------------------------------- transport
+
+
+def transport_points(config) -> list[Point]:
+    """The diffusion-limited point ``max`` (N_max, independent of dP), then
+    one point per pressure drop of ``[sweep]`` (``dP_<value>``)."""
+    return [Point(MAX_POINT, {"variant": "max"})] + [Point(f"dP_{v:.6g}", {"dP": v})
+                                                      for v in config.sweep.pressures()]
+
+
+#: problems of the transport sweep kept between points of one process: {key: (...)}
+_CACHE: dict[tuple, Any] = {}
+
+
+def _check_linear(config) -> None:
+    if config.transport.nonlinear:
+        raise PipelineError("transport.nonlinear = true is not supported by `capillary run` yet (the "
+                            "post-processing evaluates the linear law's residual fluxes); set it to false")
+
+
+def _flow_problems(ctx: StageContext):
+    """(vm, lumen, u_lumen, full problem, flow-limited problem), built once per process and run."""
+    from capillary import transport as tr
+    from capillary.geometry import tags
+    from capillary.mesh import extract
+
+    cfg = ctx.config
+    flow_dir = ctx.input("flow")
+    key = (str(ctx.run_dir), ctx.manifest["stages"]["flow"].get("finished"), ctx.manifest["stages"][ctx.stage]["key"],
+           ctx.comm.size)
+    if key not in _CACHE:
+        _CACHE.clear()
+        ck = read_checkpoint(flow_dir / VELOCITY_CHECKPOINT, ctx.comm, ("cell_tags", "facet_tags"),
+                             {"u": _velocity_element()}, attrs=True)
+        vm = _vm(ck)
+        dP_ref = float(ck["attrs"]["dP"][0])
+        lumen = extract(vm, tags.LUMEN)
+        ul = velocity_on_lumen(lumen, ck["u"])
+        full = tr.full_problem(vm, lumen, ul, dP_ref, cfg.physics, cfg.transport)
+        flw = tr.flow_limited_problem(lumen, ul, dP_ref, cfg.physics, cfg.transport)
+        _CACHE[key] = (vm, lumen, ul, full, flw, ck["u"])
+    return _CACHE[key]
+
+
+def transport_stage(ctx: StageContext) -> dict:
+    """O2 transport (Eq 6, 7d) at one point of the sweep.
+
+    ``max``: the diffusion-limited problem on the tissue (c = 0 on WALL),
+    from ``mesh/mesh.bp``: N_max.  ``dP_<v>``: the full problem (N) and the
+    flow-limited problem (c = c_mat on WALL: N_flow) with the velocity of
+    ``flow/velocity.bp`` scaled to dP.  Writes c (and u) checkpoints and VTX."""
+    tr = _needs("capillary.transport", "transport")
+    from capillary import checkpoint
+    from capillary.geometry import tags
+    from capillary.mesh import extract
+
+    cfg = ctx.config
+    _check_linear(cfg)
+    if ctx.point.id == MAX_POINT:
+        vm = read_mesh_checkpoint(ctx.input("mesh") / MESH_CHECKPOINT, ctx.comm)
+        tissue = extract(vm, tags.TISSUE)
+        prob = tr.diffusion_limited_problem(tissue, cfg.physics, cfg.transport)
+        res = prob.solve()
+        write_checkpoint(ctx.out / "c_max.bp", tissue.mesh, {"facet_tags": tissue.facet_tags}, {"c": res.c})
+        if cfg.output.vtx:
+            checkpoint.write_vtx(ctx.out / "vtx" / "c_max.bp", res.c)
+        return {"variant": "max", "N_max": res.N_max, "inflow": res.inflow, "balance_error": res.balance.error,
+                "iterations": res.iterations}
+    dP = float(ctx.point.params["dP"])
+    vm, lumen, ul, full, flw, w = _flow_problems(ctx)
+    rf = full.solve(dP)
+    rl = flw.solve(dP)
+    write_checkpoint(ctx.out / "c_full.bp", vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags},
+                     {"u": w, "c": rf.c}, {"dP": dP, "dP_ref": full.dP_ref})
+    write_checkpoint(ctx.out / "c_flow.bp", lumen.mesh, {"facet_tags": lumen.facet_tags}, {"u": ul, "c": rl.c},
+                     {"dP": dP, "dP_ref": flw.dP_ref})
+    if cfg.output.vtx:
+        checkpoint.write_vtx(ctx.out / "vtx" / "c_full.bp", rf.c)
+        checkpoint.write_vtx(ctx.out / "vtx" / "c_flow.bp", rl.c)
+    return {"dP": dP, "N": rf.N, "N_flow": rl.N, "inflow": rf.inflow, "inflow_flow": rl.inflow,
+            "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error, "Q": rf.Q,
+            "iterations": rf.iterations, "iterations_flow": rl.iterations}
+
+
+# --------------------------------------------------------------- postprocess
+
+
+def _wss_stats(sol, flow) -> dict:
+    """Area-weighted WSS statistics over WALL (Pa): mean, sd, min, max, p5, p50, p95."""
+    import ufl
+    from dolfinx import fem
+
+    from capillary.geometry import tags
+
+    _, st = flow.wall_shear_stress(sol, percentiles=(5, 50, 95))
+    msh = sol.lumen.mesh
+    ds = ufl.Measure("ds", domain=msh, subdomain_data=sol.lumen.facet_tags, metadata={"quadrature_degree": 4})
+    _, t_tan = flow.traction(sol)
+    mean = fem.Constant(msh, float(st["mean"]))
+    wss = ufl.sqrt(ufl.inner(t_tan, t_tan) + 1e-300)
+    var = msh.comm.allreduce(fem.assemble_scalar(fem.form((wss - mean) ** 2 * ds(tags.WALL))), op=MPI.SUM)
+    return {"mean": st["mean"], "sd": math.sqrt(max(var, 0.0) / st["area"]), "min": st["min"], "max": st["max"],
+            "p5": st["p5"], "p50": st["p50"], "p95": st["p95"]}
+
+
+def postprocess_stage(ctx: StageContext) -> dict:
+    """Every reported quantity, recomputed from the checkpoints alone (any
+    number of ranks), into ``postprocess/summary.json``:
+
+    * geometry: volumes and areas by integrals over the tags of
+      ``mesh/mesh.bp``; lengths and the villous distance from the mesh
+      stage's morphometry (skeleton and point-surface distances);
+    * flow (``flow/flow.bp``): Q per opening = int u.n ds, R = dP/Q, u_max,
+      R_cap, R_vil, L^2/R, WSS statistics;
+    * oxygen: N_max = villous inflow of the tissue problem (residual flux,
+      ``transport/max/c_max.bp``); per dP: N = int_out B c u.n ds and the
+      diffusive fluxes (residual) of the full problem (``c_full.bp``), N_flow
+      of the flow-limited one (``c_flow.bp``), the balance errors, Pe_eff.
+    """
+    from capillary import checkpoint, flow, scaling
+    from capillary import transport as tr
+    from capillary.commands.info import versions
+    from capillary.geometry import tags
+    from capillary.geometry.morphometry import tag_measures
+    from capillary.mesh import extract
+    from capillary.report import SCHEMA_VERSION, write_summary
+
+    cfg, comm = ctx.config, ctx.comm
+    _check_linear(cfg)
+    phys = cfg.physics
+    deg = cfg.transport.degree
+    # geometry
+    vm = read_mesh_checkpoint(ctx.input("mesh") / MESH_CHECKPOINT, comm)
+    tm = tag_measures(vm)
+    morph = ctx.result("mesh").get("morphometry", {})
+    V_lum, V_vil = tm["LUMEN"], tm["LUMEN"] + tm["TISSUE"]
+    A_wall, A_vil = tm["WALL"], tm["VILLUS"]
+    L = morph.get("capillary_length")
+    d_mean = morph.get("villous_distance_mean")
+    del vm
+    # flow
+    fck = checkpoint.read_flow(ctx.input("flow") / FLOW_CHECKPOINT, comm)
+    sol = flow.StokesSolution.from_checkpoint(fck)
+    q = flow.flow_rates(sol)
+    Q_ref = -q[tags.facet_name(sol.inlet)]
+    R = sol.dP / Q_ref
+    umax_ref = flow.u_max(sol)
+    wss = _wss_stats(sol, flow)
+    R0 = scaling.equivalent_radius(V_lum, L) if L else math.sqrt(tm["INLET"] / math.pi)
+    # N_max
+    mck = read_checkpoint(ctx.input("transport", MAX_POINT) / "c_max.bp", comm, ("facet_tags",),
+                          {"c": ("Lagrange", deg)})
+    pmax = tr.diffusion_limited_problem(_sub(mck), phys, cfg.transport)
+    rmax = pmax.evaluate(mck["c"])
+    pmax.destroy()
+    N_max = rmax.N_max
+    N_max_eq14 = (scaling.n_max_annulus(phys.D, A_wall, phys.c_mat_ug_um3, R0, d_mean) if d_mean else None)
+    # the sweep
+    rows = []
+    for point, d, _res in ctx.points_of("transport"):
+        if point.id == MAX_POINT:
+            continue
+        dP = float(point.params["dP"])
+        s = dP / sol.dP
+        ck = read_checkpoint(d / "c_full.bp", comm, ("cell_tags", "facet_tags"),
+                             {"u": _velocity_element(), "c": ("Lagrange", deg)}, attrs=True)
+        vm = _vm(ck)
+        lumen = extract(vm, tags.LUMEN)
+        pf = tr.full_problem(vm, lumen, velocity_on_lumen(lumen, ck["u"]), float(ck["attrs"]["dP_ref"][0]), phys,
+                             cfg.transport)
+        rf = pf.evaluate(ck["c"], dP)
+        pf.destroy()
+        del ck, vm, lumen, pf
+        lk = read_checkpoint(d / "c_flow.bp", comm, ("facet_tags",), {"u": _velocity_element(), "c": ("Lagrange", deg)},
+                             attrs=True)
+        pl = tr.flow_limited_problem(_sub(lk), lk["u"], float(lk["attrs"]["dP_ref"][0]), phys, cfg.transport)
+        rl = pl.evaluate(lk["c"], dP)
+        pl.destroy()
+        del lk, pl
+        rows.append({
+            "dP": dP, "Q": s * Q_ref, "u_max": s * umax_ref,
+            "Pe_eff": scaling.peclet_eff(phys.B, s * umax_ref, R0, phys.D),
+            "N": rf.N, "N_flow": rl.N, "N_ratio": rf.N / rl.N,
+            "villus_inflow": rf.inflow.get("VILLUS", 0.0), "inlet_inflow": rf.inflow.get("INLET", 0.0),
+            "wall_inflow_flow": rl.inflow.get("WALL", 0.0), "inlet_inflow_flow": rl.inflow.get("INLET", 0.0),
+            "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error,
+        })
+    rows.sort(key=lambda r: r["dP"])
+    m = ctx.manifest
+    summary = {
+        "schema_version": SCHEMA_VERSION,
+        "run": {"config_sha256": m["config_sha256"], "run_ranks": int(m["stages"]["transport"].get("ranks", 0)),
+                "postprocess_ranks": comm.size, "created": m.get("created", ""),
+                "capillary": versions().get("capillary", "")},
+        "geometry": {
+            "villous_volume": V_vil, "villous_surface_area": A_vil, "capillary_volume": V_lum,
+            "capillary_surface_area": A_wall, "capillary_volume_fraction": V_lum / V_vil,
+            "capillary_area_fraction": A_wall / A_vil, "capillary_length": L,
+            "longest_path": morph.get("longest_path"), "capillary_radius_mean": morph.get("radius_mean"),
+            "capillary_radius_sd": morph.get("radius_sd"), "villous_distance_mean": d_mean,
+            "villous_distance_sd": morph.get("villous_distance_sd"), "equivalent_radius": R0,
+            "inlet_area": tm["INLET"], "n_outlets": sum(k.startswith("OUTLET_") for k in q),
+        },
+        "flow": {
+            "dP_ref": sol.dP, "u_max": umax_ref, "R": R, "Q": q, "Q_balance": sum(q.values()) / Q_ref,
+            "L2_over_R": (L**2 / R) if L else None, "R_cap": R / V_lum, "R_vil": R / V_vil,
+            "wall_shear_stress": wss,
+        },
+        "oxygen": {"N_max": N_max, "N_max_eq14": N_max_eq14, "N_max_balance_error": rmax.balance.error,
+                   "c_mat": phys.c_mat_ug_um3},
+        "sweep": rows,
+    }
+    summary = json.loads(json.dumps(_jsonable(summary)))
+    if comm.rank == 0:
+        write_summary(ctx.out / SUMMARY, summary)
+    return {"R": R, "N_max": N_max, "points": len(rows)}
+
+
+def default_stages() -> list[Stage]:
+    """The stages of ``capillary run``, in order."""
+    return [
+        Stage("geometry", geometry_stage, depends=("geometry", "mesh"), inputs=_geometry_inputs,
+              help="tagged villus mesh (villus.msh)"),
+        Stage("mesh", mesh_stage, help="distributed mesh, tag check, morphometry, mesh checkpoint"),
+        Stage("flow", flow_stage, depends=("physics.mu", "flow", "output.vtx"), help="Stokes u, p; R, Q, WSS"),
+        Stage("transport", transport_stage, depends=("physics", "transport", "output.vtx"),
+              points=transport_points, help="O2 c: N_max, and for each dP N, N_flow"),
+        Stage("postprocess", postprocess_stage, help="summary.json from the checkpoints"),
+    ]
+
+
+__all__ = ["default_stages", "STAGE_NAMES", "geometry_stage", "mesh_stage", "flow_stage", "transport_stage",
+           "postprocess_stage", "transport_points", "write_checkpoint", "read_checkpoint", "read_mesh_checkpoint",
+           "velocity_on_lumen", "mesh_measures", "FLOW_DP_REF", "SUMMARY", "MAX_POINT"]
