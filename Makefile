@@ -1,12 +1,13 @@
 # capillary: one-command set-up, tests and demo.
 #   make install   create .venv with the FEniCSx stack (ADIOS2 build cached in ~/.cache/capillary)
 #   make test      serial tests, then the MPI tests under the venv's `mpirun -n 2`
+#   make demo      `mpirun -n 2 capillary run examples/demo.toml` (branched villus), prints the summary
 VENV    ?= .venv
 PY      := $(VENV)/bin/python
 MPIRUN  := $(VENV)/bin/mpirun
 PYTEST  := $(PY) -m pytest -p no:cacheprovider
 
-.PHONY: install test test-serial test-mpi clean
+.PHONY: install test test-serial test-mpi clean demo
 
 install:
 	@bash scripts/install.sh
@@ -20,6 +21,10 @@ test-serial:
 
 test-mpi:
 	$(MPIRUN) -n 2 $(PYTEST) -m mpi tests
+
+# demo: the whole 3D pipeline on 2 ranks (built-in branched villus), prints the summary
+demo: install
+	$(MPIRUN) -n 2 $(PY) -m capillary run examples/demo.toml
 
 clean:
 	rm -rf results .pytest_cache

@@ -354,6 +354,28 @@ def transport_points(config) -> list[Point]:
 _CACHE: dict[tuple, Any] = {}
 
 
+def release(comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """Free the cached transport problems on every rank (collective).
+
+    PETSc objects left to the garbage collector at interpreter exit are
+    destroyed in a different order on each rank, which can deadlock: call
+    this when a run is over."""
+    import gc
+
+    for entry in _CACHE.values():
+        for prob in entry[3:5]:
+            prob.destroy()
+    _CACHE.clear()
+    gc.collect()
+    comm.barrier()
+    try:
+        from petsc4py import PETSc
+
+        PETSc.garbage_cleanup(comm)
+    except (ImportError, AttributeError):  # pragma: no cover
+        pass
+
+
 def _check_linear(config) -> None:
     if config.transport.nonlinear:
         raise PipelineError("transport.nonlinear = true is not supported by `capillary run` yet (the "
@@ -371,7 +393,7 @@ def _flow_problems(ctx: StageContext):
     key = (str(ctx.run_dir), ctx.manifest["stages"]["flow"].get("finished"), ctx.manifest["stages"][ctx.stage]["key"],
            ctx.comm.size)
     if key not in _CACHE:
-        _CACHE.clear()
+        release(ctx.comm)
         ck = read_checkpoint(flow_dir / VELOCITY_CHECKPOINT, ctx.comm, ("cell_tags", "facet_tags"),
                              {"u": _velocity_element()}, attrs=True)
         vm = _vm(ck)

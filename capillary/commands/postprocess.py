@@ -31,8 +31,11 @@ def run(args) -> int:
 
     cfg = pipeline.on_root(comm, load)
     config = from_dict(RunConfig, cfg)
-    rep = pipeline.run(stages.default_stages(), config, run_dir, comm, redo=("postprocess",),
-                       only=("postprocess",), command=" ".join(["capillary"] + sys.argv[1:]))
+    try:
+        rep = pipeline.run(stages.default_stages(), config, run_dir, comm, redo=("postprocess",),
+                           only=("postprocess",), command=" ".join(["capillary"] + sys.argv[1:]))
+    finally:
+        stages.release(comm)
     print_outcome(rep, comm)
     return 0
 

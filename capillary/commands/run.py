@@ -77,8 +77,11 @@ def run(args) -> int:
 
     comm = MPI.COMM_WORLD
     config = prepare_config(args.config, args.out)
-    rep = pipeline.run(stages.default_stages(), config, config.output.directory, comm, force=args.force,
-                       until=args.until, command=" ".join(["capillary"] + sys.argv[1:]))
+    try:
+        rep = pipeline.run(stages.default_stages(), config, config.output.directory, comm, force=args.force,
+                           until=args.until, command=" ".join(["capillary"] + sys.argv[1:]))
+    finally:
+        stages.release(comm)
     print_outcome(rep, comm)
     return 0
 

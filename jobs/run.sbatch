@@ -1,0 +1,44 @@
+#!/bin/bash
+# capillary on a SLURM cluster: the same run as `mpirun -n N capillary run CONFIG`.
+#
+#   sbatch jobs/run.sbatch [CONFIG] [extra `capillary run` options, e.g. --out DIR --force]
+#
+# CONFIG defaults to examples/demo.toml.  The run directory is [output]
+# directory of CONFIG (or --out); a job that was killed (time limit,
+# pre-emption) is resumed by submitting it again: finished stages and sweep
+# points are kept.  Adjust the resource lines to the mesh: ~1-2 GB per rank
+# for 1e5-1e6 tetrahedra.
+#SBATCH --job-name=capillary
+#SBATCH --nodes=1
+#SBATCH --ntasks=2
+#SBATCH --cpus-per-task=1
+#SBATCH --mem-per-cpu=2G
+#SBATCH --time=00:30:00
+#SBATCH --output=capillary-%j.out
+#SBATCH --error=capillary-%j.err
+
+set -euo pipefail
+
+# Software: either an environment module, or the official DOLFINx container
+# (the same stack: DOLFINx 0.11, PETSc, ADIOS2 with MPI), or this project's
+# venv (make install).  Uncomment the line that fits the cluster:
+#   module load dolfinx/0.11.0
+#   CAPILLARY_CONTAINER=ghcr.io/fenics/dolfinx/dolfinx:v0.11.0   (with apptainer)
+if command -v module >/dev/null 2>&1 && [ -n "${CAPILLARY_MODULE:-}" ]; then
+    module load "${CAPILLARY_MODULE}"
+fi
+
+cd "${SLURM_SUBMIT_DIR:-$(dirname "$0")/..}"
+CONFIG="${1:-examples/demo.toml}"
+shift || true
+VENV="${CAPILLARY_VENV:-$PWD/.venv}"
+
+if [ -n "${CAPILLARY_CONTAINER:-}" ]; then
+    # the project directory is bind-mounted; capillary runs from it
+    RUN=(apptainer exec --bind "$PWD" "docker://${CAPILLARY_CONTAINER}" env PYTHONPATH="$PWD" python3 -m capillary)
+else
+    RUN=("$VENV/bin/python" -m capillary)
+fi
+
+echo "capillary: ${SLURM_NTASKS:-2} ranks, config ${CONFIG}, job ${SLURM_JOB_ID:-none}"
+srun --ntasks="${SLURM_NTASKS:-2}" "${RUN[@]}" run "$CONFIG" "$@"

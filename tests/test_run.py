@@ -1,0 +1,319 @@
+"""`capillary run` and `capillary postprocess` end to end on a tiny straight
+villus (capillary.stages): the stages, their checkpoints, the summary
+against the exact Poiseuille and annulus results, re-runs, refusals of bad
+or damaged input (exit 2, run directory as it was), post-processing on 1 and
+2 ranks of runs written on 2 and 1 ranks, and the SLURM template.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mpi4py import MPI
+
+from capillary import pipeline as pl
+from capillary.cli import main
+from capillary.report import SUMMARY_FIELDS, SWEEP_FIELDS, validate_summary
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+MPIRUN = BIN / "mpirun"
+
+#: the tiny straight villus: R0 = 5, d = 5, L = 30 um; ~1.5k tetrahedra
+TINY = """
+[geometry]
+kind = "straight"
+[geometry.straight]
+radius = 5.0
+thickness = 5.0
+length = 30.0
+[mesh]
+size = 4.0
+wall_size = 2.5
+wall_distance = 4.0
+curvature = 12
+[sweep]
+values = [0.5, 5.0]
+[output]
+directory = "unused"
+"""
+
+
+def clean_env():
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PMI_", "PMIX_", "MPI_", "HYDRA_"))}
+    env["PYTHONPATH"] = str(ROOT)
+    return env
+
+
+def cli(*args, ranks: int = 1, timeout: int = 300) -> subprocess.CompletedProcess:
+    """`capillary ARGS` in a fresh process (under `mpirun -n ranks` if ranks > 1)."""
+    cmd = [sys.executable, "-m", "capillary", *args]
+    if ranks > 1:
+        cmd = [str(MPIRUN), "-n", str(ranks), *cmd]
+    return subprocess.run(cmd, cwd=ROOT, env=clean_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def on_root(comm, fn):
+    return pl.on_root(comm, fn)
+
+
+def copytree(comm, src: Path, dst: Path) -> Path:
+    def do():
+        if dst.exists():
+            shutil.rmtree(dst)
+        shutil.copytree(src, dst)
+
+    on_root(comm, do)
+    return dst
+
+
+def summary(run: Path) -> dict:
+    return json.loads((run / "postprocess" / "summary.json").read_text())
+
+
+def numbers(s: dict, prefix: str = "") -> dict[str, float]:
+    """Every numeric leaf of a summary except the run metadata."""
+    out = {}
+    if isinstance(s, dict):
+        for k, v in s.items():
+            if prefix == "" and k in ("run", "schema_version"):
+                continue
+            out.update(numbers(v, f"{prefix}.{k}" if prefix else k))
+    elif isinstance(s, list):
+        for i, v in enumerate(s):
+            out.update(numbers(v, f"{prefix}[{i}]"))
+    elif isinstance(s, (int, float)) and not isinstance(s, bool):
+        out[prefix] = float(s)
+    return out
+
+
+def max_rel_diff(a: dict, b: dict) -> tuple[float, str, float, str]:
+    """(largest relative difference, its key) over every reported quantity,
+    and the same over the balance errors (tiny cancellations) measured
+    relative to their flux scale instead (|diff| of the error itself)."""
+    na, nb = numbers(a), numbers(b)
+    assert na.keys() == nb.keys()
+    worst, key, worst_b, key_b = 0.0, "", 0.0, ""
+    for k in na:
+        x, y = na[k], nb[k]
+        if "balance" in k:
+            d = abs(x - y)  # the error is already relative to the flux scale
+            if d > worst_b:
+                worst_b, key_b = d, k
+            continue
+        d = 0.0 if x == y else abs(x - y) / max(abs(x), abs(y))
+        if d > worst:
+            worst, key = d, k
+    return worst, key, worst_b, key_b
+
+
+@pytest.fixture(scope="module")
+def tiny_config(shared_tmp, comm):
+    path = shared_tmp / "tiny.toml"
+    on_root(comm, lambda: path.write_text(TINY))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_run(shared_tmp, tiny_config, comm):
+    """A finished run of the tiny config on this pass's ranks (in-process)."""
+    run = shared_tmp / f"tiny-run-{comm.size}"
+    assert main(["-q", "run", str(tiny_config), "--out", str(run)]) == 0
+    comm.barrier()
+    return run
+
+
+# ------------------------------------------------------------- the run
+
+
+def _check_run(run: Path, ranks: int):
+    m = json.loads((run / "manifest.json").read_text())
+    assert m["ranks"] == ranks and m["config_sha256"] == pl.sha256_json(m["config"])
+    assert list(m["stages"]) == ["geometry", "mesh", "flow", "transport", "postprocess"]
+    for name, e in m["stages"].items():
+        assert e["status"] == "complete" and e["wall_time"] > 0 and e["ranks"] == ranks, name
+    assert list(m["stages"]["transport"]["points"]) == ["max", "dP_0.5", "dP_5"]
+    assert {"DOLFINx", "PETSc", "ADIOS2", "adios4dolfinx", "capillary"} <= set(m["versions"])
+    for f in ("geometry/villus.msh", "mesh/mesh.bp", "flow/flow.bp", "flow/velocity.bp", "flow/vtx/u.bp",
+              "flow/vtx/p.bp", "flow/vtx/wss.bp", "transport/max/c_max.bp", "transport/dP_0.5/c_full.bp",
+              "transport/dP_5/c_flow.bp", "transport/dP_5/vtx/c_full.bp", "postprocess/summary.json"):
+        assert (run / f).exists(), f
+    assert not (run / ".tmp").exists()
+    s = validate_summary(summary(run))
+    assert s["run"]["run_ranks"] == ranks
+    g, fl, ox = s["geometry"], s["flow"], s["oxygen"]
+    # Poiseuille (Eq 11) for the faceted tube: the circle of the inlet's area
+    r_in = math.sqrt(g["inlet_area"] / math.pi)
+    mu, L = 1.0e-3, 30.0
+    R_exact = 8 * mu * L / (math.pi * r_in**4)
+    assert fl["R"] == pytest.approx(R_exact, rel=0.03)
+    assert fl["u_max"] == pytest.approx(fl["dP_ref"] * r_in**2 / (4 * mu * L), rel=0.05)
+    assert abs(fl["Q_balance"]) < 1e-6
+    assert fl["Q"]["INLET"] == pytest.approx(-fl["Q"]["OUTLET_1"], rel=1e-6)
+    assert fl["R_cap"] == pytest.approx(fl["R"] / g["capillary_volume"], rel=1e-12)
+    assert g["capillary_length"] == pytest.approx(L, rel=0.05)
+    # the concentric annulus (Eq 14 exact), radii of the faceted surfaces' areas
+    r_v = math.sqrt((g["inlet_area"] + (g["villous_volume"] - g["capillary_volume"]) / L) / math.pi)
+    D, c = 1.7e3, ox["c_mat"]
+    N_max_exact = 2 * math.pi * D * L * c / math.log(r_v / r_in)
+    # P1 with about two cells across the tissue: measured +5.9 %
+    assert ox["N_max"] == pytest.approx(N_max_exact, rel=0.08)
+    assert ox["N_max_balance_error"] < 1e-8
+    rows = s["sweep"]
+    assert [r["dP"] for r in rows] == [0.5, 5.0]
+    B = 141.0
+    for r in rows:
+        assert r["balance_error"] < 1e-7 and r["balance_error_flow"] < 1e-7
+        assert 0 < r["N"] < r["N_flow"] < B * r["Q"] * c  # N_flow below the saturated Eq 13 bound
+        assert r["N"] < ox["N_max"]
+        assert r["Q"] == pytest.approx(r["dP"] / fl["R"], rel=1e-12)
+    assert rows[1]["N"] > rows[0]["N"] and rows[1]["N_ratio"] < rows[0]["N_ratio"]
+
+
+def test_run_writes_every_stage_checkpoint_and_a_valid_summary(tiny_run, comm):
+    _check_run(tiny_run, comm.size)
+
+
+@pytest.mark.mpi
+def test_run_on_two_ranks(tiny_run, comm):
+    _check_run(tiny_run, 2)
+
+
+def test_rerun_of_a_finished_run_does_nothing(tiny_run, tiny_config, comm, capsys):
+    before = pl.listing(tiny_run)
+    assert main(["run", str(tiny_config), "--out", str(tiny_run)]) == 0
+    assert pl.listing(tiny_run) == before
+    out = capsys.readouterr().out
+    if comm.rank == 0:
+        assert out.count("already complete") == 5 and "Villous volume" in out
+
+
+def test_summary_schema_is_documented():
+    doc = (ROOT / "docs" / "summary-schema.md").read_text()
+    for f in SUMMARY_FIELDS + SWEEP_FIELDS:
+        assert f"`{f.key}`" in doc, f.key
+
+
+# ---------------------------------------------------------- refusals
+
+
+def _refused(args, run: Path, match: str, capsys, comm):
+    before = on_root(comm, lambda: pl.listing(run))
+    assert main(args) == 2
+    assert on_root(comm, lambda: pl.listing(run)) == before
+    err = capsys.readouterr().err
+    if comm.rank == 0:
+        assert match in err, err
+
+
+def test_a_run_directory_of_another_configuration_is_refused(tiny_run, shared_tmp, comm, capsys):
+    other = shared_tmp / "other.toml"
+    on_root(comm, lambda: other.write_text(TINY.replace("values = [0.5, 5.0]", "values = [0.5, 2.0]")))
+    _refused(["run", str(other), "--out", str(tiny_run)], tiny_run,
+             "holds a run of another configuration", capsys, comm)
+    err_keys = "sweep.values: [0.5, 5.0] -> [0.5, 2.0]"
+    assert main(["run", str(other), "--out", str(tiny_run)]) == 2
+    if comm.rank == 0:
+        assert err_keys in capsys.readouterr().err
+
+
+def test_missing_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys):
+    run = copytree(comm, tiny_run, shared_tmp / f"missing-{comm.size}")
+    on_root(comm, lambda: (run / "transport" / "dP_5" / "c_full.bp" / "data.0").unlink())
+    _refused(["postprocess", str(run)], run, "c_full.bp/data.0 is missing", capsys, comm)
+    _refused(["run", str(tiny_run.parent / "tiny.toml"), "--out", str(run)], run, "is damaged", capsys, comm)
+
+
+def test_truncated_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys):
+    run = copytree(comm, tiny_run, shared_tmp / f"truncated-{comm.size}")
+
+    def cut():
+        f = run / "flow" / "flow.bp" / "data.0"
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+    on_root(comm, cut)
+    _refused(["postprocess", str(run)], run, "(truncated or changed)", capsys, comm)
+
+
+def test_postprocess_of_a_stage_not_yet_run_is_refused(tiny_config, shared_tmp, comm, capsys):
+    run = shared_tmp / f"until-flow-{comm.size}"
+    assert main(["-q", "run", str(tiny_config), "--out", str(run), "--until", "flow"]) == 0
+    _refused(["postprocess", str(run)], run, "stage transport has not been run to completion", capsys, comm)
+    _refused(["postprocess", str(shared_tmp / "nowhere")], shared_tmp / "nowhere",
+             "is not a capillary run directory", capsys, comm)
+    assert not (shared_tmp / "nowhere").exists()
+
+
+# ------------------------------------------------ any number of ranks
+
+
+def test_postprocess_agrees_on_1_and_2_ranks(tiny_run, tiny_config, shared_tmp, comm):
+    """A run written on 1 rank post-processed on 2, and one written on 2
+    post-processed on 1: every reported quantity agrees to 1e-8 relative."""
+    if comm.size > 1:
+        pytest.skip("spawns its own processes; run in the serial pass")
+    # written on 1 (the fixture), read on 2
+    a = copytree(comm, tiny_run, shared_tmp / "pp-1to2")
+    r = cli("postprocess", str(a), ranks=2)
+    assert r.returncode == 0, r.stderr
+    assert summary(a)["run"]["postprocess_ranks"] == 2
+    d12 = max_rel_diff(summary(tiny_run), summary(a))
+    # written on 2, read on 1 (in this process)
+    b = shared_tmp / "run-on-2"
+    r = cli("-q", "run", str(tiny_config), "--out", str(b), ranks=2)
+    assert r.returncode == 0, r.stderr
+    written = summary(b)
+    assert written["run"]["run_ranks"] == 2
+    assert main(["-q", "postprocess", str(b)]) == 0
+    assert summary(b)["run"]["postprocess_ranks"] == 1
+    d21 = max_rel_diff(written, summary(b))
+    print(f"\npostprocess 1 -> 2 ranks: max rel diff {d12[0]:.3e} ({d12[1]}), balance errors {d12[2]:.1e}"
+          f"\npostprocess 2 -> 1 ranks: max rel diff {d21[0]:.3e} ({d21[1]}), balance errors {d21[2]:.1e}")
+    assert d12[0] < 1e-8 and d21[0] < 1e-8
+    assert d12[2] < 1e-10 and d21[2] < 1e-10
+
+
+# -------------------------------------------------------------- SLURM
+
+
+def test_sbatch_template_runs_with_a_stand_in_srun(tiny_config, shared_tmp, comm):
+    """jobs/run.sbatch's body, with `srun` mapped to the venv's `mpirun -n 2`."""
+    if comm.size > 1:
+        pytest.skip("spawns its own processes; run in the serial pass")
+    sbatch = ROOT / "jobs" / "run.sbatch"
+    text = sbatch.read_text()
+    for line in ("#SBATCH --ntasks=", "#SBATCH --time=", "#SBATCH --mem-per-cpu=", "module load", "srun "):
+        assert line in text, line
+    fake = shared_tmp / "fakebin"
+    fake.mkdir(exist_ok=True)
+    srun = fake / "srun"
+    srun.write_text(f"""#!/bin/bash
+# stand-in srun: --ntasks=N -> {MPIRUN} -n N
+n=1
+while [[ "$1" == --* ]]; do
+    case "$1" in --ntasks=*) n="${{1#--ntasks=}}";; esac
+    shift
+done
+echo "stand-in srun: $n ranks: $*" >&2
+exec {MPIRUN} -n "$n" "$@"
+""")
+    srun.chmod(0o755)
+    run = shared_tmp / "sbatch-run"
+    env = clean_env()
+    env.update({"PATH": f"{fake}:{env['PATH']}", "SLURM_SUBMIT_DIR": str(ROOT), "SLURM_NTASKS": "2",
+                "SLURM_JOB_ID": "4242", "CAPILLARY_VENV": str(BIN.parent)})
+    r = subprocess.run(["bash", str(sbatch), str(tiny_config), "--out", str(run)], cwd=shared_tmp, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "stand-in srun: 2 ranks" in r.stderr and "job 4242" in r.stdout
+    assert "Villous volume" in r.stdout
+    m = json.loads((run / "manifest.json").read_text())
+    assert m["ranks"] == 2 and all(e["status"] == "complete" for e in m["stages"].values())
+    validate_summary(summary(run))
