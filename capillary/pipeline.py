@@ -1,4 +1,6 @@
-"""The stages of a run, each reading what the last wrote, in one run directory.
+"""The runner of a run: stages, each reading what the last wrote, in one run directory.
+
+(The stages of ``capillary run`` themselves are in :mod:`capillary.stages`.)
 
 A run is an ordered list of :class:`Stage` s (plain functions: the files of
 earlier stages in, files out)::
@@ -681,6 +683,11 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
 
     versions = _software_versions()  # on every rank: the first dolfinx/PETSc import is collective
     root(prepare)
+    # prepare() edited rank 0's manifest: every rank continues from the same one
+    synced = comm.bcast(m if comm.rank == 0 else None, root=0)
+    if comm.rank != 0:
+        m.clear()
+        m.update(synced)
     computed, computed_points = [], {}
     t_run = time.perf_counter()
     for st in stages[: last + 1]:

@@ -294,12 +294,15 @@ def mesh_stage(ctx: StageContext) -> dict:
     capillary length, longest path, radius, villous distance) and write
     ``mesh/mesh.bp``, ``mesh/mesh.json`` and ``mesh/morphometry.json``."""
     from capillary.geometry import morphometry
-    from capillary.mesh import load_msh
+    from capillary.mesh import MeshError, load_msh
 
     vm = load_msh(ctx.input("geometry") / VILLUS_MSH, ctx.comm)
     res = mesh_measures(vm)
-    morph = morphometry.measure(vm)
-    md = _jsonable(morph.to_dict())
+    try:
+        md = _jsonable(morphometry.measure(vm).to_dict())
+    except MeshError as exc:  # raised on every rank: the lengths are reported as null
+        _log.warning("morphometry failed (%s): capillary length, radius and villous distance are not reported", exc)
+        md = {"error": str(exc)}
     write_checkpoint(ctx.out / MESH_CHECKPOINT, vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags})
     if ctx.comm.rank == 0:
         (ctx.out / "mesh.json").write_text(json.dumps(res, indent=2) + "\n")
@@ -483,7 +486,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
     """
     from capillary import checkpoint, flow, scaling
     from capillary import transport as tr
-    from capillary.commands.info import versions
+    import capillary
     from capillary.geometry import tags
     from capillary.geometry.morphometry import tag_measures
     from capillary.mesh import extract
@@ -555,7 +558,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
         "schema_version": SCHEMA_VERSION,
         "run": {"config_sha256": m["config_sha256"], "run_ranks": int(m["stages"]["transport"].get("ranks", 0)),
                 "postprocess_ranks": comm.size, "created": m.get("created", ""),
-                "capillary": versions().get("capillary", "")},
+                "capillary": capillary.__version__},
         "geometry": {
             "villous_volume": V_vil, "villous_surface_area": A_vil, "capillary_volume": V_lum,
             "capillary_surface_area": A_wall, "capillary_volume_fraction": V_lum / V_vil,
