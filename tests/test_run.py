@@ -39,6 +39,8 @@ size = 4.0
 wall_size = 2.5
 wall_distance = 4.0
 curvature = 12
+[transport]
+degree = 1
 [sweep]
 values = [0.5, 5.0]
 [output]
