@@ -156,7 +156,8 @@ def _velocity_element(deg: int = 2) -> tuple:
 def velocity_on_lumen(lumen, w):
     """The lumen part of the villus velocity ``w`` (DG on the parent mesh, as
     made by :func:`capillary.transport.velocity_on_parent`) as the same DG
-    field on the lumen submesh: an exact cell-by-cell copy of coefficients."""
+    field on the lumen submesh: the same polynomials on identical cells, so the
+    cell-by-cell interpolation is exact (to round-off)."""
     from dolfinx import fem
 
     W = w.function_space
@@ -167,9 +168,7 @@ def velocity_on_lumen(lumen, w):
     imap = lumen.mesh.topology.index_map(tdim)
     sub_cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
     parent_cells = np.asarray(lumen.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
-    bs = W.dofmap.index_map_bs
-    ul.x.array.reshape(-1, bs)[Vl.dofmap.list[sub_cells].ravel()] = \
-        w.x.array.reshape(-1, bs)[W.dofmap.list[parent_cells].ravel()]
+    ul.interpolate(w, cells0=parent_cells, cells1=sub_cells)
     ul.x.scatter_forward()
     return ul
 

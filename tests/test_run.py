@@ -253,6 +253,14 @@ def test_postprocess_of_a_stage_not_yet_run_is_refused(tiny_config, shared_tmp, 
     assert not (shared_tmp / "nowhere").exists()
 
 
+@pytest.mark.mpi
+def test_rerun_and_refusals_on_two_ranks(tiny_run, tiny_config, shared_tmp, comm, capsys):
+    test_rerun_of_a_finished_run_does_nothing(tiny_run, tiny_config, comm, capsys)
+    test_a_run_directory_of_another_configuration_is_refused(tiny_run, shared_tmp, comm, capsys)
+    test_missing_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys)
+    test_truncated_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys)
+
+
 # ------------------------------------------------ any number of ranks
 
 
