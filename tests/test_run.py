@@ -327,3 +327,26 @@ exec {MPIRUN} -n "$n" "$@"
     m = json.loads((run / "manifest.json").read_text())
     assert m["ranks"] == 2 and all(e["status"] == "complete" for e in m["stages"].values())
     validate_summary(summary(run))
+
+
+# ------------------------------------------------------------- schema
+
+
+def test_summary_validation_names_the_bad_field(tiny_run):
+    from capillary.report import SummaryError, table3_rows
+
+    s = summary(tiny_run)
+    rows = table3_rows(validate_summary(s))
+    assert ("Number of outlets", "1", "") in rows
+    bad = json.loads(json.dumps(s))
+    del bad["flow"]["R"]
+    with pytest.raises(SummaryError, match=r"flow\.R: missing"):
+        validate_summary(bad)
+    bad = json.loads(json.dumps(s))
+    bad["sweep"][0]["N"] = float("nan")
+    with pytest.raises(SummaryError, match=r"sweep\[0\]\.N: expected a finite number"):
+        validate_summary(bad)
+    bad = json.loads(json.dumps(s))
+    bad["sweep"].reverse()
+    with pytest.raises(SummaryError, match="ascending"):
+        validate_summary(bad)
