@@ -290,6 +290,26 @@ def test_postprocess_agrees_on_1_and_2_ranks(tiny_run, tiny_config, shared_tmp, 
     assert d12[2] < 1e-10 and d21[2] < 1e-10
 
 
+# ------------------------------------------------------------ SIGKILL
+
+
+def test_sigkill_of_a_real_run_mid_point_then_resume(shared_tmp, comm):
+    """scripts/sigkill_resume.py: a 2-rank `capillary run` SIGKILLed inside
+    sweep point dP_2 resumes with dP_2 and the later points only; the
+    finished points' files are unchanged (sizes, mtimes, SHA-256)."""
+    if comm.size > 1:
+        pytest.skip("spawns its own processes; run in the serial pass")
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "sigkill_resume.py"), "--ranks", "2", "--out",
+                        str(shared_tmp / "sigkill")], cwd=ROOT, env=clean_env(), capture_output=True, text=True,
+                       timeout=300)
+    print(r.stdout)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "manifest after the kill: {'max': 'complete', 'dP_0.5': 'complete', 'dP_1': 'complete', " \
+           "'dP_2': 'running'}" in r.stdout
+    assert "points recomputed by the resume: ['dP_2', 'dP_5', 'dP_10']" in r.stdout
+    assert "lost or changed: []" in r.stdout
+
+
 # -------------------------------------------------------------- SLURM
 
 
