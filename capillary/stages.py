@@ -430,6 +430,7 @@ def transport_stage(ctx: StageContext) -> dict:
         write_checkpoint(ctx.out / "c_max.bp", tissue.mesh, {"facet_tags": tissue.facet_tags}, {"c": res.c})
         if cfg.output.vtx:
             checkpoint.write_vtx(ctx.out / "vtx" / "c_max.bp", res.c)
+        prob.destroy()
         return {"variant": "max", "N_max": res.N_max, "inflow": res.inflow, "balance_error": res.balance.error,
                 "iterations": res.iterations}
     dP = float(ctx.point.params["dP"])
