@@ -424,6 +424,7 @@ class TransportProblem:
         self.c.x.scatter_forward()
         residual = self._residual(self.c.x.petsc_vec, s)
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
+        self._law_used = None  # the linear law (feat/transport's outlet_fluxes reads it)
         return self._finish(dP, 0, t0, residual, N)
 
     def destroy(self) -> None:
@@ -433,9 +434,9 @@ class TransportProblem:
         for obj in (self.ksp, self.K, self.A1, self.S, self.A, self.b, self.r):
             if obj is not None:
                 obj.destroy()
-        opts = PETSc.Options()
-        for k in ksp_options(self.settings):
-            opts.delValue(f"{self._prefix}{k}")
+        from capillary.solvers import clear_options
+
+        clear_options(self._prefix, ksp_options(self.settings))
 
     # ------------------------------------------------------------ nonlinear solve
 
