@@ -222,12 +222,9 @@ def geometry_stage(ctx: StageContext) -> dict:
             shutil.copyfile(g.msh, target)
             rec = {"kind": "msh", "source": str(g.msh), "source_sha256": sha256_file(target)}
         elif g.kind == "surfaces":
-            from capillary.geometry.surfaces import surfaces_to_msh
+            from capillary.geometry.surfaces import pipeline_geometry
 
-            s = g.surfaces
-            rec = surfaces_to_msh(s.villus, s.capillary, s.plane_tuples(), ctx.out, inlet=s.inlet or None,
-                                  size=m.size, wall_size=m.wall_size, wall_distance=m.wall_distance, order=m.order)
-            rec = {"kind": "surfaces", "n_tets": int(rec["mesh"]["tetrahedra"]), "surfaces": "surfaces.json"}
+            rec = pipeline_geometry(g.surfaces, m, ctx.out)
         elif g.kind in villi.GENERATORS:
             built, n = villi.generate_msh(g.kind, target, g.generator_params(), seed=g.seed, size=m.size,
                                           wall_size=m.wall_size, wall_distance=m.wall_distance, order=m.order,
