@@ -102,31 +102,24 @@ def velocity_on_parent(vm: VillusMesh, lumen: SubDomain, u: fem.Function) -> fem
     """The lumen velocity as a field on the whole villus, zero in the tissue.
 
     The target space is the *discontinuous* Lagrange vector space of u's
-    degree on the parent mesh.  On every LUMEN cell it is the same
-    polynomial space as u's on the identical submesh cell (same vertices,
-    via ``lumen.cell_map``), so the cell-by-cell interpolation reproduces u
-    exactly (to round-off); TISSUE cells stay 0.  (u vanishes on WALL by
-    no-slip, so the result is even continuous, but the discontinuous space
-    makes the copy exact whatever u does on the wall.)
+    degree on the parent mesh.  On every LUMEN cell it holds the same
+    polynomials as u's space on the identical submesh cell, so interpolating
+    u cell by cell (``Function.interpolate`` with the submesh -> parent cell
+    map ``lumen.cell_map``) reproduces u exactly, to round-off; TISSUE cells
+    stay 0.  (u vanishes on WALL by no-slip, so the result is even
+    continuous, but the discontinuous space makes the copy exact whatever u
+    does on the wall.)  tests/test_transport.py checks that the outlet flow
+    rate and max |u| are unchanged.
     """
     deg = u.function_space.ufl_element().basix_element.degree
     shape = (vm.mesh.geometry.dim,)
     W = fem.functionspace(vm.mesh, ("Discontinuous Lagrange", deg, shape))
     w = fem.Function(W, name="u")
     tdim = vm.mesh.topology.dim
-    n_sub = lumen.mesh.topology.index_map(tdim).size_local + lumen.mesh.topology.index_map(tdim).num_ghosts
-    sub_cells = np.arange(n_sub, dtype=np.int32)
+    imap = lumen.mesh.topology.index_map(tdim)
+    sub_cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
     parent_cells = np.asarray(lumen.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
-    # cell-by-cell copy of the Lagrange coefficients: a discontinuous Lagrange
-    # element has the continuous one's reference dofs in the same order, the
-    # submesh cells keep their parent's vertex order, and degree <= 2 on
-    # tetrahedra has no dof permutations (one dof per edge at most)
-    if deg > 2:
-        raise ValueError(f"velocity_on_parent supports velocity degree <= 2, got {deg}")
-    Wd = W.dofmap.list[parent_cells]
-    Vd = u.function_space.dofmap.list[sub_cells]
-    bs = W.dofmap.index_map_bs
-    w.x.array.reshape(-1, bs)[Wd.ravel()] = u.x.array.reshape(-1, bs)[Vd.ravel()]
+    w.interpolate(u, cells0=sub_cells, cells1=parent_cells)
     w.x.scatter_forward()
     return w
 
@@ -159,6 +152,8 @@ class TransportResult:
     u_max: float = 0.0             #: max nodal speed um/s
     enhancement: float | None = None  #: lumen-averaged dq/dc (nonlinear law; Fig 3D)
     newton_iterations: int = 0
+    outflow: dict = field(default_factory=dict)  #: advective outflow through each OUTLET_k (sums to N)
+    pe_eff: float = float("nan")   #: Pe_eff = B u_max R0 / D if R0 was known (see TransportProblem.peclet)
 
     @property
     def N_max(self) -> float:
@@ -314,6 +309,8 @@ class TransportProblem:
         diag.destroy()
         # work objects
         self.A = self.K.duplicate(copy=True)
+        # MatZeroRows must keep the pattern: A is refilled from K each solve
+        self.A.setOption(PETSc.Mat.Option.KEEP_NONZERO_PATTERN, True)
         self.b = self.A.createVecRight()
         self.r = self.A.createVecRight()
         self.ksp = PETSc.KSP().create(comm)
@@ -323,6 +320,7 @@ class TransportProblem:
         self.ksp.setFromOptions()
         attach_monitor(self.ksp, f"O2 {variant}")
         self._nl = None
+        self._law_used = None
 
     # ------------------------------------------------------------ helpers
 
@@ -340,6 +338,23 @@ class TransportProblem:
     def peclet(self, dP: float, R0: float) -> float:
         """Pe_eff = B u_max R0 / D at dP (u0 = max speed, Table 3's u_max)."""
         return peclet_eff(self.params.B, self.u_max(dP), R0, self.params.D)
+
+    def outlet_fluxes(self, law=None) -> dict[str, float]:
+        """Advective outflow int q u.n ds through each OUTLET_k at the current
+        c and dP (q = B c, or the total content c + c_h(c) of ``law``).
+        Collective; one compiled form serves every outlet."""
+        if not self.advective:
+            return {}
+        fdim = self.mesh.topology.dim - 1
+        q = self._B * self.c if law is None else law.q_ufl(self.c)
+        out = {}
+        for t in self.outlet_ids:
+            facets = self.facet_tags.find(t)
+            mt = dolfinx.mesh.meshtags(self.mesh, fdim, facets, np.ones(len(facets), dtype=np.int32))
+            ds1 = ufl.Measure("ds", domain=self.mesh, subdomain_data=mt)
+            out[tags.facet_name(t)] = flx.boundary_integral(
+                fem.form(self.scale * q * ufl.dot(self.u_ref, self._n) * ds1(1)), self.comm)
+        return out
 
     def _names(self) -> dict[int, str]:
         return {t: tags.facet_name(t) for t in self.groups}
@@ -378,7 +393,7 @@ class TransportProblem:
         c.name = self.c.name
         res = TransportResult(self.variant, float(dP), c, N, inflow, bal, its, time.perf_counter() - t0,
                               Q=self.Q(dP), u_max=self.u_max(dP), enhancement=enhancement,
-                              newton_iterations=newton)
+                              newton_iterations=newton, outflow=self.outlet_fluxes(law=self._law_used))
         _log.info("O2 %-4s dP=%8.4g Pa  N=%.6e ug/s  balance %.2e  %d its  %.2f s", self.variant, dP, N,
                   bal.error, its, res.seconds)
         return res
@@ -407,6 +422,7 @@ class TransportProblem:
         self.c.x.scatter_forward()
         residual = self._residual(x, s)
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
+        self._law_used = None
         return self._finish(dP, its, t0, residual, N)
 
     # ------------------------------------------------------------ nonlinear solve
@@ -450,8 +466,12 @@ class TransportProblem:
             self._build_nonlinear(law)
         _, problem, F_form, N_form, enh_form, vol_form = self._nl
         self.scale.value = dP / self.dP_ref
-        if not initial_guess:
-            self.c.x.array[:] = 0.0
+        start = self.comm.allreduce(float(np.abs(self.c.x.array).max(initial=0.0)), op=MPI.MAX)
+        if not initial_guess or start == 0.0:
+            # Newton from c = 0 would see no haemoglobin enhancement (S'(0) = 0
+            # for the Hill law): start from the linearised solution (Eq 6)
+            self.solve(dP, initial_guess=False)
+            self.scale.value = dP / self.dP_ref
         for _tag, value, dofs in self._bcs:
             self.c.x.array[dofs] = value
         self.c.x.scatter_forward()
@@ -460,11 +480,11 @@ class TransportProblem:
         newton = check_snes_converged(snes, f"O2 nonlinear ({self.variant}, dP = {dP:g} Pa)")
         its = snes.getLinearSolveIterations()
         self.c.x.scatter_forward()
-        residual = self.A.createVecRight()
-        fem_petsc.assemble_vector(residual, F_form)
+        residual = fem_petsc.assemble_vector(F_form)
         residual.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         N = flx.boundary_integral(N_form, self.comm)
         enh = flx.boundary_integral(enh_form, self.comm) / flx.boundary_integral(vol_form, self.comm)
+        self._law_used = law
         out = self._finish(dP, its, t0, residual, N, enhancement=enh, newton=newton)
         residual.destroy()
         return out

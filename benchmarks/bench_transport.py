@@ -1,0 +1,415 @@
+"""O2 transport benchmark (Eq 6, 7d): verification, N(dP) curves, solvers.
+
+Run from the worktree root, each study under the CPU lock::
+
+    flock /tmp/capillary-cpu.lock python benchmarks/bench_transport.py nmax
+    flock /tmp/capillary-cpu.lock python benchmarks/bench_transport.py graetz
+    flock /tmp/capillary-cpu.lock python benchmarks/bench_transport.py curves --png results/bench/N_dP.png
+    flock /tmp/capillary-cpu.lock python benchmarks/bench_transport.py solvers
+
+``nmax``     N_max on the ``straight`` villus (R0 = 5, d = 10) against the
+             exact annulus law 2 pi D L c_mat / ln(1 + d/R0) under refinement,
+             P1 and P2 (error, dofs, time: accuracy per cost).
+``graetz``   N_flow on the ``straight`` tube (R0 = 5, L = 100) against the
+             Graetz series at x* = 0.1, 0.05, 0.025 (Pe_eff = 100-400) under
+             refinement, P1 and P2.
+``curves``   N(dP), N_flow(dP), N_max for each synthetic villus on a
+             log-spaced sweep (one Stokes solve each), local log-log slopes
+             of N R and N against dP (Table 1 regimes), the nonlinear law's N
+             and lumen-averaged enhancement (Fig 3D); a PNG figure.
+``solvers``  iterations and time per dP point (Pe_eff up to ~1e3) at two
+             mesh sizes, for each preconditioner and MUMPS, on 1 and 2 ranks
+             (one ``mpirun -n k`` worker process per case).
+
+Meshes are cached in --cache (default /tmp/transport/bench).  The machine is
+shared: wall-clock times include other users' load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+PY = sys.executable
+MPIRUN = str(Path(PY).with_name("mpirun"))
+
+KINDS = ("straight", "loop", "dilated-loop", "branched")
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def ensure_mesh(cache: Path, kind: str, h: float, bulk: float = 2.5, wall_distance: float = 6.0,
+                curvature: int = 30, **params) -> Path:
+    """Generate (once) villus ``kind`` with wall size h, bulk size bulk*h."""
+    from capillary.geometry import villi
+    tag = "_".join(f"{k}{v:g}" for k, v in sorted(params.items()))
+    path = cache / f"{kind}_h{h:g}_b{bulk:g}_c{curvature}{'_' + tag if tag else ''}.msh"
+    if not path.exists():
+        cache.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        p = villi.make_params(kind, **params) if params else None
+        _, n = villi.generate_msh(kind, path, params=p, size=bulk * h, wall_size=h, wall_distance=wall_distance,
+                                  curvature=curvature)
+        print(f"# generated {path.name}: {n} tets in {time.perf_counter() - t0:.1f} s", flush=True)
+    return path
+
+
+def _setup(path, comm=None):
+    from mpi4py import MPI
+    from capillary import mesh as cmesh
+    from capillary.geometry import tags
+    comm = comm or MPI.COMM_WORLD
+    vm = cmesh.load_msh(path, comm)
+    return vm, cmesh.extract(vm, tags.LUMEN)
+
+
+def _dofs(prob) -> int:
+    im = prob.V.dofmap.index_map
+    return im.size_global
+
+
+# ------------------------------------------------------------------ N_max
+
+
+def nmax(args) -> None:
+    from capillary import scaling as sc, transport as tr
+    from capillary.config import TransportSettings
+    from capillary.params import PhysicalParams
+    from capillary.log import setup_logging
+    setup_logging(-1)
+    P = PhysicalParams()
+    R0, d, L = 5.0, 10.0, 20.0
+    exact = sc.n_max_annulus_exact(P.D, L, P.c_mat_ug_um3, R0, d)
+    print(f"# N_max, straight villus R0 = {R0}, d = {d}, L = {L} um (z-invariant exact solution); "
+          f"exact 2 pi D L c / ln(1 + d/R0) = {exact:.8e} ug/s", flush=True)
+    rows = []
+    for h, curv in zip(args.levels, args.curvature):
+        path = ensure_mesh(Path(args.cache), "straight", h, bulk=1.0, curvature=curv, radius=R0, thickness=d,
+                           length=L)
+        vm, _ = _setup(path)
+        for deg in args.degrees:
+            t0 = time.perf_counter()
+            prob = tr.diffusion_limited_problem(vm, P, TransportSettings(degree=deg))
+            t1 = time.perf_counter()
+            res = prob.solve()
+            rows.append(dict(h=h, curvature=curv, degree=deg, cells=int(prob.mesh.topology.index_map(3).size_global),
+                             dofs=_dofs(prob), setup=t1 - t0, solve=res.seconds, its=res.iterations,
+                             N=res.N_max, err=res.N_max / exact - 1, balance=res.balance.error))
+            print(rows[-1], flush=True)
+    print("\n| wall h (um) | edges per 2 pi | degree | tissue cells | dofs | N_max (ug/s) | rel. error | "
+          "its | set-up s | solve s | balance |\n|" + "---|" * 11)
+    for r in rows:
+        print(f"| {r['h']:g} | {r['curvature']} | P{r['degree']} | {r['cells']} | {r['dofs']} | {r['N']:.6e} | "
+              f"{r['err']:+.3%} | {r['its']} | {r['setup']:.2f} | {r['solve']:.2f} | {r['balance']:.1e} |")
+    _dump(args, rows)
+
+
+# ------------------------------------------------------------------ Graetz
+
+
+def graetz(args) -> None:
+    from capillary import scaling as sc, transport as tr
+    from capillary.config import TransportSettings
+    from capillary.flow import solve_stokes
+    from capillary.params import PhysicalParams
+    from capillary.log import setup_logging
+    setup_logging(-1)
+    P = PhysicalParams()
+    R0, L = 5.0, 100.0
+    targets = sorted(args.x_star, reverse=True)
+    print(f"# N_flow, straight tube R0 = {R0}, L = {L} um vs Graetz series (FE flow rate Q in the series)",
+          flush=True)
+    rows = []
+    for h, curv in zip(args.levels, args.curvature):
+        path = ensure_mesh(Path(args.cache), "straight", h, bulk=args.bulk, wall_distance=2.0, curvature=curv,
+                           radius=R0, thickness=1.5, length=L)
+        vm, lumen = _setup(path)
+        sol = solve_stokes(lumen, 1.0, P.mu)
+        for deg in args.degrees:
+            t0 = time.perf_counter()
+            prob = tr.flow_limited_problem(lumen, sol.u, 1.0, P, TransportSettings(degree=deg))
+            setup = time.perf_counter() - t0
+            pressures = [sc.graetz_x_star(P.D, L, P.B, prob.Q(1.0)) / x for x in targets]
+            pts = tr.sweep([prob], pressures, R0, progress=False)
+            for x, pt in zip(targets, pts):
+                ex = sc.graetz_n_flow(P.D, L, P.B, pt.flow.Q, P.c_mat_ug_um3)
+                rows.append(dict(h=h, curvature=curv, degree=deg, cells=int(prob.mesh.topology.index_map(3).size_global),
+                                 dofs=_dofs(prob), x_star=x, pe=pt.pe_eff, dP=pt.dP, N=pt.flow.N, exact=ex,
+                                 err=pt.flow.N / ex - 1, inlet=pt.flow.inflow["INLET"] / pt.flow.N,
+                                 its=pt.flow.iterations, solve=pt.flow.seconds, setup=setup,
+                                 balance=pt.flow.balance.error))
+                print(rows[-1], flush=True)
+    print("\n| wall h (um) | degree | lumen cells | dofs | x* | Pe_eff | N_flow (ug/s) | Graetz (ug/s) | rel. error | "
+          "inlet loss / N | its | solve s | balance |\n|" + "---|" * 13)
+    for r in rows:
+        print(f"| {r['h']:g} | P{r['degree']} | {r['cells']} | {r['dofs']} | {r['x_star']:g} | {r['pe']:.0f} | "
+              f"{r['N']:.6e} | {r['exact']:.6e} | {r['err']:+.3%} | {r['inlet']:+.1e} | {r['its']} | "
+              f"{r['solve']:.2f} | {r['balance']:.1e} |")
+    _dump(args, rows)
+
+
+# ------------------------------------------------------------------ N(dP) curves
+
+
+def curves(args) -> None:
+    import numpy as np
+    from capillary import hemoglobin as hb, scaling as sc, transport as tr
+    from capillary import mesh as cmesh
+    from capillary.config import TransportSettings
+    from capillary.flow import resistance, solve_stokes
+    from capillary.geometry import tags, villi
+    from capillary.params import PhysicalParams
+    from capillary.log import setup_logging
+    setup_logging(-1)
+    P = PhysicalParams()
+    pressures = np.geomspace(args.dP_min, args.dP_max, args.n_points)
+    S = TransportSettings()
+    law = hb.HaemoglobinLaw(curve=hb.HillCurve())
+    data = {}
+    for kind in args.kinds:
+        path = ensure_mesh(Path(args.cache), kind, args.h, bulk=args.bulk, wall_distance=5.0,
+                           curvature=args.curv)
+        built = villi.build_model  # noqa: F841  (geometry facts come from the mesh below)
+        vm, lumen = _setup(path)
+        t0 = time.perf_counter()
+        sol = solve_stokes(lumen, 1.0, P.mu)
+        R = resistance(sol)
+        vol = cmesh.volume(lumen.mesh)
+        area = cmesh.area(vm.mesh, vm.facet_tags, tags.WALL, interior=True)
+        # R0 = sqrt(V / (pi L)) with L from the wall area: L = A^2 / (4 pi V)
+        L = area**2 / (4 * math.pi * vol)
+        R0 = sc.equivalent_radius(vol, L)
+        full = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
+        flow = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, S)
+        rmax = tr.diffusion_limited_problem(vm, P, S).solve()
+        pts = tr.sweep([full, flow], pressures, R0, progress=not args.quiet)
+        nl = []
+        if args.nonlinear:
+            for dP in pressures:
+                r = full.solve_nonlinear(float(dP), law)
+                nl.append((r.N, r.enhancement, r.newton_iterations))
+        dt = time.perf_counter() - t0
+        d = dict(kind=kind, cells=cmesh.num_cells(vm.mesh), R=R, L=L, R0=R0, N_max=rmax.N_max,
+                 dP=pressures.tolist(), N=[p.full.N for p in pts], N_flow=[p.flow.N for p in pts],
+                 pe=[p.pe_eff for p in pts], balance=[p.full.balance.error for p in pts],
+                 N_nl=[x[0] for x in nl], enh=[x[1] for x in nl], newton=[x[2] for x in nl], seconds=dt)
+        data[kind] = d
+        N = np.array(d["N"])
+        lp = np.log(pressures)
+        slope = np.gradient(np.log(N), lp)
+        slope_flow = np.gradient(np.log(d["N_flow"]), lp)
+        slope_NR = np.gradient(np.log(N * R), lp)
+        print(f"\n## {kind}: {d['cells']} cells, R = {R:.3e} Pa s/um^3, L = {L:.1f} um, R0 = {R0:.2f} um, "
+              f"N_max = {rmax.N_max:.4e} ug/s, {dt:.0f} s", flush=True)
+        print("| dP (Pa) | Pe_eff | N (ug/s) | N_flow (ug/s) | N/N_flow | N/N_max | dlnN/dlndP | dlnN_flow/dlndP | "
+              "NR (ug Pa s/um^3... ) | N nonlinear | <dq/dc> | Newton | balance |\n|" + "---|" * 13)
+        for i, p in enumerate(pts):
+            nls = (f"{d['N_nl'][i]:.4e} | {d['enh'][i]:.1f} | {d['newton'][i]}" if nl else " | | ")
+            print(f"| {p.dP:.3g} | {p.pe_eff:.0f} | {p.full.N:.4e} | {p.flow.N:.4e} | {p.N_ratio:.3f} | "
+                  f"{p.full.N / rmax.N_max:.3f} | {slope[i]:.3f} | {slope_flow[i]:.3f} | {slope_NR[i]:.3f} | {nls} | "
+                  f"{p.full.balance.error:.1e} |")
+    _dump(args, data)
+    if args.png:
+        _figure(data, Path(args.png), P.B)
+
+
+def _figure(data, png: Path, B: float) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    nl = any(d["N_nl"] for d in data.values())
+    fig, axes = plt.subplots(1, 3 if nl else 2, figsize=(15 if nl else 10, 4.5))
+    for (kind, d), col in zip(data.items(), ["C0", "C1", "C2", "C3", "C4"]):
+        dP = np.array(d["dP"])
+        ax = axes[0]
+        ax.loglog(dP, d["N"], "-o", color=col, ms=3, label=f"{kind}: N")
+        ax.loglog(dP, d["N_flow"], "--", color=col, label="N_flow")
+        ax.axhline(d["N_max"], color=col, ls=":", label="N_max")
+        axes[1].loglog(dP, np.array(d["N"]) * d["R"], "-o", color=col, ms=3, label=kind)
+        if nl:
+            axes[2].semilogx(dP, d["N_nl"], "-", color=col, label=f"{kind}: N (Hill)")
+            ax2 = axes[2]
+    x = np.array([0.5, 2.0])
+    any_d = next(iter(data.values()))
+    y0 = any_d["N"][0] * any_d["R"]
+    axes[1].loglog(x, y0 * 0.5 * x / x[0], "k-", lw=1)
+    axes[1].text(x[1], y0 * 0.5 * x[1] / x[0], " slope 1", fontsize=8)
+    xh = np.array([8.0, 32.0])
+    yh = any_d["N"][-1] * 1.4
+    axes[0].loglog(xh, yh * (xh / xh[0]) ** (1 / 3), "k-", lw=1)
+    axes[0].text(xh[1], yh * 4 ** (1 / 3), " slope 1/3", fontsize=8)
+    axes[0].set_xlabel("dP (Pa)"), axes[0].set_ylabel("O2 rate (ug/s)"), axes[0].legend(fontsize=6, ncol=2)
+    axes[0].set_title("N, N_flow (dashed), N_max (dotted)")
+    axes[1].set_xlabel("dP (Pa)"), axes[1].set_ylabel("N R (ug Pa/um^3)"), axes[1].legend(fontsize=7)
+    axes[1].set_title("N R: slope 1 at low dP (Eq 13)")
+    if nl:
+        tw = ax2.twinx()
+        for (kind, d), col in zip(data.items(), ["C0", "C1", "C2", "C3", "C4"]):
+            tw.semilogx(d["dP"], d["enh"], "--", color=col)
+        tw.axhline(B, color="k", ls="--", lw=1)
+        tw.set_ylabel("<1 + c_max (k_hn/rho) S'(P)> (dashed); B (black)")
+        ax2.set_xlabel("dP (Pa)"), ax2.set_ylabel("N, Hill law (ug/s)"), ax2.legend(fontsize=7)
+        ax2.set_title("nonlinear law (Fig 3D)")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=130)
+    print(f"\n# figure: {png}")
+
+
+# ------------------------------------------------------------------ solvers
+
+
+def worker(args) -> None:
+    """One solver case in this (mpirun) process group; rank 0 prints JSON rows."""
+    import numpy as np
+    from mpi4py import MPI
+    from capillary import transport as tr
+    from capillary.config import TransportSettings
+    from capillary.flow import solve_stokes
+    from capillary.params import PhysicalParams
+    from capillary.log import setup_logging
+    setup_logging(-1)
+    comm = MPI.COMM_WORLD
+    P = PhysicalParams()
+    vm, lumen = _setup(args.mesh, comm)
+    sol = solve_stokes(lumen, 1.0, P.mu)
+    solver = "mumps" if args.pc == "mumps" else "iterative"
+    S = TransportSettings(degree=args.degree, solver=solver, preconditioner=args.pc if solver != "mumps" else "asm",
+                          petsc_options=json.loads(args.petsc_options) if args.petsc_options else {})
+    t0 = time.perf_counter()
+    prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
+    setup = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    rows = []
+    for dP in args.dP:
+        row = dict(mesh=Path(args.mesh).name, pc=args.pc, ranks=comm.size, dofs=_dofs(prob), dP=dP,
+                   setup=setup)
+        try:
+            t1 = time.perf_counter()
+            res = prob.solve(dP)
+            row.update(its=res.iterations, time=comm.allreduce(time.perf_counter() - t1, op=MPI.MAX), N=res.N,
+                       pe=prob.peclet(dP, 5.0), balance=res.balance.error)
+        except Exception as exc:
+            row.update(error=f"{type(exc).__name__}: {exc}"[:160], pe=prob.peclet(dP, 5.0))
+        rows.append(row)
+    peak = comm.allreduce(_peak_mb(), op=MPI.MAX)
+    for r in rows:
+        r["peak_mb"] = peak
+    if comm.rank == 0:
+        print("ROWS " + json.dumps(rows), flush=True)
+
+
+def run_worker(mesh: Path, pc: str, ranks: int, degree: int, dPs, timeout: float = 540) -> list[dict]:
+    cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh), "--pc", pc,
+           "--degree", str(degree), "--dP", *[str(x) for x in dPs]]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return [{"mesh": mesh.name, "pc": pc, "ranks": ranks, "error": f"timeout {timeout:.0f} s"}]
+    for line in out.stdout.splitlines():
+        if line.startswith("ROWS "):
+            return json.loads(line[5:])
+    tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+    return [{"mesh": mesh.name, "pc": pc, "ranks": ranks, "error": f"exit {out.returncode}: {' | '.join(tail)}"}]
+
+
+def solvers(args) -> None:
+    print(f"# load average before: {os.getloadavg()}", flush=True)
+    rows = []
+    for h in args.levels:
+        mesh = ensure_mesh(Path(args.cache), "straight", h, bulk=args.bulk, curvature=args.curv)
+        for k in args.ranks:
+            for pc in args.pcs:
+                rr = run_worker(mesh, pc, k, args.degree, args.dP)
+                for r in rr:
+                    r["h"] = h
+                    print(r, flush=True)
+                rows += rr
+    print("\n| wall h (um) | dofs | ranks | solver | dP (Pa) | Pe_eff | iterations | time per dP (s) | "
+          "set-up (s) | peak MB/rank | N (ug/s) |\n|" + "---|" * 11)
+    for r in rows:
+        if "error" in r and "dofs" not in r:
+            print(f"| {r.get('h', '')} | | {r['ranks']} | {r['pc']} | | | {r['error']} |")
+            continue
+        name = "MUMPS (LU)" if r["pc"] == "mumps" else f"GMRES + {r['pc']}"
+        if "error" in r:
+            print(f"| {r['h']:g} | {r['dofs']} | {r['ranks']} | {name} | {r['dP']:g} | {r['pe']:.0f} | "
+                  f"{r['error']} |")
+            continue
+        print(f"| {r['h']:g} | {r['dofs']} | {r['ranks']} | {name} | {r['dP']:g} | {r['pe']:.0f} | {r['its']} | "
+              f"{r['time']:.2f} | {r['setup']:.2f} | {r['peak_mb']:.0f} | {r['N']:.6e} |")
+    print(f"\n# load average after: {os.getloadavg()}")
+    _dump(args, rows)
+
+
+def _dump(args, obj) -> None:
+    if getattr(args, "json", None):
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(obj, indent=1))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cache", default="/tmp/transport/bench")
+    ap.add_argument("--json", default="")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    floats = lambda s: [float(x) for x in s.split(",")]  # noqa: E731
+    ints = lambda s: [int(x) for x in s.split(",")]  # noqa: E731
+    p = sub.add_parser("nmax")
+    p.add_argument("--levels", type=floats, default=[2.0, 1.4, 1.0, 0.7])
+    p.add_argument("--curvature", type=ints, default=[20, 30, 40, 60])
+    p.add_argument("--degrees", type=ints, default=[1, 2])
+    p.set_defaults(fn=nmax)
+    p = sub.add_parser("graetz")
+    p.add_argument("--levels", type=floats, default=[1.0, 0.7, 0.5])
+    p.add_argument("--curvature", type=ints, default=[30, 40, 60])
+    p.add_argument("--bulk", type=float, default=2.5)
+    p.add_argument("--degrees", type=ints, default=[1, 2])
+    p.add_argument("--x-star", type=floats, default=[0.1, 0.05, 0.025])
+    p.set_defaults(fn=graetz)
+    p = sub.add_parser("curves")
+    p.add_argument("--kinds", type=lambda s: s.split(","), default=list(KINDS))
+    p.add_argument("--h", type=float, default=1.2)
+    p.add_argument("--bulk", type=float, default=3.0)
+    p.add_argument("--curv", type=int, default=24)
+    p.add_argument("--dP-min", type=float, default=0.05)
+    p.add_argument("--dP-max", type=float, default=50.0)
+    p.add_argument("--n-points", type=int, default=10)
+    p.add_argument("--nonlinear", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--png", default="")
+    p.set_defaults(fn=curves)
+    p = sub.add_parser("solvers")
+    p.add_argument("--levels", type=floats, default=[1.5, 1.0])
+    p.add_argument("--bulk", type=float, default=3.0)
+    p.add_argument("--curv", type=int, default=24)
+    p.add_argument("--ranks", type=ints, default=[1, 2])
+    p.add_argument("--pcs", type=lambda s: s.split(","), default=["asm", "bjacobi", "gamg", "sor", "mumps"])
+    p.add_argument("--degree", type=int, default=1)
+    p.add_argument("--dP", type=floats, default=[0.5, 4.0, 40.0])
+    p.set_defaults(fn=solvers)
+    p = sub.add_parser("worker")
+    p.add_argument("--mesh", required=True)
+    p.add_argument("--pc", required=True)
+    p.add_argument("--degree", type=int, default=1)
+    p.add_argument("--dP", type=float, nargs="+", required=True)
+    p.add_argument("--petsc-options", default="")
+    p.set_defaults(fn=worker)
+    args = ap.parse_args(argv)
+    args.fn(args)
+
+
+if __name__ == "__main__":
+    main()
