@@ -154,7 +154,8 @@ class FlowSettings:
 class TransportSettings:
     """O2 advection-diffusion (Eq 6, 7d) discretisation and solver."""
 
-    degree: int = _f(1, "Lagrange degree of the concentration", choices=(1, 2))
+    degree: int = _f(2, "Lagrange degree of the concentration (P2: more accurate per cost, docs/transport.md)",
+                     choices=(1, 2))
     supg: bool = _f(True, "SUPG stabilisation of the lumen advection")
     solver: str = _f("iterative", "preconditioned GMRES, or MUMPS for comparison", choices=("iterative", "mumps"))
     ksp_rtol: float = _f(1e-10, "relative residual tolerance of the Krylov solver", check="positive")

@@ -353,7 +353,7 @@ class TransportProblem:
             mt = dolfinx.mesh.meshtags(self.mesh, fdim, facets, np.ones(len(facets), dtype=np.int32))
             ds1 = ufl.Measure("ds", domain=self.mesh, subdomain_data=mt)
             out[tags.facet_name(t)] = flx.boundary_integral(
-                fem.form(self.scale * q * ufl.dot(self.u_ref, self._n) * ds1(1)), self.comm)
+                fem.form(self.scale * q * ufl.dot(self.u_ref, self._n) * ds1(1, metadata={"quadrature_degree": self._qdeg})), self.comm)
         return out
 
     def _names(self) -> dict[int, str]:
@@ -434,9 +434,12 @@ class TransportProblem:
         q = law.q_ufl(c)
         beff = law.enhancement_ufl(c)
         # Eq (2) conservative: int D grad c.grad v - int s q(c) u.grad v + int_io s q(c) u.n v
-        F = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx - s * q * ufl.dot(u, ufl.grad(v)) * dx_adv
+        # q(c) is not a polynomial (Hill: a fractional power): fix the quadrature degree (2k + 2)
+        # instead of UFL's estimate, which is very high for pow with a non-integer exponent
+        md = {"quadrature_degree": self._qdeg}
+        F = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx - s * q * ufl.dot(u, ufl.grad(v)) * dx_adv(metadata=md)
         if self.io_ids:
-            F += s * q * ufl.dot(u, n) * v * ds(self.io_ids)
+            F += s * q * ufl.dot(u, n) * v * ds(self.io_ids, metadata=md)
         if self.settings.supg:
             b = s * beff * u
             bnorm = s * beff * ufl.sqrt(ufl.dot(u, u))
@@ -445,12 +448,16 @@ class TransportProblem:
             F += tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
         bcs = [fem.dirichletbc(self.g, dofs) for _, _, dofs in self._bcs]
         opts = dict(ksp_options(self.settings))
+        # absolute tolerance: 1e-12 of the flux scale D c_mat V^(1/3) (ug/s): a residual entry is
+        # an O2 rate per dof, and Newton from the linearised solution stalls at round-off below it
+        vol = self.comm.allreduce(fem.assemble_scalar(fem.form(fem.Constant(self.mesh, 1.0) * dx)), op=MPI.SUM)
+        atol = 1e-12 * self.params.D * self.params.c_mat_ug_um3 * vol ** (1.0 / 3.0)
         opts.update({"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
-                     "snes_atol": 1e-30, "snes_stol": 0.0, "snes_max_it": 50})
+                     "snes_atol": atol, "snes_stol": 0.0, "snes_max_it": 50})
         prefix = f"o2nl_{self.variant}_{id(self)}_"
         problem = fem_petsc.NonlinearProblem(F, c, bcs=bcs, petsc_options_prefix=prefix, petsc_options=opts)
-        self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids)),
-                    fem.form(beff * dx_adv), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
+        self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
+                    fem.form(beff * dx_adv(metadata=md)), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
 
     def solve_nonlinear(self, dP: float | None, law, initial_guess: bool = True) -> TransportResult:
         """Solve Eq (2)/(4) with the haemoglobin law ``law`` (capillary.hemoglobin) by SNES Newton.
@@ -576,6 +583,7 @@ def sweep(problems: list[TransportProblem], pressures, R0: float, nonlinear_law=
                     res = prob.solve_nonlinear(dP, nonlinear_law)
                 else:
                     res = prob.solve(dP)
+                res.pe_eff = pt.pe_eff
                 setattr(pt, prob.variant, res)
                 bar.advance(task)
             points.append(pt)

@@ -11,7 +11,7 @@ MESHES = {
                 dict(size=2.5, wall_size=1.2, wall_distance=6.0, curvature=40)),
     # Graetz tube R0 = 5, L = 100, thin tissue (only the lumen is used)
     "graetz": ("straight", dict(radius=5.0, thickness=1.5, length=100.0),
-               dict(size=1.5, wall_size=0.6, wall_distance=2.0, curvature=40)),
+               dict(size=2.5, wall_size=1.0, wall_distance=2.0, curvature=30)),
     # small full villus for linearity / rank independence / Newton
     "straight": ("straight", dict(radius=5.0, thickness=5.0, length=40.0),
                  dict(size=3.0, wall_size=1.5, wall_distance=4.0, curvature=20)),

@@ -16,12 +16,15 @@ from dolfinx.fem import petsc as fem_petsc
 from capillary import fluxes as flx
 from capillary import mesh as cmesh
 from capillary import transport as tr
-from capillary.config import TransportSettings
+from capillary.config import FlowSettings, TransportSettings
 from capillary.flow import solve_stokes
 from capillary.geometry import tags
 from capillary.params import PhysicalParams
 
 from o2_meshes import load
+
+#: the Stokes solve is not under test here: MUMPS is the fastest on these small meshes
+STOKES = FlowSettings(solver="mumps")
 
 
 def test_balance_error():
@@ -111,7 +114,7 @@ def test_branched_balance(comm, shared_tmp):
     vm = load(comm, shared_tmp, "branched")
     lumen = cmesh.extract(vm, tags.LUMEN)
     params = PhysicalParams()
-    sol = solve_stokes(lumen, 1.0, params.mu)
+    sol = solve_stokes(lumen, 1.0, params.mu, STOKES)
     prob = tr.full_problem(vm, lumen, sol.u, sol.dP, params, TransportSettings())
     assert len(prob.outlet_ids) == 2
     for dP in (0.5, 20.0):

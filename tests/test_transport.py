@@ -18,13 +18,16 @@ from capillary import hemoglobin as hb
 from capillary import mesh as cmesh
 from capillary import scaling as sc
 from capillary import transport as tr
-from capillary.config import TransportSettings
+from capillary.config import FlowSettings, TransportSettings
 from capillary.flow import flow_rates, solve_stokes, u_max
 from capillary.geometry import tags
 from capillary.params import PhysicalParams
 from capillary.solvers import SolverError
 
 from o2_meshes import MESHES, load
+
+#: the Stokes solve is not under test here: MUMPS is the fastest on these small meshes
+STOKES = FlowSettings(solver="mumps")
 
 P = PhysicalParams()
 C = P.c_mat_ug_um3
@@ -34,7 +37,7 @@ C = P.c_mat_ug_um3
 def straight(comm, shared_tmp):
     vm = load(comm, shared_tmp, "straight")
     lumen = cmesh.extract(vm, tags.LUMEN)
-    sol = solve_stokes(lumen, 1.0, P.mu)
+    sol = solve_stokes(lumen, 1.0, P.mu, STOKES)
     return vm, lumen, sol
 
 
@@ -77,7 +80,7 @@ def test_n_flow_graetz(comm, shared_tmp):
     (Pe_eff = 100, 200, 400: axial diffusion negligible)."""
     vm = load(comm, shared_tmp, "graetz")
     lumen = cmesh.extract(vm, tags.LUMEN)
-    sol = solve_stokes(lumen, 1.0, P.mu)
+    sol = solve_stokes(lumen, 1.0, P.mu, STOKES)
     prob = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, TransportSettings())
     L, R0 = MESHES["graetz"][1]["length"], _R0("graetz")
     Q1 = prob.Q(1.0)
@@ -123,8 +126,13 @@ def test_sweep_reuses_one_stokes_solve(straight):
         assert p.pe_eff == pytest.approx(pts[0].pe_eff * p.dP / pts[0].dP, rel=1e-12)
     fresh = tr.full_problem(vm, lumen, sol.scaled(8.0).u, 8.0, P, S).solve()
     assert fresh.N == pytest.approx(pts[-1].full.N, rel=1e-8)
-    # at small dP the blood leaves nearly saturated: N_flow -> B Q c_mat (Eq 13)
-    assert pts[0].flow.N / (P.B * pts[0].flow.Q * C) > 0.9
+    # the blood leaves more saturated the smaller dP: N_flow / (B Q c_mat) -> 1 (Eq 13), and
+    # equals 1 - theta_m(x*) of the Graetz series (Pe_eff ~ 30 here: a few % of axial diffusion)
+    sat = [p.flow.N / (P.B * p.flow.Q * C) for p in pts]
+    assert all(np.diff(sat) < 0) and sat[0] < 1
+    L = MESHES["straight"][1]["length"]
+    assert sat[0] == pytest.approx(1 - sc.graetz_theta_m(sc.graetz_x_star(P.D, L, P.B, pts[0].flow.Q)), rel=0.05)
+    assert all(p.full.pe_eff == p.pe_eff for p in pts)
 
 
 def test_nonlinear_law(straight):
@@ -183,14 +191,18 @@ def test_write_fields_roundtrip(straight, shared_tmp, comm):
     out = tr.write_fields(shared_tmp / "o2_out", results, name="c_full")
     assert out["checkpoint"].exists() and out["vtx"].exists()
     assert not any(p.name.endswith(".part") for p in (shared_tmp / "o2_out").iterdir())
-    c = fem.Function(results[1].c.function_space)
-    adios4dolfinx.read_function(out["checkpoint"], c, time=3.0, name="c")
-    n = c.function_space.dofmap.index_map.size_local
-    assert np.allclose(c.x.array[:n], results[1].c.x.array[:n], rtol=0, atol=1e-14 * C)
-    # the mesh reads back on any number of ranks
+    # adios4dolfinx reads a function onto the mesh read from the same file (any number of ranks)
+    import ufl
     msh = adios4dolfinx.read_mesh(out["checkpoint"], comm)
     assert cmesh.num_cells(msh) == cmesh.num_cells(vm.mesh)
-
+    V = fem.functionspace(msh, ("Lagrange", TransportSettings().degree))
+    for r in results:
+        c = fem.Function(V)
+        adios4dolfinx.read_function(out["checkpoint"], c, time=r.dP, name="c")
+        for f in (lambda w: w * ufl.dx, lambda w: w * w * ufl.dx):
+            a = comm.allreduce(fem.assemble_scalar(fem.form(f(c))), op=MPI.SUM)
+            b = comm.allreduce(fem.assemble_scalar(fem.form(f(r.c))), op=MPI.SUM)
+            assert a == pytest.approx(b, rel=1e-12)
 
 @pytest.mark.mpi
 def test_rank_independent(comm, shared_tmp):
@@ -198,7 +210,7 @@ def test_rank_independent(comm, shared_tmp):
     def run(c):
         vm = load(comm, shared_tmp, "straight", load_comm=c)
         lumen = cmesh.extract(vm, tags.LUMEN)
-        sol = solve_stokes(lumen, 1.0, P.mu)
+        sol = solve_stokes(lumen, 1.0, P.mu, STOKES)
         S = TransportSettings()
         full = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S).solve(5.0)
         flow = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, S).solve(5.0)
