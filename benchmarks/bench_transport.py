@@ -89,7 +89,7 @@ def nmax(args) -> None:
     from capillary.log import setup_logging
     setup_logging(-1)
     P = PhysicalParams()
-    R0, d, L = 5.0, 10.0, 20.0
+    R0, d, L = 5.0, 10.0, 10.0
     exact = sc.n_max_annulus_exact(P.D, L, P.c_mat_ug_um3, R0, d)
     print(f"# N_max, straight villus R0 = {R0}, d = {d}, L = {L} um (z-invariant exact solution); "
           f"exact 2 pi D L c / ln(1 + d/R0) = {exact:.8e} ug/s", flush=True)
@@ -121,6 +121,7 @@ def nmax(args) -> None:
 def graetz(args) -> None:
     from capillary import scaling as sc, transport as tr
     from capillary.config import TransportSettings
+    from capillary.config import FlowSettings
     from capillary.flow import solve_stokes
     from capillary.params import PhysicalParams
     from capillary.log import setup_logging
@@ -135,7 +136,7 @@ def graetz(args) -> None:
         path = ensure_mesh(Path(args.cache), "straight", h, bulk=args.bulk, wall_distance=2.0, curvature=curv,
                            radius=R0, thickness=1.5, length=L)
         vm, lumen = _setup(path)
-        sol = solve_stokes(lumen, 1.0, P.mu)
+        sol = solve_stokes(lumen, 1.0, P.mu, FlowSettings(solver="mumps"))
         for deg in args.degrees:
             t0 = time.perf_counter()
             prob = tr.flow_limited_problem(lumen, sol.u, 1.0, P, TransportSettings(degree=deg))
@@ -167,6 +168,7 @@ def curves(args) -> None:
     from capillary import hemoglobin as hb, scaling as sc, transport as tr
     from capillary import mesh as cmesh
     from capillary.config import TransportSettings
+    from capillary.config import FlowSettings
     from capillary.flow import resistance, solve_stokes
     from capillary.geometry import tags, villi
     from capillary.params import PhysicalParams
@@ -183,7 +185,7 @@ def curves(args) -> None:
         built = villi.build_model  # noqa: F841  (geometry facts come from the mesh below)
         vm, lumen = _setup(path)
         t0 = time.perf_counter()
-        sol = solve_stokes(lumen, 1.0, P.mu)
+        sol = solve_stokes(lumen, 1.0, P.mu, FlowSettings(solver="mumps"))
         R = resistance(sol)
         vol = cmesh.volume(lumen.mesh)
         area = cmesh.area(vm.mesh, vm.facet_tags, tags.WALL, interior=True)
@@ -209,15 +211,14 @@ def curves(args) -> None:
         lp = np.log(pressures)
         slope = np.gradient(np.log(N), lp)
         slope_flow = np.gradient(np.log(d["N_flow"]), lp)
-        slope_NR = np.gradient(np.log(N * R), lp)
         print(f"\n## {kind}: {d['cells']} cells, R = {R:.3e} Pa s/um^3, L = {L:.1f} um, R0 = {R0:.2f} um, "
               f"N_max = {rmax.N_max:.4e} ug/s, {dt:.0f} s", flush=True)
         print("| dP (Pa) | Pe_eff | N (ug/s) | N_flow (ug/s) | N/N_flow | N/N_max | dlnN/dlndP | dlnN_flow/dlndP | "
-              "NR (ug Pa s/um^3... ) | N nonlinear | <dq/dc> | Newton | balance |\n|" + "---|" * 13)
+              "N R (ug Pa/um^3) | N nonlinear | <dq/dc> | Newton | balance |\n|" + "---|" * 13)
         for i, p in enumerate(pts):
             nls = (f"{d['N_nl'][i]:.4e} | {d['enh'][i]:.1f} | {d['newton'][i]}" if nl else " | | ")
             print(f"| {p.dP:.3g} | {p.pe_eff:.0f} | {p.full.N:.4e} | {p.flow.N:.4e} | {p.N_ratio:.3f} | "
-                  f"{p.full.N / rmax.N_max:.3f} | {slope[i]:.3f} | {slope_flow[i]:.3f} | {slope_NR[i]:.3f} | {nls} | "
+                  f"{p.full.N / rmax.N_max:.3f} | {slope[i]:.3f} | {slope_flow[i]:.3f} | {p.full.N * R:.4e} | {nls} | "
                   f"{p.full.balance.error:.1e} |")
     _dump(args, data)
     if args.png:
@@ -277,6 +278,7 @@ def worker(args) -> None:
     from mpi4py import MPI
     from capillary import transport as tr
     from capillary.config import TransportSettings
+    from capillary.config import FlowSettings
     from capillary.flow import solve_stokes
     from capillary.params import PhysicalParams
     from capillary.log import setup_logging
@@ -284,7 +286,7 @@ def worker(args) -> None:
     comm = MPI.COMM_WORLD
     P = PhysicalParams()
     vm, lumen = _setup(args.mesh, comm)
-    sol = solve_stokes(lumen, 1.0, P.mu)
+    sol = solve_stokes(lumen, 1.0, P.mu, FlowSettings(solver="mumps"))
     solver = "mumps" if args.pc == "mumps" else "iterative"
     S = TransportSettings(degree=args.degree, solver=solver, preconditioner=args.pc if solver != "mumps" else "asm",
                           petsc_options=json.loads(args.petsc_options) if args.petsc_options else {})
@@ -368,13 +370,13 @@ def main(argv=None) -> None:
     floats = lambda s: [float(x) for x in s.split(",")]  # noqa: E731
     ints = lambda s: [int(x) for x in s.split(",")]  # noqa: E731
     p = sub.add_parser("nmax")
-    p.add_argument("--levels", type=floats, default=[2.0, 1.4, 1.0, 0.7])
-    p.add_argument("--curvature", type=ints, default=[20, 30, 40, 60])
+    p.add_argument("--levels", type=floats, default=[2.5, 1.8, 1.25, 0.9])
+    p.add_argument("--curvature", type=ints, default=[16, 24, 32, 48])
     p.add_argument("--degrees", type=ints, default=[1, 2])
     p.set_defaults(fn=nmax)
     p = sub.add_parser("graetz")
-    p.add_argument("--levels", type=floats, default=[1.0, 0.7, 0.5])
-    p.add_argument("--curvature", type=ints, default=[30, 40, 60])
+    p.add_argument("--levels", type=floats, default=[1.4, 1.0, 0.7])
+    p.add_argument("--curvature", type=ints, default=[24, 30, 40])
     p.add_argument("--bulk", type=float, default=2.5)
     p.add_argument("--degrees", type=ints, default=[1, 2])
     p.add_argument("--x-star", type=floats, default=[0.1, 0.05, 0.025])
@@ -392,18 +394,18 @@ def main(argv=None) -> None:
     p.add_argument("--png", default="")
     p.set_defaults(fn=curves)
     p = sub.add_parser("solvers")
-    p.add_argument("--levels", type=floats, default=[1.5, 1.0])
+    p.add_argument("--levels", type=floats, default=[2.0, 1.4])
     p.add_argument("--bulk", type=float, default=3.0)
     p.add_argument("--curv", type=int, default=24)
     p.add_argument("--ranks", type=ints, default=[1, 2])
-    p.add_argument("--pcs", type=lambda s: s.split(","), default=["asm", "bjacobi", "gamg", "sor", "mumps"])
-    p.add_argument("--degree", type=int, default=1)
-    p.add_argument("--dP", type=floats, default=[0.5, 4.0, 40.0])
+    p.add_argument("--pcs", type=lambda s: s.split(","), default=["asm", "bjacobi", "gamg", "mumps"])
+    p.add_argument("--dP", type=floats, default=[0.5, 5.0, 40.0])
+    p.add_argument("--degree", type=int, default=2)
     p.set_defaults(fn=solvers)
     p = sub.add_parser("worker")
     p.add_argument("--mesh", required=True)
     p.add_argument("--pc", required=True)
-    p.add_argument("--degree", type=int, default=1)
+    p.add_argument("--degree", type=int, default=2)
     p.add_argument("--dP", type=float, nargs="+", required=True)
     p.add_argument("--petsc-options", default="")
     p.set_defaults(fn=worker)

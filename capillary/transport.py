@@ -189,8 +189,9 @@ def ksp_options(settings: TransportSettings) -> dict:
             opts.update({"pc_type": "bjacobi", "sub_ksp_type": "preonly", "sub_pc_type": "ilu",
                          "sub_pc_factor_levels": settings.ilu_levels})
         elif pc == "gamg":
+            # smoothers must be *linear* (fixed) operators: GMRES is not flexible
             opts.update({"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_sym_graph": True,
-                         "mg_levels_ksp_type": "gmres", "mg_levels_ksp_max_it": 3,
+                         "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2,
                          "mg_levels_pc_type": "sor"})
         elif pc == "sor":
             opts.update({"pc_type": "sor"})
@@ -371,6 +372,20 @@ class TransportProblem:
                 self.S.assemble()
                 self.A.axpy(1.0, self.S, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
 
+    def _check_true_residual(self, x: PETSc.Vec, what: str, its: int) -> None:
+        """Guard against a Krylov 'convergence' that is not one (e.g. a
+        non-linear preconditioner inside plain GMRES): |b - A x| <= 1e3 rtol |b|."""
+        if self.settings.solver == "mumps":
+            return
+        r = self.b.duplicate()
+        self.A.mult(x, r)
+        r.aypx(-1.0, self.b)
+        rn, bn = r.norm(), self.b.norm()
+        r.destroy()
+        if rn > 1e3 * self.settings.ksp_rtol * bn:
+            from capillary.solvers import SolverError
+            raise SolverError(what, f"TRUE_RESIDUAL_TOO_LARGE (|b - Ax|/|b| = {rn / bn:.1e})", its, rn)
+
     def _residual(self, x: PETSc.Vec, s: float) -> PETSc.Vec:
         """r = (K + s A_1 + S(s)) x, the unconstrained residual (no source term)."""
         self.K.mult(x, self.r)
@@ -418,7 +433,9 @@ class TransportProblem:
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(self.settings.solver != "mumps")
         self.ksp.solve(self.b, x)
-        its = check_converged(self.ksp, f"O2 transport ({self.variant}, dP = {dP:g} Pa)")
+        what = f"O2 transport ({self.variant}, dP = {dP:g} Pa)"
+        its = check_converged(self.ksp, what)
+        self._check_true_residual(x, what, its)
         self.c.x.scatter_forward()
         residual = self._residual(x, s)
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
@@ -459,11 +476,14 @@ class TransportProblem:
         self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
                     fem.form(beff * dx_adv(metadata=md)), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
 
-    def solve_nonlinear(self, dP: float | None, law, initial_guess: bool = True) -> TransportResult:
+    def solve_nonlinear(self, dP: float | None, law, initial_guess: bool = False) -> TransportResult:
         """Solve Eq (2)/(4) with the haemoglobin law ``law`` (capillary.hemoglobin) by SNES Newton.
 
-        The start is the current c (e.g. the linear solution or the previous
-        dP of a sweep); Dirichlet values are inserted before the solve.
+        Newton starts from the linearised solution (Eq 6) at the same dP
+        (one extra linear solve; robust: measured 3-9 Newton steps over
+        0.05-50 Pa), or with ``initial_guess=True`` from the current c (e.g.
+        the previous dP of a sweep, which can fail for large dP steps with
+        the Hill law).  Dirichlet values are inserted before the solve.
         """
         if not self.advective:
             raise ValueError("the nonlinear haemoglobin law applies to problems with flow (full, flow)")

@@ -143,12 +143,13 @@ def test_nonlinear_law(straight):
     prob = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, TransportSettings())
     lin = prob.solve(2.0)
     law_lin = hb.HaemoglobinLaw(curve=hb.LinearCurve())
-    nl = prob.solve_nonlinear(2.0, law_lin)
+    prob.c.x.array[:] = 0.5 * C  # Newton from a wrong start: one step for a linear law
+    nl = prob.solve_nonlinear(2.0, law_lin, initial_guess=True)
     assert nl.N == pytest.approx(lin.N, rel=1e-7)
     assert nl.enhancement == pytest.approx(P.B, rel=1e-12)
-    assert nl.newton_iterations <= 2
+    assert 1 <= nl.newton_iterations <= 2
     hill = hb.HaemoglobinLaw()
-    res = prob.solve_nonlinear(2.0, hill, initial_guess=False)
+    res = prob.solve_nonlinear(2.0, hill)
     assert res.balance.error < 1e-6
     emax = float(hill.enhancement(np.linspace(1e-16, C, 2000)).max())
     assert 1.0 < res.enhancement < emax
