@@ -41,7 +41,13 @@ Shakib, Hughes & Johan (CMAME 89, 1991) / Codina (CMAME 156, 1998):
 
 h_K the cell diameter and p the Lagrange degree; tau -> h/(2|Bu|) when
 advection dominates and -> h^2/(12 D) when it does not (so it is finite
-at u = 0).
+at u = 0, and the term vanishes there with its weight B u.grad v).  In UFL:
+``tau = 1/sqrt((2 s B |u| / h)**2 + 9 (4 D / h**2)**2)``.  For P1 the
+second derivatives vanish cell-wise, so r loses its D lap c part (the usual
+O(h) inconsistency of linear SUPG); for P2 r is the full residual.  That is
+one reason P2 is the default: on the same meshes it is far more accurate
+per unit cost (docs/transport.md: N_flow vs Graetz +2..+9 % with P1/SUPG,
+-0.1..-0.3 % with P2 on a coarse tube; N_max +1.1 % vs +0.02 %).
 
 The three problems (Results, Table 3)
 -------------------------------------
@@ -58,6 +64,16 @@ dP the operator is K + s A_1 + S(s), s = dP/dP_ref, where only the SUPG
 matrix S is re-assembled (tau depends on |u| nonlinearly).  The Dirichlet
 rows are imposed by MatZeroRows on a copy, so the unconstrained K, A_1, S
 also give the residual for the consistent fluxes (capillary.fluxes).
+
+Solvers
+-------
+Default: GMRES (right preconditioned, restart 200, rtol 1e-10 on the true
+residual) with additive Schwarz (overlap 1) and ILU(1) subdomain solves,
+chosen by benchmarks/bench_transport.py ``solvers`` (Pe_eff 12-1000, 1 and 2
+ranks; hypre is not in this PETSc).  ``bjacobi``, ``gamg`` (linear
+Richardson/SOR smoothers, since plain GMRES needs a fixed preconditioner)
+and ``sor`` are options; ``solver = "mumps"`` is the direct LU of the paper.
+Every solve checks the KSP converged reason and the true residual.
 
 The nonlinear law (Eq 2-4) replaces B c by q(c) = c + c_max S(P(c)) in the
 advective terms (conservative form: the advected quantity is the total O2
@@ -322,6 +338,7 @@ class TransportProblem:
         attach_monitor(self.ksp, f"O2 {variant}")
         self._nl = None
         self._law_used = None
+        self._options_cleared = False
 
     # ------------------------------------------------------------ helpers
 
@@ -433,6 +450,11 @@ class TransportProblem:
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(self.settings.solver != "mumps")
         self.ksp.solve(self.b, x)
+        if not self._options_cleared:
+            # every option has been read (the ASM/ILU sub-solvers at the first PCSetUp)
+            from capillary.solvers import clear_options
+            clear_options(self._prefix, ksp_options(self.settings))
+            self._options_cleared = True
         what = f"O2 transport ({self.variant}, dP = {dP:g} Pa)"
         its = check_converged(self.ksp, what)
         self._check_true_residual(x, what, its)
