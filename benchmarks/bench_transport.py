@@ -356,6 +356,49 @@ def solvers(args) -> None:
     _dump(args, rows)
 
 
+def checks(args) -> None:
+    """The exact-property numbers (run under ``mpirun -n 2``): oxygen balance on the
+    branched villus, linearity in c_mat, and N on 2 ranks vs 1 rank (each rank alone)."""
+    from mpi4py import MPI
+    from capillary import transport as tr
+    from capillary.config import FlowSettings, TransportSettings
+    from capillary.flow import solve_stokes
+    from capillary.params import PhysicalParams
+    from capillary.log import setup_logging
+    setup_logging(-1)
+    comm = MPI.COMM_WORLD
+    P = PhysicalParams()
+    S = TransportSettings()
+    out = []
+    path = ensure_mesh(Path(args.cache), "branched", args.h, bulk=args.bulk, wall_distance=5.0, curvature=args.curv)
+
+    def run(c):
+        vm, lumen = _setup(path, c)
+        sol = solve_stokes(lumen, 1.0, P.mu, FlowSettings(solver="mumps"))
+        full = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
+        flow = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, S)
+        res = [full.solve(dP) for dP in args.dP]
+        resf = [flow.solve(dP) for dP in args.dP]
+        nmax = tr.diffusion_limited_problem(vm, P, S).solve()
+        return vm, lumen, sol, res, resf, nmax
+    vm, lumen, sol, res, resf, nmax = run(comm)
+    for r, f in zip(res, resf):
+        out.append(f"branched dP = {r.dP:g} Pa: N = {r.N:.9e}, VILLUS in {r.inflow['VILLUS']:.9e}, INLET "
+                   f"{r.inflow['INLET']:.3e}, balance error {r.balance.error:.2e}; N_flow balance {f.balance.error:.2e}")
+    out.append(f"N_max balance error {nmax.balance.error:.2e}")
+    P2 = PhysicalParams(c_mat=2 * P.c_mat)
+    r2 = tr.full_problem(vm, lumen, sol.u, sol.dP, P2, S).solve(args.dP[-1])
+    out.append(f"linearity: N(2 c_mat) / N(c_mat) - 2 = {r2.N / res[-1].N - 2:.2e}")
+    if comm.size > 1:
+        _, _, _, res1, resf1, nmax1 = run(MPI.COMM_SELF)
+        for a, b, fa, fb in zip(res, res1, resf, resf1):
+            out.append(f"ranks: dP = {a.dP:g}: N(2 ranks)/N(1 rank) - 1 = {a.N / b.N - 1:.2e}, "
+                       f"N_flow {fa.N / fb.N - 1:.2e}")
+        out.append(f"ranks: N_max(2)/N_max(1) - 1 = {nmax.N_max / nmax1.N_max - 1:.2e}")
+    if comm.rank == 0:
+        print("\n".join(out))
+
+
 def _dump(args, obj) -> None:
     if getattr(args, "json", None):
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -402,6 +445,12 @@ def main(argv=None) -> None:
     p.add_argument("--dP", type=floats, default=[0.5, 5.0, 40.0])
     p.add_argument("--degree", type=int, default=2)
     p.set_defaults(fn=solvers)
+    p = sub.add_parser("checks")
+    p.add_argument("--h", type=float, default=1.5)
+    p.add_argument("--bulk", type=float, default=3.0)
+    p.add_argument("--curv", type=int, default=20)
+    p.add_argument("--dP", type=floats, default=[0.5, 5.0, 20.0])
+    p.set_defaults(fn=checks)
     p = sub.add_parser("worker")
     p.add_argument("--mesh", required=True)
     p.add_argument("--pc", required=True)
