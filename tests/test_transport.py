@@ -70,7 +70,7 @@ def test_n_max_annulus(comm, shared_tmp):
     _, g, _ = MESHES["annulus"]
     exact = sc.n_max_annulus_exact(P.D, g["length"], C, g["radius"], g["thickness"])
     assert res.variant == "max" and res.N == 0.0
-    assert abs(res.N_max / exact - 1) < 0.005, res.N_max / exact - 1
+    assert abs(res.N_max / exact - 1) < 0.005, res.N_max / exact - 1  # measured: +0.024 %
     assert res.inflow["WALL"] == pytest.approx(-res.N_max, rel=1e-8)
     assert res.balance.error < 1e-8
 
@@ -96,7 +96,7 @@ def test_n_flow_graetz(comm, shared_tmp):
         errs.append(res.N / exact - 1)
         assert res.balance.error < 1e-7
         assert res.inflow["INLET"] <= 0.0  # the small diffusive inlet loss
-    assert max(abs(e) for e in errs) < 0.02, errs
+    assert max(abs(e) for e in errs) < 0.01, errs  # measured: -0.24 %, -0.32 %, -0.10 %
 
 
 def test_linear_in_c_mat(straight):
