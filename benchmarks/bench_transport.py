@@ -220,9 +220,9 @@ def curves(args) -> None:
             print(f"| {p.dP:.3g} | {p.pe_eff:.0f} | {p.full.N:.4e} | {p.flow.N:.4e} | {p.N_ratio:.3f} | "
                   f"{p.full.N / rmax.N_max:.3f} | {slope[i]:.3f} | {slope_flow[i]:.3f} | {p.full.N * R:.4e} | {nls} | "
                   f"{p.full.balance.error:.1e} |")
-    _dump(args, data)
-    if args.png:
-        _figure(data, Path(args.png), P.B)
+        _dump(args, data)  # after every villus: a time-out keeps what is done
+        if args.png:
+            _figure(data, Path(args.png), P.B)
 
 
 def _figure(data, png: Path, B: float) -> None:
