@@ -175,6 +175,7 @@ def test_divergence_raises(straight):
 def test_bad_inputs(straight):
     vm, lumen, sol = straight
     prob = tr.diffusion_limited_problem(vm, P, TransportSettings())
+    assert prob.solve().N_max > 0  # (a solve also consumes the problem's PETSc options)
     with pytest.raises(ValueError, match="nonlinear haemoglobin law applies"):
         prob.solve_nonlinear(1.0, hb.HaemoglobinLaw())
     with pytest.raises(ValueError, match="variant must be one of"):
