@@ -41,7 +41,13 @@ Shakib, Hughes & Johan (CMAME 89, 1991) / Codina (CMAME 156, 1998):
 
 h_K the cell diameter and p the Lagrange degree; tau -> h/(2|Bu|) when
 advection dominates and -> h^2/(12 D) when it does not (so it is finite
-at u = 0).
+at u = 0, and the term vanishes there with its weight B u.grad v).  In UFL:
+``tau = 1/sqrt((2 s B |u| / h)**2 + 9 (4 D / h**2)**2)``.  For P1 the
+second derivatives vanish cell-wise, so r loses its D lap c part (the usual
+O(h) inconsistency of linear SUPG); for P2 r is the full residual.  That is
+one reason P2 is the default: on the same meshes it is far more accurate
+per unit cost (docs/transport.md: N_flow vs Graetz +2..+9 % with P1/SUPG,
+-0.1..-0.3 % with P2 on a coarse tube; N_max +1.1 % vs +0.02 %).
 
 The three problems (Results, Table 3)
 -------------------------------------
@@ -58,6 +64,16 @@ dP the operator is K + s A_1 + S(s), s = dP/dP_ref, where only the SUPG
 matrix S is re-assembled (tau depends on |u| nonlinearly).  The Dirichlet
 rows are imposed by MatZeroRows on a copy, so the unconstrained K, A_1, S
 also give the residual for the consistent fluxes (capillary.fluxes).
+
+Solvers
+-------
+Default: GMRES (right preconditioned, restart 200, rtol 1e-10 on the true
+residual) with additive Schwarz (overlap 1) and ILU(1) subdomain solves,
+chosen by benchmarks/bench_transport.py ``solvers`` (Pe_eff 12-1000, 1 and 2
+ranks; hypre is not in this PETSc).  ``bjacobi``, ``gamg`` (linear
+Richardson/SOR smoothers, since plain GMRES needs a fixed preconditioner)
+and ``sor`` are options; ``solver = "mumps"`` is the direct LU of the paper.
+Every solve checks the KSP converged reason and the true residual.
 
 The nonlinear law (Eq 2-4) replaces B c by q(c) = c + c_max S(P(c)) in the
 advective terms (conservative form: the advected quantity is the total O2
@@ -102,31 +118,24 @@ def velocity_on_parent(vm: VillusMesh, lumen: SubDomain, u: fem.Function) -> fem
     """The lumen velocity as a field on the whole villus, zero in the tissue.
 
     The target space is the *discontinuous* Lagrange vector space of u's
-    degree on the parent mesh.  On every LUMEN cell it is the same
-    polynomial space as u's on the identical submesh cell (same vertices,
-    via ``lumen.cell_map``), so the cell-by-cell interpolation reproduces u
-    exactly (to round-off); TISSUE cells stay 0.  (u vanishes on WALL by
-    no-slip, so the result is even continuous, but the discontinuous space
-    makes the copy exact whatever u does on the wall.)
+    degree on the parent mesh.  On every LUMEN cell it holds the same
+    polynomials as u's space on the identical submesh cell, so interpolating
+    u cell by cell (``Function.interpolate`` with the submesh -> parent cell
+    map ``lumen.cell_map``) reproduces u exactly, to round-off; TISSUE cells
+    stay 0.  (u vanishes on WALL by no-slip, so the result is even
+    continuous, but the discontinuous space makes the copy exact whatever u
+    does on the wall.)  tests/test_transport.py checks that the outlet flow
+    rate and max |u| are unchanged.
     """
     deg = u.function_space.ufl_element().basix_element.degree
     shape = (vm.mesh.geometry.dim,)
     W = fem.functionspace(vm.mesh, ("Discontinuous Lagrange", deg, shape))
     w = fem.Function(W, name="u")
     tdim = vm.mesh.topology.dim
-    n_sub = lumen.mesh.topology.index_map(tdim).size_local + lumen.mesh.topology.index_map(tdim).num_ghosts
-    sub_cells = np.arange(n_sub, dtype=np.int32)
+    imap = lumen.mesh.topology.index_map(tdim)
+    sub_cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
     parent_cells = np.asarray(lumen.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
-    # cell-by-cell copy of the Lagrange coefficients: a discontinuous Lagrange
-    # element has the continuous one's reference dofs in the same order, the
-    # submesh cells keep their parent's vertex order, and degree <= 2 on
-    # tetrahedra has no dof permutations (one dof per edge at most)
-    if deg > 2:
-        raise ValueError(f"velocity_on_parent supports velocity degree <= 2, got {deg}")
-    Wd = W.dofmap.list[parent_cells]
-    Vd = u.function_space.dofmap.list[sub_cells]
-    bs = W.dofmap.index_map_bs
-    w.x.array.reshape(-1, bs)[Wd.ravel()] = u.x.array.reshape(-1, bs)[Vd.ravel()]
+    w.interpolate(u, cells0=sub_cells, cells1=parent_cells)
     w.x.scatter_forward()
     return w
 
@@ -159,6 +168,8 @@ class TransportResult:
     u_max: float = 0.0             #: max nodal speed um/s
     enhancement: float | None = None  #: lumen-averaged dq/dc (nonlinear law; Fig 3D)
     newton_iterations: int = 0
+    outflow: dict = field(default_factory=dict)  #: advective outflow through each OUTLET_k (sums to N)
+    pe_eff: float = float("nan")   #: Pe_eff = B u_max R0 / D if R0 was known (see TransportProblem.peclet)
 
     @property
     def N_max(self) -> float:
@@ -194,8 +205,9 @@ def ksp_options(settings: TransportSettings) -> dict:
             opts.update({"pc_type": "bjacobi", "sub_ksp_type": "preonly", "sub_pc_type": "ilu",
                          "sub_pc_factor_levels": settings.ilu_levels})
         elif pc == "gamg":
+            # smoothers must be *linear* (fixed) operators: GMRES is not flexible
             opts.update({"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_sym_graph": True,
-                         "mg_levels_ksp_type": "gmres", "mg_levels_ksp_max_it": 3,
+                         "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2,
                          "mg_levels_pc_type": "sor"})
         elif pc == "sor":
             opts.update({"pc_type": "sor"})
@@ -314,6 +326,8 @@ class TransportProblem:
         diag.destroy()
         # work objects
         self.A = self.K.duplicate(copy=True)
+        # MatZeroRows must keep the pattern: A is refilled from K each solve
+        self.A.setOption(PETSc.Mat.Option.KEEP_NONZERO_PATTERN, True)
         self.b = self.A.createVecRight()
         self.r = self.A.createVecRight()
         self.ksp = PETSc.KSP().create(comm)
@@ -323,6 +337,8 @@ class TransportProblem:
         self.ksp.setFromOptions()
         attach_monitor(self.ksp, f"O2 {variant}")
         self._nl = None
+        self._law_used = None
+        self._options_cleared = False
 
     # ------------------------------------------------------------ helpers
 
@@ -341,6 +357,23 @@ class TransportProblem:
         """Pe_eff = B u_max R0 / D at dP (u0 = max speed, Table 3's u_max)."""
         return peclet_eff(self.params.B, self.u_max(dP), R0, self.params.D)
 
+    def outlet_fluxes(self, law=None) -> dict[str, float]:
+        """Advective outflow int q u.n ds through each OUTLET_k at the current
+        c and dP (q = B c, or the total content c + c_h(c) of ``law``).
+        Collective; one compiled form serves every outlet."""
+        if not self.advective:
+            return {}
+        fdim = self.mesh.topology.dim - 1
+        q = self._B * self.c if law is None else law.q_ufl(self.c)
+        out = {}
+        for t in self.outlet_ids:
+            facets = self.facet_tags.find(t)
+            mt = dolfinx.mesh.meshtags(self.mesh, fdim, facets, np.ones(len(facets), dtype=np.int32))
+            ds1 = ufl.Measure("ds", domain=self.mesh, subdomain_data=mt)
+            out[tags.facet_name(t)] = flx.boundary_integral(
+                fem.form(self.scale * q * ufl.dot(self.u_ref, self._n) * ds1(1, metadata={"quadrature_degree": self._qdeg})), self.comm)
+        return out
+
     def _names(self) -> dict[int, str]:
         return {t: tags.facet_name(t) for t in self.groups}
 
@@ -355,6 +388,20 @@ class TransportProblem:
                 fem_petsc.assemble_matrix(self.S, self._a_S)
                 self.S.assemble()
                 self.A.axpy(1.0, self.S, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+
+    def _check_true_residual(self, x: PETSc.Vec, what: str, its: int) -> None:
+        """Guard against a Krylov 'convergence' that is not one (e.g. a
+        non-linear preconditioner inside plain GMRES): |b - A x| <= 1e3 rtol |b|."""
+        if self.settings.solver == "mumps":
+            return
+        r = self.b.duplicate()
+        self.A.mult(x, r)
+        r.aypx(-1.0, self.b)
+        rn, bn = r.norm(), self.b.norm()
+        r.destroy()
+        if rn > 1e3 * self.settings.ksp_rtol * bn:
+            from capillary.solvers import SolverError
+            raise SolverError(what, f"TRUE_RESIDUAL_TOO_LARGE (|b - Ax|/|b| = {rn / bn:.1e})", its, rn)
 
     def _residual(self, x: PETSc.Vec, s: float) -> PETSc.Vec:
         """r = (K + s A_1 + S(s)) x, the unconstrained residual (no source term)."""
@@ -378,7 +425,7 @@ class TransportProblem:
         c.name = self.c.name
         res = TransportResult(self.variant, float(dP), c, N, inflow, bal, its, time.perf_counter() - t0,
                               Q=self.Q(dP), u_max=self.u_max(dP), enhancement=enhancement,
-                              newton_iterations=newton)
+                              newton_iterations=newton, outflow=self.outlet_fluxes(law=self._law_used))
         _log.info("O2 %-4s dP=%8.4g Pa  N=%.6e ug/s  balance %.2e  %d its  %.2f s", self.variant, dP, N,
                   bal.error, its, res.seconds)
         return res
@@ -403,10 +450,18 @@ class TransportProblem:
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(self.settings.solver != "mumps")
         self.ksp.solve(self.b, x)
-        its = check_converged(self.ksp, f"O2 transport ({self.variant}, dP = {dP:g} Pa)")
+        if not self._options_cleared:
+            # every option has been read (the ASM/ILU sub-solvers at the first PCSetUp)
+            from capillary.solvers import clear_options
+            clear_options(self._prefix, ksp_options(self.settings))
+            self._options_cleared = True
+        what = f"O2 transport ({self.variant}, dP = {dP:g} Pa)"
+        its = check_converged(self.ksp, what)
+        self._check_true_residual(x, what, its)
         self.c.x.scatter_forward()
         residual = self._residual(x, s)
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
+        self._law_used = None
         return self._finish(dP, its, t0, residual, N)
 
     def evaluate(self, c: fem.Function | np.ndarray, dP: float | None = None) -> TransportResult:
@@ -447,9 +502,12 @@ class TransportProblem:
         q = law.q_ufl(c)
         beff = law.enhancement_ufl(c)
         # Eq (2) conservative: int D grad c.grad v - int s q(c) u.grad v + int_io s q(c) u.n v
-        F = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx - s * q * ufl.dot(u, ufl.grad(v)) * dx_adv
+        # q(c) is not a polynomial (Hill: a fractional power): fix the quadrature degree (2k + 2)
+        # instead of UFL's estimate, which is very high for pow with a non-integer exponent
+        md = {"quadrature_degree": self._qdeg}
+        F = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx - s * q * ufl.dot(u, ufl.grad(v)) * dx_adv(metadata=md)
         if self.io_ids:
-            F += s * q * ufl.dot(u, n) * v * ds(self.io_ids)
+            F += s * q * ufl.dot(u, n) * v * ds(self.io_ids, metadata=md)
         if self.settings.supg:
             b = s * beff * u
             bnorm = s * beff * ufl.sqrt(ufl.dot(u, u))
@@ -458,18 +516,25 @@ class TransportProblem:
             F += tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
         bcs = [fem.dirichletbc(self.g, dofs) for _, _, dofs in self._bcs]
         opts = dict(ksp_options(self.settings))
+        # absolute tolerance: 1e-12 of the flux scale D c_mat V^(1/3) (ug/s): a residual entry is
+        # an O2 rate per dof, and Newton from the linearised solution stalls at round-off below it
+        vol = self.comm.allreduce(fem.assemble_scalar(fem.form(fem.Constant(self.mesh, 1.0) * dx)), op=MPI.SUM)
+        atol = 1e-12 * self.params.D * self.params.c_mat_ug_um3 * vol ** (1.0 / 3.0)
         opts.update({"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
-                     "snes_atol": 1e-30, "snes_stol": 0.0, "snes_max_it": 50})
+                     "snes_atol": atol, "snes_stol": 0.0, "snes_max_it": 50})
         prefix = f"o2nl_{self.variant}_{id(self)}_"
         problem = fem_petsc.NonlinearProblem(F, c, bcs=bcs, petsc_options_prefix=prefix, petsc_options=opts)
-        self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids)),
-                    fem.form(beff * dx_adv), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
+        self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
+                    fem.form(beff * dx_adv(metadata=md)), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
 
-    def solve_nonlinear(self, dP: float | None, law, initial_guess: bool = True) -> TransportResult:
+    def solve_nonlinear(self, dP: float | None, law, initial_guess: bool = False) -> TransportResult:
         """Solve Eq (2)/(4) with the haemoglobin law ``law`` (capillary.hemoglobin) by SNES Newton.
 
-        The start is the current c (e.g. the linear solution or the previous
-        dP of a sweep); Dirichlet values are inserted before the solve.
+        Newton starts from the linearised solution (Eq 6) at the same dP
+        (one extra linear solve; robust: measured 3-9 Newton steps over
+        0.05-50 Pa), or with ``initial_guess=True`` from the current c (e.g.
+        the previous dP of a sweep, which can fail for large dP steps with
+        the Hill law).  Dirichlet values are inserted before the solve.
         """
         if not self.advective:
             raise ValueError("the nonlinear haemoglobin law applies to problems with flow (full, flow)")
@@ -479,8 +544,12 @@ class TransportProblem:
             self._build_nonlinear(law)
         _, problem, F_form, N_form, enh_form, vol_form = self._nl
         self.scale.value = dP / self.dP_ref
-        if not initial_guess:
-            self.c.x.array[:] = 0.0
+        start = self.comm.allreduce(float(np.abs(self.c.x.array).max(initial=0.0)), op=MPI.MAX)
+        if not initial_guess or start == 0.0:
+            # Newton from c = 0 would see no haemoglobin enhancement (S'(0) = 0
+            # for the Hill law): start from the linearised solution (Eq 6)
+            self.solve(dP, initial_guess=False)
+            self.scale.value = dP / self.dP_ref
         for _tag, value, dofs in self._bcs:
             self.c.x.array[dofs] = value
         self.c.x.scatter_forward()
@@ -489,11 +558,11 @@ class TransportProblem:
         newton = check_snes_converged(snes, f"O2 nonlinear ({self.variant}, dP = {dP:g} Pa)")
         its = snes.getLinearSolveIterations()
         self.c.x.scatter_forward()
-        residual = self.A.createVecRight()
-        fem_petsc.assemble_vector(residual, F_form)
+        residual = fem_petsc.assemble_vector(F_form)
         residual.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         N = flx.boundary_integral(N_form, self.comm)
         enh = flx.boundary_integral(enh_form, self.comm) / flx.boundary_integral(vol_form, self.comm)
+        self._law_used = law
         out = self._finish(dP, its, t0, residual, N, enhancement=enh, newton=newton)
         residual.destroy()
         return out
@@ -585,6 +654,7 @@ def sweep(problems: list[TransportProblem], pressures, R0: float, nonlinear_law=
                     res = prob.solve_nonlinear(dP, nonlinear_law)
                 else:
                     res = prob.solve(dP)
+                res.pe_eff = pt.pe_eff
                 setattr(pt, prob.variant, res)
                 bar.advance(task)
             points.append(pt)
