@@ -19,8 +19,11 @@ test: install
 test-serial:
 	$(PYTEST) -m "not mpi" tests
 
+# A rank that fails inside a collective leaves the other waiting for ever:
+# the MPI half is capped (seconds) so that a deadlock fails CI instead of hanging it.
+MPI_TEST_TIMEOUT ?= 1200
 test-mpi:
-	$(MPIRUN) -n 2 $(PYTEST) -m mpi tests
+	timeout -k 10 $(MPI_TEST_TIMEOUT) $(MPIRUN) -n 2 $(PYTEST) -m mpi tests
 
 # demo: the whole 3D pipeline on 2 ranks (built-in branched villus), prints the summary
 demo: install
