@@ -146,6 +146,9 @@ class FlowSettings:
     ksp_type: str = _f("minres", "outer Krylov method of the fieldsplit solver (fgmres if an inner solve "
                        "is itself a Krylov iteration, e.g. fieldsplit_p_ksp_type = cg)",
                        choices=("minres", "fgmres", "gmres"))
+    preconditioner: str = _f("diagonal", "fieldsplit block preconditioner: block-diagonal (SPD, for minres) or "
+                             "block upper-triangular (Schur 'upper', for fgmres/gmres)",
+                             choices=("diagonal", "triangular"))
     petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value; the "
                              "fieldsplit blocks are fieldsplit_u_ and fieldsplit_p_)")
 

@@ -134,11 +134,17 @@ def _facets(lumen: cmesh.SubDomain, tag: int) -> np.ndarray:
     return lumen.facet_tags.find(tag)
 
 
-def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int):
+def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int, symmetric: bool = True):
     r"""Blocked bilinear and linear forms of Eq 1 with Eq 7 (see module docstring).
 
-    a((u, p), (v, q)) = \int 2 mu eps(u):eps(v) dx - \int p div v dx - \int q div u dx
+    a((u, p), (v, q)) = \int 2 mu eps(u):eps(v) dx - \int p div v dx - s \int q div u dx
     L((v, q))         = -\int_{Gamma_in} dP n.v ds
+
+    ``symmetric`` (s = 1): the symmetric saddle-point matrix [[A, -B^T], [-B, 0]]
+    that MINRES needs.  Otherwise s = -1: [[A, -B^T], [B, 0]], the same
+    solution (the second row is div u = 0 either way) but a positive definite
+    Schur complement S = B A^-1 B^T, so the block-triangular preconditioner
+    can use +(1/mu) M_p with a Chebyshev-Jacobi approximation (GMRES/FGMRES).
     """
     msh = V.mesh
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
@@ -152,7 +158,7 @@ def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int)
     # 2 mu eps(u):eps(v) dx          - p div v dx
     # - q div u dx                     0
     a = [[2 * mu_c * ufl.inner(eps(u), eps(v)) * ufl.dx, -ufl.inner(p, ufl.div(v)) * ufl.dx],
-         [-ufl.inner(ufl.div(u), q) * ufl.dx, None]]
+         [(-1.0 if symmetric else 1.0) * ufl.inner(ufl.div(u), q) * ufl.dx, None]]
     # (sigma n).v = (n.sigma.n)(n.v) on the openings; n.sigma.n = -dP on Gamma_in, 0 on Gamma_out
     L = [-dP * ufl.inner(n, v) * ds(inlet), ufl.ZeroBaseForm((q,))]
     # block-diagonal preconditioner: A_uu and the viscosity-scaled pressure mass (1/mu) M_p
@@ -162,7 +168,19 @@ def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int)
 
 def dirichlet_bcs(V, lumen: cmesh.SubDomain, openings: tuple[int, ...]) -> list[fem.DirichletBC]:
     """No slip on WALL; u_t = 0 (u_x = u_y = 0) on every opening (planes normal to z)."""
-    fdim = lumen.mesh.topology.dim - 1
+    msh = lumen.mesh
+    fdim = msh.topology.dim - 1
+    extent = np.ptp(msh.geometry.x, axis=0).max() if len(msh.geometry.x) else 0.0
+    extent = msh.comm.allreduce(float(extent), op=MPI.MAX)
+    for t in openings:
+        f = _facets(lumen, t)
+        z = msh.geometry.x[dmesh.entities_to_geometry(msh, fdim, f).ravel(), 2] if len(f) else np.zeros(0)
+        lo = msh.comm.allreduce(float(z.min()) if len(z) else math.inf, op=MPI.MIN)
+        hi = msh.comm.allreduce(float(z.max()) if len(z) else -math.inf, op=MPI.MAX)
+        if hi - lo > 1e-9 * extent:
+            raise ValueError(f"opening {tags.facet_name(t)} is not a plane normal to z (z from {lo:.6g} to "
+                             f"{hi:.6g}); Eq 7's u_t = 0 is imposed as u_x = u_y = 0, which needs the cut "
+                             "planes normal to z (capillary's geometry stage normalises them)")
     wall = _facets(lumen, tags.WALL)
     zero = np.zeros(3, dtype=PETSc.ScalarType)
     bcs = [fem.dirichletbc(zero, fem.locate_dofs_topological(V, fdim, wall), V)]
@@ -228,7 +246,9 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     Q = fem.functionspace(msh, ("Lagrange", 1))
     ds = ufl.Measure("ds", domain=msh, subdomain_data=lumen.facet_tags)
     dP_c = fem.Constant(msh, PETSc.ScalarType(dP))
-    a_ufl, L_ufl, a_pp_ufl = stokes_forms(V, Q, mu, dP_c, ds, inlet)
+    block = settings.solver == "fieldsplit"
+    triangular = block and settings.preconditioner == "triangular"
+    a_ufl, L_ufl, a_pp_ufl = stokes_forms(V, Q, mu, dP_c, ds, inlet, symmetric=not triangular)
     a, L = fem.form(a_ufl), fem.form(L_ufl)
     bcs = dirichlet_bcs(V, lumen, openings)
     u, p = fem.Function(V, name="u"), fem.Function(Q, name="p")
@@ -239,19 +259,19 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     ksp.setOptionsPrefix(prefix)
     keep = []  # PETSc objects that must outlive the solve
 
-    if settings.solver == "fieldsplit":
-        options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type)
+    if block:
+        options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type,
+                                                    settings.preconditioner)
         options.update(settings.petsc_options)
         A = fpetsc.assemble_matrix(a, bcs=bcs, kind="nest")
         A.assemble()
+        # (1/mu) M_p: spectrally equivalent to the Schur complement B A^-1 B^T (SPD in both variants:
+        # MINRES's block-diagonal preconditioner must be SPD; with s = -1 the Schur complement is +B A^-1 B^T)
         Mp = fpetsc.assemble_matrix(fem.form(a_pp_ufl), bcs=[])
         Mp.assemble()
-        if str(options.get("pc_fieldsplit_type")) == "schur":
-            # the Schur complement -B A^-1 B^T is negative definite: precondition it with -(1/mu) M_p
-            Mp.scale(-1.0)
+        Mp.setOption(PETSc.Mat.Option.SPD, True)
         A00 = A.getNestSubMatrix(0, 0)
         A00.setOption(PETSc.Mat.Option.SPD, True)
-        Mp.setOption(PETSc.Mat.Option.SPD, str(options.get("pc_fieldsplit_type")) != "schur")
         nsp, held = rigid_body_modes(V)
         A00.setNearNullSpace(nsp)
         keep += [nsp, held]
@@ -295,32 +315,47 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         ksp.setFromOptions()
         solvers.attach_monitor(ksp, "stokes")
         ksp.setUp()
-        sub_types = {"pc": ksp.getPC().getType()}
+        sub_types = {"pc": ksp.getPC().getType(),
+                     "factor": ksp.getPC().getFactorSolverType()}
         keep += [A, b, x]
     setup_time = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
 
     t1 = time.perf_counter()
-    ksp.solve(b, x)
-    solve_time = comm.allreduce(time.perf_counter() - t1, op=MPI.MAX)
-    reason = solvers.ksp_reason_name(ksp.getConvergedReason())
     try:
+        ksp.solve(b, x)
+        solve_time = comm.allreduce(time.perf_counter() - t1, op=MPI.MAX)
+        reason = solvers.ksp_reason_name(ksp.getConvergedReason())
+        unused = solvers.unused_options(prefix, options)
         its = solvers.check_converged(ksp, f"Stokes ({settings.solver})")
+        # true relative residual |b - K x| / |b| of the assembled system (one extra mat-vec)
+        r = b.duplicate()
+        A.mult(x, r)
+        r.aypx(-1.0, b)
+        true_res = r.norm() / b.norm()
+        r.destroy()
     finally:
         solvers.clear_options(prefix, options)
-    if settings.solver != "fieldsplit":
-        nu = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
-        u.x.array[:nu] = x.array_r[:nu]
-        p.x.array[: x.getLocalSize() - nu] = x.array_r[nu:]
-    u.x.scatter_forward()
-    p.x.scatter_forward()
+        if block:
+            u.x.scatter_forward()
+            p.x.scatter_forward()
+        else:
+            nu = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+            u.x.array[:nu] = x.array_r[:nu]
+            p.x.array[: x.getLocalSize() - nu] = x.array_r[nu:]
+            u.x.scatter_forward()
+            p.x.scatter_forward()
+        ksp.destroy()
+        for obj in keep:
+            if hasattr(obj, "destroy"):
+                obj.destroy()
+    if unused:
+        _log.warning("Stokes: PETSc options not used (misspelt or not applicable): %s", ", ".join(unused))
     ndofs = V.dofmap.index_map.size_global * 3 + Q.dofmap.index_map.size_global
-    info = {"dofs": ndofs, "cells": cmesh.num_cells(msh), "ranks": comm.size, "sub_pc": sub_types}
-    ksp.destroy()
-    for obj in keep:
-        if hasattr(obj, "destroy"):
-            obj.destroy()
-    _log.info("Stokes (%s): %d dofs, %s in %d iterations, setup %.2f s, solve %.2f s",
-              settings.solver, ndofs, reason, its, setup_time, solve_time)
+    info = {"dofs": ndofs, "cells": cmesh.num_cells(msh), "ranks": comm.size, "sub_pc": sub_types,
+            "true_residual": true_res, "unused_options": unused, "preconditioner":
+            settings.preconditioner if block else "lu"}
+    _log.info("Stokes (%s): %d dofs, %s in %d iterations (true residual %.1e), setup %.2f s, solve %.2f s",
+              settings.solver, ndofs, reason, its, true_res, setup_time, solve_time)
     sol = StokesSolution(u, p, float(dP), float(mu), lumen, inlet, openings, its, solve_time, setup_time,
                          reason, settings.solver, info)
     q = flow_rates(sol)

@@ -85,22 +85,26 @@ def attach_monitor(ksp: PETSc.KSP, what: str) -> None:
 # what the options asked for.
 
 #: velocity block: smoothed-aggregation AMG (block size 3, rigid-body
-#: near-nullspace set by the caller) with Chebyshev/Jacobi smoothing.  Every
-#: component is a fixed symmetric positive linear operator, as MINRES needs.
+#: near-nullspace set by the caller), one V-cycle per application.  Tuned on
+#: the branched villus (1.8e4 lumen cells, 1.0e5 dofs, MINRES rtol 1e-8,
+#: see docs/flow.md): PETSc's default smoother (2 Chebyshev-Jacobi steps)
+#: with threshold 0.02 took 169 iterations / 22.9 s; threshold 0.05: 156;
+#: 3 Chebyshev steps: 145 / 17.5 s; one local symmetric SOR sweep (SSOR) as
+#: smoother, threshold 0.05: 141 iterations / 11.7 s, the fastest; Chebyshev
+#: accelerated SSOR: 110 iterations but 17.5 s; exact LU velocity block: 87.
+#: Every component is a fixed symmetric positive linear operator (SSOR pre-
+#: and post-smoothing are adjoint), as MINRES needs.
 STOKES_VELOCITY_GAMG: dict[str, object] = {
     "ksp_type": "preonly",
     "pc_type": "gamg",
     "pc_gamg_type": "agg",
     "pc_gamg_agg_nsmooths": 1,
-    "pc_gamg_threshold": 0.02,
-    "pc_gamg_square_graph": 1,
+    "pc_gamg_threshold": 0.05,
+    "pc_gamg_aggressive_coarsening": 1,
     "pc_gamg_coarse_eq_limit": 1000,
-    "pc_gamg_reuse_interpolation": 1,
-    "mg_levels_ksp_type": "chebyshev",
-    "mg_levels_ksp_max_it": 2,
-    "mg_levels_pc_type": "jacobi",
-    "mg_levels_ksp_chebyshev_esteig_noisy": 1,
-    "mg_levels_ksp_chebyshev_esteig_steps": 20,
+    "mg_levels_ksp_type": "richardson",
+    "mg_levels_ksp_max_it": 1,
+    "mg_levels_pc_type": "sor",
     "mg_coarse_ksp_type": "preonly",
     "mg_coarse_pc_type": "lu",
     "mg_coarse_pc_factor_mat_solver_type": "mumps",
@@ -119,13 +123,29 @@ STOKES_PRESSURE_MASS: dict[str, object] = {
 }
 
 
-def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres") -> dict[str, object]:
-    """MINRES + additive fieldsplit: GAMG on u, (1/mu) M_p on p.
+def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres",
+                              preconditioner: str = "diagonal") -> dict[str, object]:
+    """Krylov method + fieldsplit block preconditioner: GAMG on u, (1/mu) M_p on p.
+
+    ``diagonal``: the additive (block-diagonal) preconditioner diag(A, (1/mu) M_p),
+    symmetric positive definite, for MINRES on the symmetric saddle-point matrix.
+    ``triangular``: the block upper-triangular preconditioner
+    [[A, B^T], [0, S~]], S~ = (1/mu) M_p (PETSc ``schur`` with ``fact_type upper``
+    and ``schur_precondition a11``, the a11 block of the preconditioning matrix
+    being (1/mu) M_p); not symmetric, so the outer method is (F)GMRES.  Its
+    preconditioned operator has the eigenvalue 1 (velocity) and the spectrum of
+    S~^-1 S (pressure), one cluster instead of MINRES's two intervals on
+    either side of zero, hence about half the iterations for the same blocks.
 
     Keys are relative to the KSP's prefix.  With an inner Krylov solve that is
     not a fixed linear operator (e.g. ``fieldsplit_p_ksp_type = cg``) the outer
     ``ksp_type`` must be ``fgmres``.
     """
+    if preconditioner not in ("diagonal", "triangular"):
+        raise ValueError(f"Stokes preconditioner must be 'diagonal' or 'triangular', got {preconditioner!r}")
+    if preconditioner == "triangular" and ksp_type == "minres":
+        raise ValueError("MINRES needs a symmetric positive definite preconditioner: use "
+                         "preconditioner = 'diagonal' with minres, or ksp_type = 'fgmres'/'gmres'")
     opts: dict[str, object] = {
         "ksp_type": ksp_type,
         "ksp_rtol": rtol,
@@ -133,10 +153,22 @@ def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres"
         "ksp_max_it": max_it,
         "ksp_norm_type": "preconditioned" if ksp_type == "minres" else "unpreconditioned",
         "pc_type": "fieldsplit",
-        "pc_fieldsplit_type": "additive",
     }
+    if ksp_type != "minres":
+        opts.update({"ksp_pc_side": "right", "ksp_gmres_restart": 200})
+    if preconditioner == "diagonal":
+        opts["pc_fieldsplit_type"] = "additive"
+        pressure = {f"fieldsplit_p_{k}": v for k, v in STOKES_PRESSURE_MASS.items()}
+    else:
+        opts.update({"pc_fieldsplit_type": "schur", "pc_fieldsplit_schur_fact_type": "upper",
+                     "pc_fieldsplit_schur_precondition": "a11"})
+        # the Schur block's KSP has the (matrix-free) S as operator: apply the
+        # Chebyshev-Jacobi iteration to (1/mu) M_p through PCKSP, whose inner KSP
+        # works on the preconditioning matrix (1/mu) M_p only
+        pressure = {"fieldsplit_p_ksp_type": "preonly", "fieldsplit_p_pc_type": "ksp"}
+        pressure.update({f"fieldsplit_p_ksp_{k}": v for k, v in STOKES_PRESSURE_MASS.items()})
     opts.update({f"fieldsplit_u_{k}": v for k, v in STOKES_VELOCITY_GAMG.items()})
-    opts.update({f"fieldsplit_p_{k}": v for k, v in STOKES_PRESSURE_MASS.items()})
+    opts.update(pressure)
     return opts
 
 
@@ -171,6 +203,13 @@ def set_options(prefix: str, options: dict) -> None:
         if isinstance(v, bool):
             v = "true" if v else "false"
         db.setValue(f"{prefix}{k}", v)
+
+
+def unused_options(prefix: str, options: dict) -> list[str]:
+    """The keys of ``options`` that PETSc never queried (misspelt, renamed in
+    this PETSc version, or not applicable to the chosen method)."""
+    db = PETSc.Options()
+    return [str(k) for k in options if not db.used(f"{prefix}{str(k).lstrip('-')}")]
 
 
 def clear_options(prefix: str, options: dict) -> None:
