@@ -152,6 +152,11 @@ class FlowSettings:
     petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value; the "
                              "fieldsplit blocks are fieldsplit_u_ and fieldsplit_p_)")
 
+    def __post_init__(self):
+        if self.solver == "fieldsplit" and self.preconditioner == "triangular" and self.ksp_type == "minres":
+            raise ConfigError("flow.preconditioner = 'triangular' is not symmetric: MINRES needs the SPD "
+                              "'diagonal' one; use flow.ksp_type = 'fgmres' (or 'gmres') with it")
+
 
 @dataclass(frozen=True)
 class TransportSettings:

@@ -19,7 +19,8 @@ MU, DP = 1.0e-3, 2.0
 def _lumen(comm, shared_tmp):
     path = shared_tmp / "ckpt_straight.msh"
     if comm.rank == 0 and not path.exists():
-        villi.generate_msh("straight", path, size=5.0, wall_size=2.0, wall_distance=6.0)
+        villi.generate_msh("straight", path, params=villi.StraightParams(length=30.0), size=5.0, wall_size=2.0,
+                           wall_distance=6.0)
     comm.barrier()
     return cmesh.extract(cmesh.load_msh(path, comm), tags.LUMEN)
 

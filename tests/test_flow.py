@@ -1,13 +1,16 @@
 """Stokes (Eq 1, 7) on the straight villus against Poiseuille, and the exact
 properties of the discrete problem (linearity, inlet/outlet reversibility,
-k^3 scaling, mass balance, rank independence, solver agreement).
+k^3 scaling, mass balance of the branched villus, rank independence, solver
+agreement, converged-reason checks).
 
-The mesh is coarse (wall size 1.5 um on R0 = 5 um): the polygonal cross-
-section of N ~ 2 pi R0 / h ~ 21 facets has a relative area deficit of about
-(2 pi / N)^2 / 6 ~ 1.5 %, i.e. R (~ A^-2) about 3 % too high, u_max (~ R0^2)
-and the WSS (~ R0) about 1.5 % and 0.75 % low.  The tolerances below are
-those a priori bounds rounded up (5 %, 3 %, 3 %); the refinement study down to
-< 0.5 % is benchmarks/bench_flow.py --poiseuille.
+The mesh is coarse (wall size 1.5 um capped at 2 pi R0 / 30 ~ 1.05 um by the
+curvature sizing, R0 = 5 um) and short (L = 30 um: the exact Poiseuille
+solution does not depend on L): the polygonal cross-section of N ~ 30 facets
+has a relative area deficit of about (2 pi / N)^2 / 6 ~ 0.7 %, i.e. R
+(~ A^-2) about 1.5 % too high, u_max (~ R0^2) and the WSS (~ R0) about 0.7 %
+and 0.4 % low.  The tolerances below are those a priori bounds rounded up
+(3 %, 2 %, 2 %); the refinement study down to < 0.5 % is
+``benchmarks/bench_flow.py poiseuille``.
 """
 
 import math
@@ -24,13 +27,14 @@ from capillary.solvers import SolverError
 
 MU = 1.0e-3      # Pa s
 DP = 1.0         # Pa
-R0, L = 5.0, 100.0
+R0, L = 5.0, 30.0
 SIZE = dict(size=4.0, wall_size=1.5, wall_distance=6.0)
 
 
-def _msh(comm, path, **kw):
+def _msh(comm, path, kind="straight", **kw):
     if comm.rank == 0 and not path.exists():
-        villi.generate_msh("straight", path, **SIZE, **kw)
+        params = villi.StraightParams(radius=R0, length=L) if kind == "straight" else None
+        villi.generate_msh(kind, path, params=params, **{**SIZE, **kw})
     comm.barrier()
     return path
 
@@ -49,21 +53,21 @@ def sol(lumen):
 def test_poiseuille_resistance(sol):
     R = flow.resistance(sol)
     R_exact = flow.poiseuille_resistance(MU, L, R0)
-    assert R == pytest.approx(R_exact, rel=0.05)
+    assert R == pytest.approx(R_exact, rel=0.03)
     assert R > R_exact  # the faceted tube is narrower than the circle
 
 
 def test_poiseuille_u_max(sol):
-    assert flow.u_max(sol) == pytest.approx(flow.poiseuille_u_max(DP, MU, L, R0), rel=0.03)
+    assert flow.u_max(sol) == pytest.approx(flow.poiseuille_u_max(DP, MU, L, R0), rel=0.02)
 
 
 def test_wall_shear_stress_poiseuille(sol):
     # exact: tau_w = dP R0 / (2 L) uniformly on the wall
     field, stats = flow.wall_shear_stress(sol)
     exact = DP * R0 / (2 * L)
-    assert stats["mean"] == pytest.approx(exact, rel=0.03)
+    assert stats["mean"] == pytest.approx(exact, rel=0.02)
     assert stats["p5"] <= stats["p50"] <= stats["p95"]
-    assert stats["p50"] == pytest.approx(exact, rel=0.03)
+    assert stats["p50"] == pytest.approx(exact, rel=0.02)
     assert stats["area"] == pytest.approx(2 * math.pi * R0 * L, rel=0.02)
     n = field.function_space.dofmap.index_map.size_local
     assert field.x.array[:n].min() >= 0.0
@@ -103,10 +107,42 @@ def test_inlet_outlet_swap(lumen, sol):
 
 
 def test_uniform_expansion_k3(comm, shared_tmp, sol):
-    """A uniform 10 % expansion at fixed dP: Q x 1.1^3 = +33.1 %."""
-    vm = cmesh.load_msh(_msh(comm, shared_tmp / "flow_straight_x1.1.msh", scale=1.1), comm)
+    """A uniform 10 % expansion at fixed dP: Q x 1.1^3 = +33.1 % (exact for the discrete problem too)."""
+    vm = cmesh.load_msh(_msh(comm, shared_tmp / "flow_straight.msh"), comm)
+    vm.mesh.geometry.x[:] *= 1.1
     big = flow.solve_stokes(cmesh.extract(vm, tags.LUMEN), DP, MU, FlowSettings())
-    assert flow.inflow(big) / flow.inflow(sol) == pytest.approx(1.331, rel=1e-5)
+    assert flow.inflow(big) / flow.inflow(sol) == pytest.approx(1.331, rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def branched(comm, shared_tmp):
+    vm = cmesh.load_msh(_msh(comm, shared_tmp / "flow_branched.msh", kind="branched", size=5.0,
+                             wall_size=2.0, curvature=12), comm)
+    return cmesh.extract(vm, tags.LUMEN)
+
+
+def test_branched_balance(branched):
+    """The two outlet flows of the branched villus sum to the inlet flow to solver tolerance."""
+    sol = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_rtol=1e-10))
+    q = flow.flow_rates(sol)
+    assert set(q) == {"INLET", "OUTLET_1", "OUTLET_2"}
+    Q = flow.inflow(sol)
+    assert Q > 0 and q["OUTLET_1"] > 0 and q["OUTLET_2"] > 0
+    assert abs(q["OUTLET_1"] + q["OUTLET_2"] - Q) / Q < 1e-8
+    # the default villus is mirror-symmetric: equal daughters up to the (unsymmetric) mesh
+    assert q["OUTLET_1"] / q["OUTLET_2"] == pytest.approx(1.0, rel=0.02)
+    assert sol.info["unused_options"] == []  # every default PETSc option is recognised
+
+
+def test_triangular_preconditioner(branched):
+    """Block upper-triangular (Schur) preconditioner + FGMRES gives the same R as MUMPS."""
+    direct = flow.solve_stokes(branched, DP, MU, FlowSettings(solver="mumps"))
+    tri = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_type="fgmres", preconditioner="triangular"))
+    assert tri.info["sub_pc"] == {"u": "gamg", "p": "ksp"}
+    assert tri.info["true_residual"] < 1e-7
+    assert flow.resistance(tri) == pytest.approx(flow.resistance(direct), rel=1e-6)
+    with pytest.raises(ValueError, match="MINRES"):
+        FlowSettings(ksp_type="minres", preconditioner="triangular")
 
 
 def test_fieldsplit_matches_mumps(lumen, sol):
@@ -115,6 +151,7 @@ def test_fieldsplit_matches_mumps(lumen, sol):
     assert flow.resistance(direct) == pytest.approx(flow.resistance(sol), rel=1e-6)
     assert flow.u_max(direct) == pytest.approx(flow.u_max(sol), rel=1e-5)
     assert sol.info["sub_pc"] == {"u": "gamg", "p": "jacobi"}
+    assert direct.info["sub_pc"] == {"pc": "lu", "factor": "mumps"}
 
 
 def test_non_convergence_raises(lumen):
