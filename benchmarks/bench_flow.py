@@ -2,9 +2,9 @@
 
 Studies, each printing a table (run from the worktree root, under the CPU lock)::
 
-    python benchmarks/bench_flow.py table --kind branched --levels 2.0,1.5,1.1 --ranks 1,2
+    python benchmarks/bench_flow.py table --kind branched --levels 1.4,1.0,0.7 --ranks 1,2
     python benchmarks/bench_flow.py table --kind branched --levels 0.55 --ranks 2 --solvers fieldsplit
-    python benchmarks/bench_flow.py poiseuille --levels 1.2,0.85,0.6,0.42 --ranks 2
+    python benchmarks/bench_flow.py poiseuille --levels 1.0,0.7,0.5 --ranks 2 --solvers fieldsplit
 
 ``table``: for every mesh level (wall element size h, um; the bulk size is
 ``--bulk`` times it) and every rank count, one fresh ``mpirun -n k`` process per
@@ -15,8 +15,10 @@ speed-up from the smallest rank count; then the iteration growth per halving
 of h, g = (its_i / its_{i-1})^(log 2 / log(h_{i-1} / h_i)).  MUMPS is skipped
 above ``--mumps-max-dofs``.  ``--gen-only`` just generates the meshes.
 
+Curvature sizing is off (the wall size alone sets the level).
+
 ``poiseuille``: R against 8 mu L / (pi R0^4) on the straight villus (length
-``--length``, default 30 um: the exact solution does not depend on L, a short
+``--length``, default 20 um: the exact solution does not depend on L, a short
 tube makes fine levels affordable; mesh curvature sizing off so that h is the
 wall size) under refinement, observed order p = log(e_i/e_{i+1}) /
 log(h_i/h_{i+1}), and fieldsplit iterations per level.
@@ -56,7 +58,8 @@ def ensure_mesh(cache: Path, kind: str, h: float, bulk: float, length: float | N
     if not path.exists():
         t0 = time.perf_counter()
         if length is None:
-            villi.generate_msh(kind, path, size=bulk * h, wall_size=h, wall_distance=6.0)
+            # curvature sizing off: the wall size h alone sets the refinement level
+            villi.generate_msh(kind, path, size=bulk * h, wall_size=h, wall_distance=6.0, curvature=0)
         else:
             villi.generate_msh(kind, path, params=villi.StraightParams(length=length), size=bulk * h,
                                wall_size=h, wall_distance=6.0, curvature=0)
@@ -251,9 +254,9 @@ def main(argv=None) -> None:
     for name in ("table", "poiseuille"):
         p = sub.add_parser(name)
         p.add_argument("--kind", default="branched")
-        p.add_argument("--levels", type=floats, default=[2.0, 1.5, 1.1])
+        p.add_argument("--levels", type=floats, default=[1.4, 1.0, 0.7])
         p.add_argument("--bulk", type=float, default=2.67, help="bulk size / wall size")
-        p.add_argument("--length", type=float, default=30.0, help="tube length of the poiseuille study (um)")
+        p.add_argument("--length", type=float, default=20.0, help="tube length of the poiseuille study (um)")
         p.add_argument("--ranks", type=ints, default=[1, 2])
         p.add_argument("--solvers", type=lambda s: s.split(","), default=["fieldsplit", "mumps"])
         p.add_argument("--ksp-type", default="minres")
