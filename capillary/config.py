@@ -149,6 +149,9 @@ class FlowSettings:
     preconditioner: str = _f("diagonal", "fieldsplit block preconditioner: block-diagonal (SPD, for minres) or "
                              "block upper-triangular (Schur 'upper', for fgmres/gmres)",
                              choices=("diagonal", "triangular"))
+    velocity_operator: str = _f("strain", "operator the velocity-block AMG is built on: the Stokes block "
+                                "2 mu eps(u):eps(v) itself, or the vector Laplacian mu grad(u):grad(v) "
+                                "(decoupled components, 1/3 of the non-zeros)", choices=("strain", "laplacian"))
     petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value; the "
                              "fieldsplit blocks are fieldsplit_u_ and fieldsplit_p_)")
 

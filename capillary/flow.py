@@ -42,13 +42,23 @@ Stokes is linear: (u, p) for dP is dP/dP_0 times the solution for dP_0, so
 one solve serves every dP (:meth:`StokesSolution.scaled`) and R = dP/Q is
 independent of dP.
 
-Solvers (``FlowSettings.solver``)
-    ``fieldsplit`` MINRES with an additive (block-diagonal) fieldsplit
-    preconditioner diag(A_uu, (1/mu) M_p): smoothed-aggregation GAMG (block
-    size 3, rigid-body-mode near-nullspace) on the velocity block and
-    Chebyshev-Jacobi on the viscosity-scaled pressure mass matrix, which is
-    spectrally equivalent to the Schur complement B A^-1 B^T.  Nest matrices.
-    ``mumps``  direct LU (MUMPS) of the monolithic matrix, for comparison.
+Solvers (``FlowSettings.solver``, ``.preconditioner``, ``.ksp_type``)
+    ``fieldsplit`` + ``diagonal`` (default): MINRES with the additive
+    (block-diagonal) fieldsplit preconditioner diag(A_uu, (1/mu) M_p):
+    smoothed-aggregation GAMG (block size 3, rigid-body-mode near-nullspace,
+    threshold 0.05, one SSOR sweep as smoother, MUMPS on the coarsest level)
+    on the velocity block and 3 Chebyshev-Jacobi steps on the viscosity-scaled
+    pressure mass matrix, which is spectrally equivalent to the Schur
+    complement B A^-1 B^T.  Nest matrices.  ``fieldsplit`` + ``triangular``:
+    (F)GMRES with the block upper-triangular (Schur ``upper``)
+    preconditioner, the same blocks; the matrix is then assembled with
+    +q div u (see :func:`stokes_forms`).  ``mumps``: direct LU of the
+    monolithic matrix, for comparison.  Extra PETSc options pass through
+    ``FlowSettings.petsc_options``; after every solve the converged reason is
+    checked (:class:`capillary.solvers.SolverError` names it and the
+    iterations), the sub-PC types are verified after set-up, options PETSc
+    never read are reported (``info["unused_options"]``) and the true relative
+    residual |b - K x| / |b| is recorded (``info["true_residual"]``).
 """
 
 from __future__ import annotations
@@ -192,21 +202,25 @@ def dirichlet_bcs(V, lumen: cmesh.SubDomain, openings: tuple[int, ...]) -> list[
     return bcs
 
 
-def rigid_body_modes(V) -> tuple[PETSc.NullSpace, list]:
-    """Near-nullspace of 2 mu eps(u):eps(v): 3 translations + 3 rotations (orthonormal)."""
+def rigid_body_modes(V, rotations: bool = True) -> tuple[PETSc.NullSpace, list]:
+    """Near-nullspace of 2 mu eps(u):eps(v): 3 translations + 3 rotations (orthonormal).
+
+    ``rotations=False``: the 3 translations only (the near-nullspace of the
+    vector Laplacian, whose components are decoupled)."""
     index_map, bs = V.dofmap.index_map, V.dofmap.index_map_bs
     n_local = index_map.size_local
-    basis = [la.vector(index_map, bs=bs, dtype=PETSc.ScalarType) for _ in range(6)]
+    basis = [la.vector(index_map, bs=bs, dtype=PETSc.ScalarType) for _ in range(6 if rotations else 3)]
     b = [v.array for v in basis]
     x = V.tabulate_dof_coordinates()
     centre = V.mesh.comm.allreduce(x[:n_local].sum(axis=0), op=MPI.SUM) / index_map.size_global
     x = x - centre
     for i in range(3):
         b[i][i::3] = 1.0
-    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
-    b[3][0::3], b[3][1::3] = -x1, x0
-    b[4][0::3], b[4][2::3] = x2, -x0
-    b[5][2::3], b[5][1::3] = x1, -x2
+    if rotations:
+        x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+        b[3][0::3], b[3][1::3] = -x1, x0
+        b[4][0::3], b[4][2::3] = x2, -x0
+        b[5][2::3], b[5][1::3] = x1, -x2
     la.orthonormalize(basis)
     vecs = [PETSc.Vec().createWithArray(v[: bs * n_local], bsize=bs, comm=V.mesh.comm) for v in b]
     return PETSc.NullSpace().create(vectors=vecs), (basis, vecs)
@@ -272,10 +286,22 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         Mp.setOption(PETSc.Mat.Option.SPD, True)
         A00 = A.getNestSubMatrix(0, 0)
         A00.setOption(PETSc.Mat.Option.SPD, True)
-        nsp, held = rigid_body_modes(V)
-        A00.setNearNullSpace(nsp)
+        laplacian = settings.velocity_operator == "laplacian"
+        if laplacian:
+            # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
+            # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros
+            w, z = ufl.TrialFunction(V), ufl.TestFunction(V)
+            mu_c = fem.Constant(msh, PETSc.ScalarType(mu))
+            P00 = fpetsc.assemble_matrix(fem.form(mu_c * ufl.inner(ufl.grad(w), ufl.grad(z)) * ufl.dx), bcs=bcs)
+            P00.assemble()
+            P00.setOption(PETSc.Mat.Option.SPD, True)
+            keep.append(P00)
+        else:
+            P00 = A00
+        nsp, held = rigid_body_modes(V, rotations=not laplacian)
+        P00.setNearNullSpace(nsp)
         keep += [nsp, held]
-        P = PETSc.Mat().createNest([[A00, None], [None, Mp]])
+        P = PETSc.Mat().createNest([[P00, None], [None, Mp]])
         P.assemble()
         b = fpetsc.assemble_vector(L, kind="nest")
         fpetsc.apply_lifting(b, a, bcs=fem.bcs_by_block(fem.extract_function_spaces(a, 1), bcs))

@@ -152,6 +152,9 @@ def test_fieldsplit_matches_mumps(lumen, sol):
     assert flow.u_max(direct) == pytest.approx(flow.u_max(sol), rel=1e-5)
     assert sol.info["sub_pc"] == {"u": "gamg", "p": "jacobi"}
     assert direct.info["sub_pc"] == {"pc": "lu", "factor": "mumps"}
+    # AMG built on the vector Laplacian instead of the strain operator: same discrete solution
+    lap = flow.solve_stokes(lumen, DP, MU, FlowSettings(velocity_operator="laplacian"))
+    assert flow.resistance(lap) == pytest.approx(flow.resistance(direct), rel=1e-6)
 
 
 def test_non_convergence_raises(lumen):
