@@ -223,7 +223,7 @@ def rigid_body_modes(V, rotations: bool = True) -> tuple[PETSc.NullSpace, list]:
         b[5][2::3], b[5][1::3] = x1, -x2
     la.orthonormalize(basis)
     vecs = [PETSc.Vec().createWithArray(v[: bs * n_local], bsize=bs, comm=V.mesh.comm) for v in b]
-    return PETSc.NullSpace().create(vectors=vecs), (basis, vecs)
+    return PETSc.NullSpace().create(vectors=vecs, comm=V.mesh.comm), (basis, vecs)
 
 
 # ------------------------------------------------------------------ solve
@@ -301,14 +301,14 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         nsp, held = rigid_body_modes(V, rotations=not laplacian)
         P00.setNearNullSpace(nsp)
         keep += [nsp, held]
-        P = PETSc.Mat().createNest([[P00, None], [None, Mp]])
+        P = PETSc.Mat().createNest([[P00, None], [None, Mp]], comm=comm)  # comm: petsc4py defaults to WORLD
         P.assemble()
         b = fpetsc.assemble_vector(L, kind="nest")
         fpetsc.apply_lifting(b, a, bcs=fem.bcs_by_block(fem.extract_function_spaces(a, 1), bcs))
         for b_sub in b.getNestSubVecs():
             b_sub.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         fpetsc.set_bc(b, fem.bcs_by_block(fem.extract_function_spaces(L), bcs))
-        x = PETSc.Vec().createNest([la.petsc.create_vector_wrap(u.x), la.petsc.create_vector_wrap(p.x)])
+        x = PETSc.Vec().createNest([la.petsc.create_vector_wrap(u.x), la.petsc.create_vector_wrap(p.x)], comm=comm)
         ksp.setOperators(A, P)
         solvers.set_options(prefix, options)
         pc = ksp.getPC()
