@@ -3,7 +3,7 @@
 Studies, each printing a table (run from the worktree root, under the CPU lock)::
 
     python benchmarks/bench_flow.py table --kind branched --levels 1.4,1.0,0.7 --ranks 1,2
-    python benchmarks/bench_flow.py table --kind branched --levels 0.7 --refine 1 --ranks 2 --solvers fieldsplit
+    python benchmarks/bench_flow.py table --kind branched --levels 0.37 --ranks 2 --solvers fieldsplit   # ~1e6 tets
     python benchmarks/bench_flow.py poiseuille --levels 1.0,0.7,0.5 --ranks 2 --solvers fieldsplit
 
 ``table``: for every mesh level (wall element size h, um; the bulk size is
@@ -72,22 +72,6 @@ def _rss_now_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def refine(vm):
-    """Uniform refinement (every tetrahedron into 8) of the villus mesh with its cell and
-    facet tags: the ~1e6-tet case without a long Gmsh run (the curved surfaces stay
-    as faceted as on the coarse mesh)."""
-    from dolfinx import mesh as dmesh
-    from capillary import mesh as cmesh
-    msh = vm.mesh
-    msh.topology.create_entities(1)
-    new, parent_cell, parent_facet = dmesh.refine(msh, partitioner=cmesh.partitioner(),
-                                                  option=dmesh.RefinementOption.parent_cell_and_facet)
-    new.topology.create_connectivity(2, 3)
-    ct = dmesh.transfer_meshtag(vm.cell_tags, new, parent_cell)
-    ft = dmesh.transfer_meshtag(vm.facet_tags, new, parent_cell, parent_facet)
-    return cmesh.VillusMesh(new, ct, ft)
-
-
 def worker(args) -> None:
     """One solve in this (mpirun) process group; rank 0 prints a JSON row."""
     from mpi4py import MPI
@@ -99,8 +83,6 @@ def worker(args) -> None:
     comm = MPI.COMM_WORLD
     t0 = time.perf_counter()
     vm = cmesh.load_msh(args.mesh, comm)
-    for _ in range(args.refine):
-        vm = refine(vm)
     lumen = cmesh.extract(vm, tags.LUMEN)
     n_villus = cmesh.num_cells(vm.mesh)
     del vm
@@ -109,8 +91,7 @@ def worker(args) -> None:
     opts = json.loads(args.petsc_options) if args.petsc_options else {}
     settings = FlowSettings(solver=args.solver, ksp_rtol=args.rtol, petsc_options=opts,
                             ksp_type=args.ksp_type, preconditioner=args.preconditioner)
-    name = Path(args.mesh).name + (f" (refined x{args.refine})" if args.refine else "")
-    row = {"mesh": name, "solver": args.solver, "ranks": comm.size,
+    row = {"mesh": Path(args.mesh).name, "solver": args.solver, "ranks": comm.size,
            "villus_cells": n_villus, "load_time": load_time}
     try:
         sol = flow.solve_stokes(lumen, 1.0, args.mu, settings)
@@ -130,11 +111,10 @@ def worker(args) -> None:
 
 
 def run_worker(mesh: Path, solver: str, ranks: int, rtol: float, mu: float, petsc_options: str = "",
-               timeout: float = 1800, ksp_type: str = "minres", preconditioner: str = "diagonal",
-               refine: int = 0) -> dict:
+               timeout: float = 1800, ksp_type: str = "minres", preconditioner: str = "diagonal") -> dict:
     cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh),
            "--solver", solver, "--rtol", str(rtol), "--mu", str(mu), "--ksp-type", ksp_type,
-           "--preconditioner", preconditioner, "--refine", str(refine)]
+           "--preconditioner", preconditioner]
     if petsc_options:
         cmd += ["--petsc-options", petsc_options]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -170,7 +150,7 @@ HEADER = ("| mesh                       | solver     | np | villus cells | lumen
 
 def _wargs(args) -> dict:
     return dict(petsc_options=args.petsc_options, ksp_type=args.ksp_type, preconditioner=args.preconditioner,
-                timeout=args.timeout, refine=args.refine)
+                timeout=args.timeout)
 
 
 def table(args) -> None:
@@ -287,7 +267,6 @@ def main(argv=None) -> None:
         p.add_argument("--petsc-options", default="")
         p.add_argument("--timeout", type=float, default=1800)
         p.add_argument("--gen-only", action="store_true")
-        p.add_argument("--refine", type=int, default=0, help="uniform refinements of the loaded mesh")
         p.add_argument("--cache", default="/tmp/capillary-bench-flow")
         p.add_argument("--json", default="")
     w = sub.add_parser("worker")
@@ -298,7 +277,6 @@ def main(argv=None) -> None:
     w.add_argument("--rtol", type=float, default=1e-8)
     w.add_argument("--mu", type=float, default=1e-3)
     w.add_argument("--petsc-options", default="")
-    w.add_argument("--refine", type=int, default=0)
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     {"table": table, "poiseuille": poiseuille, "worker": worker}[args.cmd](args)
