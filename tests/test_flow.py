@@ -193,4 +193,5 @@ def test_resistance_rank_independent(comm, shared_tmp):
     R1 = flow.resistance(flow.solve_stokes(cmesh.extract(cmesh.load_msh(path, self_comm), tags.LUMEN),
                                            DP, MU, FlowSettings(ksp_rtol=1e-10)))
     assert comm.size == 2
+    print(f"\nR on 2 ranks / R on 1 rank - 1 = {R2 / R1 - 1:+.2e}")
     assert abs(R2 / R1 - 1) < 1e-6
