@@ -146,8 +146,19 @@ class FlowSettings:
     ksp_type: str = _f("minres", "outer Krylov method of the fieldsplit solver (fgmres if an inner solve "
                        "is itself a Krylov iteration, e.g. fieldsplit_p_ksp_type = cg)",
                        choices=("minres", "fgmres", "gmres"))
+    preconditioner: str = _f("diagonal", "fieldsplit block preconditioner: block-diagonal (SPD, for minres) or "
+                             "block upper-triangular (Schur 'upper', for fgmres/gmres)",
+                             choices=("diagonal", "triangular"))
+    velocity_operator: str = _f("strain", "operator the velocity-block AMG is built on: the Stokes block "
+                                "2 mu eps(u):eps(v) itself, or the vector Laplacian mu grad(u):grad(v) "
+                                "(decoupled components, 1/3 of the non-zeros)", choices=("strain", "laplacian"))
     petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value; the "
                              "fieldsplit blocks are fieldsplit_u_ and fieldsplit_p_)")
+
+    def __post_init__(self):
+        if self.solver == "fieldsplit" and self.preconditioner == "triangular" and self.ksp_type == "minres":
+            raise ConfigError("flow.preconditioner = 'triangular' is not symmetric: MINRES needs the SPD "
+                              "'diagonal' one; use flow.ksp_type = 'fgmres' (or 'gmres') with it")
 
 
 @dataclass(frozen=True)
