@@ -36,15 +36,22 @@ capillary length 90-185 um, radii 3-7 um, capillary volume 18-34 %)
 Random families: ``seed = 0`` gives the defaults exactly; any other seed
 perturbs every length by a relative normal jitter (``jitter``), adds a smooth
 random lateral displacement of amplitude ``wiggle`` to the centreline control
-points and rotates the capillary about the villus axis; a draw that violates
-a constraint is redrawn (deterministically, from the same stream).
+points and rotates the capillary about the villus axis.  A draw that violates
+a constraint (a parameter check, a tube that would fold on itself, two
+branches closer than ``margin``, the capillary closer than ``margin`` to the
+villous surface) is RESAMPLED, deterministically, from the same stream (draw
+k of seed s uses ``numpy.random.default_rng([s, k])``); after ``max_draws``
+invalid draws :class:`GeometryError` names the seed and the last reason.
+``BuiltVillus.draws`` records how many draws were used.
 
-Every builder returns :class:`BuiltVillus`; :func:`build_model` completes its
-``exact`` dictionary with the exact (CAD, OCC ``getMass``) volume and area of
-every physical group, and the builders provide the centreline length and the
-longest inflow-to-outflow path of their construction (B-spline arc lengths
-above the base plane).  These are the references that the mesh-based
-morphometry (:mod:`capillary.geometry.morphometry`) is verified against.
+Every builder returns :class:`BuiltVillus`; :func:`build_model` tags it.
+The builders know their construction exactly (CAD volume and area of every
+physical group from OCC ``getMass``; centreline and longest
+inflow-to-outflow path as B-spline arc lengths above the base plane).  These
+reference values are for tests and benchmarks ONLY (:func:`exact_values`,
+``BuiltVillus.exact``), to verify the mesh-based morphometry of
+:mod:`capillary.geometry.morphometry`; ``capillary geometry`` never reports
+them.
 """
 
 from __future__ import annotations
@@ -61,6 +68,9 @@ import numpy as np
 
 from capillary.geometry import model as gm
 from capillary.geometry.model import GeometryError, Transform
+from capillary.log import get_logger
+
+_log = get_logger("villi")
 
 
 @dataclass(frozen=True)
@@ -125,6 +135,7 @@ class BuiltVillus:
     centreline: tuple = ()
     transform: Transform = field(default_factory=Transform.identity)
     params: GeneratorParams | None = None
+    draws: int = 1  #: random draws used (seed > 0: resampled until valid, see ``_with_retries``)
 
 
 def build_straight(p: StraightParams, seed: int = 0) -> BuiltVillus:
@@ -167,10 +178,13 @@ class BulbParams(GeneratorParams):
     stalk_height: float = _p(48.0, "height H of the cylindrical part above the base plane")
     cap_height: float = _p(17.0, "height of the semi-ellipsoidal cap on top of the stalk (Rv: hemisphere)")
     margin: float = _p(1.5, "smallest allowed tissue thickness between capillary and villous surface")
-    jitter: float = _p(0.08, "relative s.d. of the random perturbation of every length (seed > 0)", "",
+    jitter: float = _p(0.08, "relative s.d. of the random size of a look-alike (each length also gets its own "
+                       "factor of s.d. jitter/2; seed > 0)", "",
                        "nonnegative")
     wiggle: float = _p(2.0, "amplitude of the random lateral displacement of the centreline (seed > 0)",
                        check="nonnegative")
+    max_draws: int = _p(40, "random draws tried before a seed is rejected (invalid draws are resampled)", "",
+                        "positive_int")
 
     #: length fields that the random family perturbs (subclasses extend)
     _LENGTHS = ("villus_radius", "stalk_height", "cap_height")
@@ -178,6 +192,8 @@ class BulbParams(GeneratorParams):
     def _check_base(self):
         _pos(self, "villus_radius", "stalk_height", "cap_height", "margin")
         _nonneg(self, "jitter", "wiggle")
+        if isinstance(self.max_draws, bool) or not isinstance(self.max_draws, int) or self.max_draws < 1:
+            raise ValueError(f"max_draws must be an integer >= 1, got {self.max_draws!r}")
         if self.jitter >= 0.5:
             raise ValueError(f"jitter must be < 0.5 (a relative s.d.), got {self.jitter!r}")
 
@@ -211,10 +227,10 @@ def _check_loop(p):
 class DilatedLoopParams(BulbParams):
     """Hairpin with a localised dilation at its bend (Image 1's dilated bend)."""
 
-    villus_radius: float = _p(20.0, "radius Rv of the villous bulb (its cylindrical stalk)")
+    villus_radius: float = _p(18.0, "radius Rv of the villous bulb (its cylindrical stalk)")
     stalk_height: float = _p(40.0, "height H of the cylindrical part above the base plane")
-    cap_height: float = _p(20.0, "height of the semi-ellipsoidal cap on top of the stalk (Rv: hemisphere)")
-    radius: float = _p(5.0, "undilated capillary radius R0")
+    cap_height: float = _p(18.0, "height of the semi-ellipsoidal cap on top of the stalk (Rv: hemisphere)")
+    radius: float = _p(5.5, "undilated capillary radius R0")
     leg_spacing: float = _p(18.0, "distance between the centres of inlet and outlet on the base plane")
     leg_height: float = _p(38.0, "height where the legs start to bend over (the bend radius is leg_spacing/2)")
     dilation_radius: float = _p(7.0, "largest radius R_max of the dilation (Fig 4A: 6.8 um)")
@@ -248,8 +264,8 @@ class BranchedParams(BulbParams):
     villus_radius: float = _p(18.0, "radius Rv of the villous bulb (its cylindrical stalk)")
     stalk_height: float = _p(34.0, "height H of the cylindrical part above the base plane")
     cap_height: float = _p(16.0, "height of the semi-ellipsoidal cap on top of the stalk (Rv: hemisphere)")
-    radius: float = _p(5.0, "radius R0 of the trunk (inlet)")
-    branch_radius: float = _p(4.6, "radius of the two daughter branches (outlets)")
+    radius: float = _p(5.2, "radius R0 of the trunk (inlet)")
+    branch_radius: float = _p(4.8, "radius of the two daughter branches (outlets)")
     opening_circle: float = _p(10.0, "distance of the three openings from the villus axis on the base plane")
     junction_height: float = _p(32.0, "height of the branching point above the base plane")
     branch_angle: float = _p(55.0, "angle between each daughter branch's initial direction and the trunk", "deg")
@@ -391,20 +407,26 @@ def _rotz(P: np.ndarray, angle: float) -> np.ndarray:
     return P @ R.T
 
 
-def _wiggle(ctrl: np.ndarray, amp: float, rng, keep: int = 3) -> np.ndarray:
-    """Smooth random lateral displacement of the interior control points
-    (the ``keep`` first and last stay put so the openings stay vertical)."""
+def _wiggle(ctrl: np.ndarray, amp: float, rng, keep: int = 3, modes: int = 3) -> np.ndarray:
+    """Smooth random displacement of the interior control points.
+
+    The displacement is a random low-frequency field along the polygon,
+    w(t) = sin(pi t) sum_{m=1..modes} a_m sin(m pi t), t in [0, 1] over the
+    interior points, with a_m ~ N(0, I) amp / m (z component halved): it
+    vanishes with zero slope at both ends, so the ``keep`` first and last
+    points (the openings, kept vertical, and a junction) stay put, and its
+    curvature is ~ amp (pi modes / length)^2, far below 1 / radius, so a
+    wiggled tube rarely folds.
+    """
     if amp == 0 or rng is None or len(ctrl) <= 2 * keep:
         return ctrl
     out = ctrl.copy()
     n = len(ctrl) - 2 * keep
-    w = rng.normal(size=(n, 3))
-    w[:, 2] *= 0.5
-    kernel = np.array([0.25, 0.5, 0.25])
-    for j in range(3):
-        w[:, j] = np.convolve(np.pad(w[:, j], 1, mode="edge"), kernel, mode="valid")
-    taper = np.sin(np.linspace(0, math.pi, n + 2)[1:-1])
-    out[keep:-keep] += amp * w * taper[:, None]
+    t = np.linspace(0.0, 1.0, n + 2)[1:-1]
+    a = rng.normal(size=(modes, 3)) / np.arange(1, modes + 1)[:, None]
+    a[:, 2] *= 0.5
+    w = np.sin(math.pi * t)[:, None] * sum(a[m] * np.sin((m + 1) * math.pi * t)[:, None] for m in range(modes))
+    out[keep:-keep] += amp * w
     return out
 
 
@@ -489,40 +511,60 @@ def _check_clearance(segs: list[tuple[np.ndarray, np.ndarray]], margin: float, w
 
 
 def _perturb(p, seed: int, attempt: int):
-    """Random look-alike of ``p`` (seed > 0): every length times (1 + jitter N(0, 1))."""
+    """Random look-alike of ``p`` (seed > 0), draw ``attempt``: every length in
+    ``p._LENGTHS`` times a common size factor 1 + jitter N(0, 1) (clipped to
+    [0.7, 1.3]) and its own shape factor 1 + (jitter / 2) N(0, 1) (clipped to
+    [0.8, 1.2]), a random
+    rotation about the villus axis, and the generator for the wiggle.
+
+    Returns (params or None, rng, angle, reason): ``None`` and the reason when
+    the perturbed lengths violate a parameter constraint.
+    """
     rng = np.random.default_rng([seed, attempt])
-    if seed == 0:
-        return p, None, 0.0
+    size = float(np.clip(1.0 + p.jitter * rng.normal(), 0.7, 1.3))  # common size factor
     kw = {}
-    for n in p._LENGTHS:
+    for n in p._LENGTHS:  # and an independent shape factor per length
         v = getattr(p, n)
-        kw[n] = float(v * np.clip(1.0 + p.jitter * rng.normal(), 0.7, 1.3))
+        kw[n] = float(v * size * np.clip(1.0 + 0.5 * p.jitter * rng.normal(), 0.8, 1.2))
+    angle = float(rng.uniform(0, 2 * math.pi))
     try:
         q = dataclasses.replace(p, **kw)
-    except ValueError:
-        return None, None, 0.0
-    return q, rng, float(rng.uniform(0, 2 * math.pi))
+    except ValueError as exc:
+        return None, None, angle, str(exc)
+    return q, rng, angle, ""
 
 
-def _with_retries(build_once, p, seed: int, what: str, tries: int = 40):
+def _with_retries(build_once, p, seed: int, what: str):
     """Call ``build_once(q, rng, angle)`` for the defaults (seed 0) or for random
-    draws until one satisfies every constraint."""
+    draws until one satisfies every constraint.
+
+    Policy for a random family (seed > 0): a draw that violates a constraint
+    (parameter check, tube folding, clearance, margin to the villous surface)
+    is RESAMPLED from the same deterministic stream (draw k uses
+    ``default_rng([seed, k])``), up to ``p.max_draws`` draws; if none is valid,
+    :class:`GeometryError` names the seed, the number of draws and the last
+    reason.  The result records how many draws were needed (``draws``).
+    """
     if seed == 0:
         return build_once(p, None, 0.0)
-    last = None
-    for attempt in range(tries):
-        q, rng, angle = _perturb(p, seed, attempt)
+    last = ""
+    tag = gmsh.model.getCurrent()
+    for attempt in range(p.max_draws):
+        q, rng, angle, reason = _perturb(p, seed, attempt)
         if q is None:
+            last = reason
+            _log.debug("%s seed %d draw %d rejected: %s", what, seed, attempt + 1, reason)
             continue
-        tag = gmsh.model.getCurrent()
         try:
-            return build_once(q, rng, angle)
+            built = build_once(q, rng, angle)
+            return dataclasses.replace(built, draws=attempt + 1)
         except GeometryError as exc:
-            last = exc
+            last = str(exc)
+            _log.debug("%s seed %d draw %d rejected: %s", what, seed, attempt + 1, exc)
             gmsh.model.remove()
             gmsh.model.add(tag)
-    raise GeometryError(f"{what}: no valid random villus in {tries} draws for seed {seed} "
-                        f"(last reason: {last}); reduce jitter/wiggle")
+    raise GeometryError(f"{what}: no valid random villus in {p.max_draws} draw(s) for seed {seed} "
+                        f"(last reason: {last}); reduce jitter/wiggle or raise max_draws")
 
 
 def _fragment(env: int, lumen_parts: list[int], p: BulbParams, what: str) -> tuple[list[int], list[int]]:
@@ -659,7 +701,7 @@ def build_branched(p: BranchedParams, seed: int = 0) -> BuiltVillus:
         ext = 2.0 * max(r0, r1)
         inlet = np.array([0.0, -rho, 0.0])
         outs = [np.array([rho * math.cos(t), rho * math.sin(t), 0.0]) for t in (math.radians(30), math.radians(150))]
-        B = np.array([0.0, -0.3 * rho, zb])
+        B = np.array([0.0, -0.5 * rho, zb])
         up = np.array([0.0, 0.0, 1.0])
         trunk = _smooth_path([inlet - ext * up, inlet, inlet + 0.3 * zb * up, inlet + 0.65 * zb * up, B], up, up)
         ang = math.radians(q.branch_angle)
@@ -731,6 +773,21 @@ def make_params(kind: str, **values) -> GeneratorParams:
         return pcls(**values)
     except (ValueError, TypeError) as exc:
         raise GeometryError(f"{kind}: {exc}") from None
+
+
+def exact_values(kind: str, params: GeneratorParams | None = None, seed: int = 0) -> dict:
+    """The exact reference values of villus ``kind`` (for tests and benchmarks ONLY).
+
+    Builds the CAD model in its own Gmsh session and returns
+    ``BuiltVillus.exact``: the OCC volume/area of every physical group
+    (``cad_LUMEN``, ``cad_OUTLET_1`` ...), the derived ``lumen_volume,
+    tissue_volume, villus_volume, wall_area, villus_area, inlet_area,
+    outlet_area, cut_area`` and the construction's ``capillary_length``,
+    ``longest_path`` and ``radius`` (plus generator-specific entries).
+    """
+    with gmsh_session():
+        built, _ = build_model(kind, params, seed)
+    return dict(built.exact)
 
 
 @contextlib.contextmanager
