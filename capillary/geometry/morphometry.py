@@ -145,54 +145,79 @@ def _gather(comm: MPI.Comm, a: np.ndarray) -> np.ndarray | None:
     return np.concatenate(parts) if comm.rank == 0 else None
 
 
-def _trimesh(tri: np.ndarray):
+def surface_distance(vm: cmesh.VillusMesh, tag: int, points: np.ndarray,
+                     chunk: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distance from every point to the facets tagged ``tag``, and the
+    closest point (collective).
+
+    ``points`` (n, 3) must be the same on every rank.  Each rank searches its
+    own tagged facets: a k-d tree of the facet midpoints (``scipy.spatial``)
+    gives the nearest midpoint at distance d_m; the closest facet has its
+    midpoint within d_m + r_f (r_f: the largest midpoint-to-vertex distance),
+    so only those candidates are measured, exactly, by the closest point on
+    each triangle (``trimesh.triangles.closest_point``, vectorised over
+    point-triangle pairs).  The rank with the smallest distance wins; every
+    rank returns the same (distances (n,), closest points (n, 3)).
+    """
     import trimesh
+    from scipy.spatial import cKDTree
 
-    return trimesh.Trimesh(vertices=tri.reshape(-1, 3), faces=np.arange(3 * len(tri)).reshape(-1, 3),
-                           process=True)
+    msh = vm.mesh
+    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    d2 = np.full(len(pts), np.inf)
+    cp = np.zeros_like(pts)
+    facets = vm.facet_tags.find(tag).astype(np.int32)
+    if facets.size and len(pts):
+        X = msh.geometry.x[cmesh.dolfinx.mesh.entities_to_geometry(msh, 2, facets, False)[:, :3]]
+        mid = X.mean(axis=1)
+        rf = float(np.linalg.norm(X - mid[:, None, :], axis=2).max())
+        tree = cKDTree(mid)
+        for a in range(0, len(pts), chunk):
+            P = pts[a:a + chunk]
+            dm, _ = tree.query(P)
+            cand = tree.query_ball_point(P, dm + rf + 1e-9)
+            counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
+            cid = np.concatenate([np.asarray(c, dtype=np.int64) for c in cand])
+            pid = np.repeat(np.arange(len(P)), counts)
+            c = trimesh.triangles.closest_point(X[cid], P[pid])
+            dd = np.einsum("ij,ij->i", c - P[pid], c - P[pid])
+            order = np.lexsort((dd, pid))  # per point, the smallest first
+            first = order[np.r_[0, np.flatnonzero(np.diff(pid[order])) + 1]]
+            d2[a:a + chunk] = dd[first]
+            cp[a:a + chunk] = c[first]
+    if vm.comm.size > 1:
+        all_d2 = np.array(vm.comm.allgather(d2))
+        all_cp = np.array(vm.comm.allgather(cp))
+        r = np.argmin(all_d2, axis=0)
+        d2, cp = all_d2[r, np.arange(len(pts))], all_cp[r, np.arange(len(pts))]
+    return np.sqrt(d2), cp
 
 
-def _distances(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Exact distances from points to a triangle soup (trimesh closest_point)."""
-    import trimesh
+def inscribed_radius(vm: cmesh.VillusMesh, lines: list[np.ndarray], h: float,
+                     iterations: int = 10) -> list[np.ndarray]:
+    """Radius along each centreline polyline: the distance to the capillary
+    wall (collective; ``lines`` the same on every rank).
 
-    if len(points) == 0:
-        return np.zeros(0)
-    _, d, _ = trimesh.proximity.closest_point(_trimesh(tri), points)
-    return np.asarray(d)
-
-
-def _closest(points: np.ndarray, tri) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
-    c, d, _ = trimesh.proximity.closest_point(tri, points)
-    return np.asarray(c), np.asarray(d)
-
-
-def _inscribed_radius(lines: list[np.ndarray], wall: np.ndarray, h: float, iterations: int = 8) -> list[np.ndarray]:
-    """Radius along each centreline polyline: the distance to the wall,
-    maximised in the plane normal to the line within h of each point.
-
-    Skeleton voxels lie up to ~h/2 off the true medial axis, which biases the
-    plain distance low by up to h/2; each point is moved away from its
-    closest wall point (normal to the line) while the distance grows.
+    A skeleton voxel lies up to ~h/2 off the true medial axis, which biases
+    the plain distance to the wall low; each point is therefore moved (by at
+    most h, in the plane normal to the line) away from its closest wall point
+    while the distance grows (the step halves on failure): the radius of the
+    largest inscribed circle there.
     """
     if not lines:
         return []
-    tri = _trimesh(wall)
     P = np.vstack(lines)
-    T = np.vstack([np.gradient(L, axis=0) if len(L) > 1 else np.zeros_like(L) for L in lines])
+    T = np.vstack([np.gradient(L, axis=0) if len(L) > 1 else np.tile([0.0, 0.0, 1.0], (len(L), 1)) for L in lines])
     T /= np.maximum(np.linalg.norm(T, axis=1), 1e-300)[:, None]
-    c, d = _closest(P, tri)
-    step = np.full(len(P), 0.5 * h)
-    moved = np.zeros(len(P))
+    d, c = surface_distance(vm, tags.WALL, P)
+    step, moved = np.full(len(P), 0.5 * h), np.zeros(len(P))
     for _ in range(iterations):
         u = P - c
         u -= np.sum(u * T, axis=1)[:, None] * T
         u /= np.maximum(np.linalg.norm(u, axis=1), 1e-300)[:, None]
         Q = P + step[:, None] * u
-        cq, dq = _closest(Q, tri)
-        ok = (dq > d) & (moved + step <= h)
+        dq, cq = surface_distance(vm, tags.WALL, Q)
+        ok = (dq > d) & (moved + step <= h + 1e-12)
         P[ok], c[ok], d[ok], moved[ok] = Q[ok], cq[ok], dq[ok], moved[ok] + step[ok]
         step[~ok] *= 0.5
     out, k = [], 0
@@ -255,26 +280,35 @@ def _lumen_mask(vm: cmesh.VillusMesh, origin: np.ndarray, h: float, shape: tuple
 # ------------------------------------------------------------- skeleton
 
 
-def _clip(P: np.ndarray, planes: list[tuple[float, int]]) -> np.ndarray:
-    """The part of polyline P on the lumen side of every plane (z_p, side=+1: z >= z_p)."""
-    for zp, side in planes:
-        f = side * (P[:, 2] - zp)
-        ins = f >= 0
-        if ins.all():
-            continue
-        if not ins.any():
-            return P[:0]
-        idx = np.flatnonzero(ins)
-        i0, i1 = idx[0], idx[-1]
-        Q = P[i0:i1 + 1]
-        if i0 > 0:
-            a, b = P[i0 - 1], P[i0]
-            Q = np.vstack([a + (f[i0 - 1] / (f[i0 - 1] - f[i0])) * (b - a), Q])
-        if i1 < len(P) - 1:
-            a, b = P[i1], P[i1 + 1]
-            Q = np.vstack([Q, a + (f[i1] / (f[i1] - f[i1 + 1])) * (b - a)])
-        P = Q
-    return P
+def _inside_runs(P: np.ndarray, planes: list[tuple[float, int]]) -> list[tuple[np.ndarray, bool, bool]]:
+    """Split polyline P into its runs on the lumen side of every plane
+    (z_p, side = +1: z >= z_p), each end that crosses a plane interpolated onto
+    it: [(run, starts on a plane, ends on a plane), ...]."""
+    f = np.min([side * (P[:, 2] - zp) for zp, side in planes], axis=0) if planes else np.ones(len(P))
+    ins = f >= 0
+
+    def cross(a, b):  # a outside, b inside: the point on the violated plane
+        for zp, side in planes:
+            fa, fb = side * (P[a, 2] - zp), side * (P[b, 2] - zp)
+            if fa < 0 <= fb:
+                return P[a] + (fa / (fa - fb)) * (P[b] - P[a])
+        return P[b]
+
+    runs = []
+    idx = np.flatnonzero(ins)
+    if idx.size == 0:
+        return runs
+    breaks = np.flatnonzero(np.diff(idx) > 1)
+    for lo, hi in zip(np.r_[0, breaks + 1], np.r_[breaks, idx.size - 1]):
+        i0, i1 = idx[lo], idx[hi]
+        Q = [P[i0:i1 + 1]]
+        s0, s1 = i0 > 0, i1 < len(P) - 1
+        if s0:
+            Q.insert(0, cross(i0 - 1, i0)[None, :])
+        if s1:
+            Q.append(cross(i1 + 1, i1)[None, :])
+        runs.append((np.vstack(Q), bool(s0), bool(s1)))
+    return runs
 
 
 def _polylen(P: np.ndarray) -> float:
@@ -282,9 +316,15 @@ def _polylen(P: np.ndarray) -> float:
 
 
 def _skeleton_analysis(mask: np.ndarray, origin: np.ndarray, h: float, planes: list[tuple[float, int]],
-                       inlet: np.ndarray, outlets: list[np.ndarray], r_est: float, prune_factor: float,
-                       smooth: float):
-    """Skeleton lengths on rank 0: (total length, longest path, paths, longest-path polyline, n_branches)."""
+                       openings: dict[str, np.ndarray], r_est: float, prune_factor: float, smooth: float):
+    """Skeleton of the (mirrored) lumen mask, on rank 0.
+
+    Returns (total length, longest inflow-to-outflow path, the skeleton
+    polylines inside the domain, the longest path's polyline, number of
+    branches inside the domain).  ``openings``: {"INLET": centre,
+    "OUTLET_1": centre, ...}; a skeleton line that crosses a cut plane ends
+    at the opening whose centre is nearest.
+    """
     import networkx as nx
     from scipy.ndimage import gaussian_filter1d
     from skan import Skeleton
@@ -301,66 +341,73 @@ def _skeleton_analysis(mask: np.ndarray, origin: np.ndarray, h: float, planes: l
     def inside(p):
         return all(side * (p[2] - zp) >= 0 for zp, side in planes)
 
+    # prune spurs: terminal branches whose tip is inside the domain and shorter than prune_factor radii
     sk = Skeleton(skel_img, spacing=1)
     for _ in range(20):
         deg = sk.degrees
+        lengths = sk.path_lengths()
         spurs = []
         for i in range(sk.n_paths):
             pix = sk.path(i)
-            ends = [pix[0], pix[-1]]
-            d = [deg[e] for e in ends]
-            if min(d) == 1 and max(d) > 2 or (min(d) == 1 and max(d) == 1 and sk.n_paths > 1):
-                tip = ends[int(np.argmin(d))]
-                if inside(phys(sk.coordinates[tip])) and sk.path_lengths()[i] * h < prune_factor * r_est:
+            d = [deg[pix[0]], deg[pix[-1]]]
+            if min(d) == 1 and (max(d) > 2 or sk.n_paths > 1):
+                tip = pix[0] if d[0] == 1 else pix[-1]
+                if inside(phys(sk.coordinates[tip])) and lengths[i] * h < prune_factor * r_est:
                     spurs.append(i)
         if not spurs:
             break
         sk = sk.prune_paths(spurs)
+    names = list(openings)
+    cen = np.array([openings[n] for n in names])
+
+    def opening_node(p):
+        return ("opening", names[int(np.argmin(np.linalg.norm(cen - p, axis=1)))])
+
     G = nx.MultiGraph()
     polys = []
     for i in range(sk.n_paths):
         pix = sk.path(i)
         P = phys(sk.coordinates[pix])
+        cycle = len(pix) > 2 and pix[0] == pix[-1]
+        if cycle:  # a closed loop (e.g. a hairpin and its mirror image): start it outside the domain
+            P = P[:-1]
+            out = np.flatnonzero([not inside(p) for p in P])
+            if out.size:
+                P = np.roll(P, -int(out[0]), axis=0)
         if smooth > 0 and len(P) > 3:
-            Ps = gaussian_filter1d(P, smooth, axis=0, mode="nearest")
-            Ps[0], Ps[-1] = P[0], P[-1]
+            Ps = gaussian_filter1d(P, smooth, axis=0, mode="wrap" if cycle else "nearest")
+            if not cycle:
+                Ps[0], Ps[-1] = P[0], P[-1]
             P = Ps
-        Q = _clip(P, planes)
-        polys.append(Q)
-        G.add_edge(int(pix[0]), int(pix[-1]), key=i, weight=_polylen(Q), path=i)
+        if cycle:
+            P = np.vstack([P, P[:1]])
+        for Q, c0, c1 in _inside_runs(P, planes):
+            a = opening_node(Q[0]) if c0 else ("node", int(pix[0]))
+            b = opening_node(Q[-1]) if c1 else ("node", int(pix[-1]))
+            k = len(polys)
+            polys.append(Q)
+            G.add_edge(a, b, key=k, weight=_polylen(Q), poly=k, start=a)
     total = sum(_polylen(Q) for Q in polys)
-    # inflow/outflow ends: the degree-1 nodes beyond the planes, nearest each opening centre
-    ends = [n for n in G.nodes if G.degree(n) == 1]
-    endpos = {n: phys(sk.coordinates[n]) for n in ends}
-
-    def nearest(c):
-        c = np.asarray(c)
-        best = min(ends, key=lambda n: float(np.linalg.norm((endpos[n] - c)[:2]) + abs((endpos[n] - c)[2]) * 0.1))
-        return best
-
-    longest, best_nodes = float("nan"), None
-    if ends:
-        src = nearest(inlet)
-        for oc in outlets:
-            dst = nearest(oc)
-            if dst == src or not nx.has_path(G, src, dst):
-                continue
-            length = nx.shortest_path_length(G, src, dst, weight="weight")
-            if not (longest >= length):
-                longest, best_nodes = float(length), (src, dst)
+    longest, best = float("nan"), None
+    src = ("opening", "INLET")
+    for name in names:
+        dst = ("opening", name)
+        if name == "INLET" or src not in G or dst not in G or not nx.has_path(G, src, dst):
+            continue
+        length = nx.shortest_path_length(G, src, dst, weight="weight")
+        if not (longest >= length):
+            longest, best = float(length), dst
     line = np.zeros((0, 3))
-    if best_nodes is not None:
-        nodes = nx.shortest_path(G, *best_nodes, weight="weight")
+    if best is not None:
+        nodes = nx.shortest_path(G, src, best, weight="weight")
         segs = []
         for a, b in zip(nodes, nodes[1:]):
             k = min(G[a][b], key=lambda kk: G[a][b][kk]["weight"])
-            Q = polys[G[a][b][k]["path"]]
-            pix = sk.path(G[a][b][k]["path"])
-            if int(pix[0]) != a:
-                Q = Q[::-1]
-            segs.append(Q)
-        line = np.vstack(segs) if segs else line
-    return total, longest, polys, line, sk.n_paths
+            e = G[a][b][k]
+            Q = polys[e["poly"]]
+            segs.append(Q if e["start"] == a else Q[::-1])
+        line = np.vstack(segs)
+    return total, longest, polys, line, len(polys)
 
 
 def _resample(P: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
@@ -399,8 +446,6 @@ def measure(vm: cmesh.VillusMesh, voxel_size: float | None = None, voxels_per_ra
     lo = np.min(comm.allgather(lo), axis=0)
     hi = np.max(comm.allgather(hi), axis=0)
     # gathered boundary triangles (rank 0)
-    wall = _gather(comm, _owned_triangles(vm, tags.WALL))
-    vil = _gather(comm, _owned_triangles(vm, tags.VILLUS))
     op_tri = {name: _gather(comm, _owned_triangles(vm, tags.name_to_id(name))) for name in ["INLET"] + outlet_names}
     # cut planes from the openings (normalised geometry: normal to z)
     planes = None
@@ -423,20 +468,32 @@ def measure(vm: cmesh.VillusMesh, voxel_size: float | None = None, voxels_per_ra
     if isinstance(planes, str):
         raise cmesh.MeshError(planes)
     planes, centres = planes
-    # voxel grid: lumen bbox, padded by 2 voxels, and by ~3 radii beyond each cut plane
+    # voxel grid.  Thinning shortens a tube from its free ends by an amount that
+    # depends on the orientation (skimage's Lee thinning eats open ends facing -z),
+    # so the lumen is mirrored across every cut plane over its whole height: a
+    # hairpin and its mirror image form a closed ring, a branched capillary a
+    # graph with cycles, and thinning (which preserves topology) keeps every
+    # line through an opening.  Each plane lies on voxel faces.
     h = float(voxel_size) if voxel_size else r_est / voxels_per_radius
     if not (math.isfinite(h) and h > 0):
         raise cmesh.MeshError(f"voxel_size must be > 0, got {voxel_size!r}")
-    pad = 3.0 * r_est
-    # the origin is shifted by incommensurate fractions of a voxel: a lumen that is exactly
-    # mirror-symmetric on the grid thins to nothing in skimage's 3D (Lee) thinning
-    glo, ghi = lo - 2 * h - np.array([0.381966, 0.276393, 0.0]) * h, hi + 2 * h
-    for zp, side in planes:
-        if side > 0:
-            glo[2] = min(glo[2], zp - pad)
-        else:
-            ghi[2] = max(ghi[2], zp + pad)
+    lower = [zp for zp, side in planes if side > 0]
+    upper = [zp for zp, side in planes if side < 0]
+    z0 = max(lower) if lower else lo[2]
+    z1 = min(upper) if upper else hi[2]
+    ext = z1 - z0
     while True:
+        if lower and upper:  # both planes on voxel faces
+            h = (z1 - z0) / max(1, round((z1 - z0) / h))
+        # the origin is shifted by incommensurate fractions of a voxel in x, y: a lumen that is
+        # exactly mirror-symmetric in x or y on the grid thins to nothing
+        glo = lo - 2 * h - np.array([0.381966, 0.276393, 0.0]) * h
+        ghi = hi + 2 * h
+        bottom = z0 - ext - h if lower else lo[2] - 2 * h
+        top = z1 + ext + h if upper else hi[2] + 2 * h
+        zr = planes[0][0]
+        glo[2] = zr - math.ceil((zr - bottom) / h) * h
+        ghi[2] = top
         shape = tuple(int(math.ceil(v)) for v in (ghi - glo) / h)
         if np.prod(shape) <= max_voxels:
             break
@@ -446,37 +503,41 @@ def measure(vm: cmesh.VillusMesh, voxel_size: float | None = None, voxels_per_ra
     mask = _lumen_mask(vm, glo, h, shape)
     result = None
     if comm.rank == 0:
-        zc = glo[2] + (np.arange(shape[2]) + 0.5) * h
-        for zp, side in planes:  # continue the lumen beyond each opening by its last slice
+        nz = shape[2]
+        for zp, side in planes:  # mirror the lumen across each cut plane
+            kp = int(round((zp - glo[2]) / h))
             if side > 0:
-                k_in = int(np.flatnonzero(zc > zp)[0])
-                mask[:, :, :k_in] = mask[:, :, k_in:k_in + 1]
+                n = min(kp, nz - kp)
+                mask[:, :, kp - n:kp] = mask[:, :, kp:kp + n][:, :, ::-1]
             else:
-                k_in = int(np.flatnonzero(zc < zp)[-1])
-                mask[:, :, k_in + 1:] = mask[:, :, k_in:k_in + 1]
-        outs = [centres[n] for n in outlet_names]
-        total, longest, polys, line, nbr = _skeleton_analysis(mask, glo, h, planes, centres["INLET"], outs,
-                                                              r_est, prune_factor, smooth)
-        # radius along the centreline: distance from skeleton points to the wall
-        pts = [(_resample(P, h)[0]) for P in polys if len(P) > 1]
-        lp, s = _resample(line, max(h, 0.5))
-        radii = _inscribed_radius(pts + [lp], wall, h)
-        rad = np.concatenate(radii[:-1]) if len(radii) > 1 else np.zeros(0)
-        rprof = radii[-1]
-        # villous distance: from the wall (area-weighted centroids) to the villous surface
-        cen = wall.mean(axis=1)
-        aw = 0.5 * np.linalg.norm(np.cross(wall[:, 1] - wall[:, 0], wall[:, 2] - wall[:, 0]), axis=1)
-        dv = _distances(cen, vil)
-        dmean = float(np.average(dv, weights=aw))
-        dsd = float(math.sqrt(np.average((dv - dmean) ** 2, weights=aw)))
-        result = dict(capillary_length=float(total), longest_path=float(longest),
-                      radius_mean=float(rad.mean()) if rad.size else float("nan"),
-                      radius_sd=float(rad.std()) if rad.size else float("nan"),
-                      radius_min=float(rad.min()) if rad.size else float("nan"),
-                      radius_max=float(rad.max()) if rad.size else float("nan"),
-                      villous_distance_mean=dmean, villous_distance_sd=dsd, n_branches=int(nbr),
-                      radius_profile=tuple((float(a), float(b)) for a, b in zip(s, rprof)))
+                n = min(kp, nz - kp)
+                mask[:, :, kp:kp + n] = mask[:, :, kp - n:kp][:, :, ::-1]
+        ops = {"INLET": centres["INLET"], **{n: centres[n] for n in outlet_names}}
+        total, longest, polys, line, nbr = _skeleton_analysis(mask, glo, h, planes, ops, r_est, prune_factor,
+                                                              smooth)
+        result = dict(capillary_length=float(total), longest_path=float(longest), n_branches=int(nbr),
+                      lines=[P for P in polys if len(P) > 1], longest_line=line)
     result = comm.bcast(result, root=0)
+    # radius along the centreline: distance from the skeleton points to the wall (collective)
+    pts = [_resample(P, h)[0] for P in result.pop("lines")]
+    lp, s = _resample(result.pop("longest_line"), max(h, 0.5))
+    radii = inscribed_radius(vm, pts + ([lp] if len(lp) else []), h)
+    rad = np.concatenate(radii[:len(pts)]) if pts else np.zeros(0)
+    rprof = radii[-1] if len(lp) else np.zeros(0)
+    # villous distance: from the wall (area-weighted triangle centroids) to the villous surface
+    wall = _owned_triangles(vm, tags.WALL)
+    cen = np.concatenate(comm.allgather(wall.mean(axis=1)))
+    aw = np.concatenate(comm.allgather(0.5 * np.linalg.norm(np.cross(wall[:, 1] - wall[:, 0],
+                                                                       wall[:, 2] - wall[:, 0]), axis=1)))
+    dv, _ = surface_distance(vm, tags.VILLUS, cen)
+    dmean = float(np.average(dv, weights=aw))
+    result.update(
+        radius_mean=float(rad.mean()) if rad.size else float("nan"),
+        radius_sd=float(rad.std()) if rad.size else float("nan"),
+        radius_min=float(rad.min()) if rad.size else float("nan"),
+        radius_max=float(rad.max()) if rad.size else float("nan"),
+        villous_distance_mean=dmean, villous_distance_sd=float(math.sqrt(np.average((dv - dmean) ** 2, weights=aw))),
+        radius_profile=tuple((float(a), float(b)) for a, b in zip(s, rprof)))
     V_vil = V_lum + V_tis
     morph = Morphometry(
         villus_volume=V_vil, villus_area=A_vil, capillary_volume=V_lum, capillary_area=A_wall,
