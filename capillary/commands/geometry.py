@@ -5,9 +5,11 @@
                        --out DIR
 
 writes ``DIR/villus.msh`` (physical groups of :mod:`capillary.geometry.tags`)
-and ``DIR/morphometry.json`` (the mesh-based morphometry, the generator's
-exact values, their relative differences, the parameters and the geometry
-normalisation transform) and prints a Table-3-like table.  Gmsh runs on rank
+and ``DIR/morphometry.json`` (the morphometry measured on the mesh, the
+volume/area of every tag, the generator, seed and parameters, the mesh sizes
+and the geometry normalisation transform) and prints a Table-3-like table.
+Every number is measured on the mesh (never taken from the generator's
+parameters).  Gmsh runs on rank
 0; the mesh is loaded and measured on every rank (``mpirun -n N``).  Bad input
 prints one message, exits 2 and leaves no output files (everything is
 written in a temporary directory that is renamed at the end).
@@ -87,22 +89,21 @@ def run(args) -> int:
             raise GeometryError(error)
         vm = cmesh.load_msh(tmp / "villus.msh", comm)
         morph = morphometry.measure(vm, voxel_size=args.voxel_size)
+        measures = morphometry.tag_measures(vm)
         if comm.rank == 0:
-            comparison = morphometry.compare(morph, built.exact)
             record = {
-                "source": {"kind": kind, "seed": seed, "params": dataclasses.asdict(built.params),
-                           "transform": built.transform.to_dict()},
+                "source": {"kind": kind, "seed": seed, "draws": built.draws,
+                           "params": dataclasses.asdict(built.params), "transform": built.transform.to_dict()},
                 "mesh": dict(sizes, num_tetrahedra=n, file="villus.msh"),
+                "tags": measures,
                 "morphometry": morph.to_dict(),
-                "exact": {k: (list(v) if isinstance(v, tuple) else v) for k, v in built.exact.items()},
-                "relative_error": {k: v[2] for k, v in comparison.items()},
             }
             (tmp / "morphometry.json.part").write_text(json.dumps(record, indent=2))
             (tmp / "morphometry.json.part").replace(tmp / "morphometry.json")
             out.mkdir(parents=True, exist_ok=True)
             for name in ("villus.msh", "morphometry.json"):
                 os.replace(tmp / name, out / name)
-            _print_table(kind, seed, morph, comparison, out)
+            _print_table(kind, seed, morph, out)
         comm.barrier()
     finally:
         if comm.rank == 0 and tmp.exists():
@@ -110,31 +111,16 @@ def run(args) -> int:
     return 0
 
 
-def _print_table(kind, seed, morph, comparison, out) -> None:
+def _print_table(kind, seed, morph, out) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    exact_of = {
-        "Villous volume (um^3)": "villus_volume", "Villous surface area (um^2)": "villus_area",
-        "Total capillary length L (um)": "capillary_length",
-        "Longest path from inflow to outflow boundary (um)": "longest_path",
-    }
-    t = Table(title=f"Morphometry of the '{kind}' villus (seed {seed}), from the mesh ({morph.num_cells} tetrahedra)")
+    t = Table(title=f"Morphometry of the '{kind}' villus (seed {seed}), measured on the mesh "
+                    f"({morph.num_cells} tetrahedra; skeleton voxel {morph.voxel_size:.2g} um)")
     t.add_column("Geometric property")
-    t.add_column("mesh", justify="right")
-    t.add_column("construction", justify="right")
-    t.add_column("rel. diff.", justify="right")
-    fr = {"Capillary volume as proportion of villous volume": ("capillary_volume", "villus_volume"),
-          "Capillary surface area as proportion of villous surface area": ("capillary_area", "villus_area")}
+    t.add_column("value", justify="right")
     for label, value in morph.table():
-        ex, rd = "", ""
-        if label in exact_of and exact_of[label] in comparison:
-            e, _, r = comparison[exact_of[label]]
-            ex, rd = f"{e:.4g}", f"{100 * r:+.2f}%"
-        elif label in fr and all(k in comparison for k in fr[label]):
-            a, b = (comparison[k][0] for k in fr[label])
-            ex = f"{100 * a / b:.1f}%"
-        t.add_row(label, value, ex, rd)
+        t.add_row(label, value)
     Console().print(t)
     print(f"wrote {out / 'villus.msh'} and {out / 'morphometry.json'}")
 

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import gmsh
 import numpy as np
 
@@ -218,7 +220,12 @@ def set_mesh_size(size: float, wall_size: float, wall_distance: float, wall_surf
     f = gmsh.model.mesh.field
     dist = f.add("Distance")
     f.setNumbers(dist, "SurfacesList", wall_surfaces)
-    f.setNumber(dist, "Sampling", 40)
+    # the Distance field samples each surface on an N x N grid of its parameter domain:
+    # the samples must be closer than wall_size / 2, or the size on the wall itself
+    # grows toward wall_size + (size - wall_size) * spacing / (2 wall_distance)
+    ext = max((max(np.subtract(gmsh.model.getBoundingBox(2, s)[3:], gmsh.model.getBoundingBox(2, s)[:3]))
+               for s in wall_surfaces), default=0.0)
+    f.setNumber(dist, "Sampling", int(min(4000, max(40, math.ceil(2.0 * ext / wall_size)))))
     thr = f.add("Threshold")
     f.setNumber(thr, "InField", dist)
     f.setNumber(thr, "SizeMin", min(wall_size, size))

@@ -8,36 +8,42 @@ the same code measures synthetic villi and meshes made from user surfaces:
   fractions of them.  These are DOLFINx assemblies of 1 dx / 1 ds / 1("+") dS
   over the tagged cells and facets: collective and rank-agnostic.
 * total capillary length L and the longest inflow-to-outflow path, from a
-  skeleton of the lumen, as in the paper's Methods (distance-ordered
-  thinning, then the total length of the skeleton lines including every
-  branch):
+  skeleton of the lumen, as in the paper's Methods (thinning, then the total
+  length of the skeleton lines including every branch):
 
-  1. the lumen is voxelised by point-in-tetrahedron tests (DOLFINx bounding
-     box tree of the LUMEN cells, ``compute_colliding_cells``) on every rank
-     for its own cells; the voxel masks are OR-reduced to rank 0;
-  2. beyond every cut plane the lumen is continued by copies of its last
-     voxel slice (so the thinning does not shorten the lines at the
-     openings), then thinned in 3D (``skimage.morphology.skeletonize``, Lee
-     1994) and analysed as a graph (``skan``); spurs (terminal branches that
-     end inside the lumen and are shorter than ``prune_factor`` x the mean
-     radius) are pruned;
+  1. the lumen is voxelised (voxel h = r / 8 by default, r = 2 |LUMEN| /
+     |WALL|) by point-in-tetrahedron tests (DOLFINx bounding-box tree of the
+     LUMEN cells, ``compute_collisions_points``, exact barycentric test) on
+     every rank for its own cells; the masks are OR-reduced to rank 0;
+  2. the mask is mirrored across every cut plane over the whole lumen height
+     (the planes lie on voxel faces): a hairpin and its mirror image form a
+     closed ring and a branched capillary a graph with cycles, so the 3D
+     thinning (``skimage.morphology.skeletonize``, Lee 1994), which preserves
+     topology, cannot shorten the lines from their free ends (it does, by tens
+     of um and depending on the orientation, when the lumen is just
+     continued past the plane); the skeleton is analysed as a graph
+     (``skan``) and spurs (terminal branches whose tip is inside the domain
+     and shorter than ``prune_factor`` x r) are pruned;
   3. every branch is smoothed (Gaussian, ``smooth`` voxels; this removes the
-     staircase of the digital line, which would overestimate oblique lengths
-     by up to ~8 %) and clipped at the cut planes; L is the sum of the branch
-     lengths and the longest path is the longest of the shortest paths
-     (``networkx``) from the inlet end to each outlet end.
+     staircase of the digital line, which overestimates oblique lengths by up
+     to ~8 %) and split into its runs inside the domain, each crossing
+     interpolated onto the plane and attached to the nearest opening; L is
+     the total length of the runs and the longest path is the longest of the
+     shortest paths (``networkx``) from the inlet to each outlet.
 
 * radius along the centreline: the distance from the skeleton points to the
-  capillary wall (exact point-triangle distances, ``trimesh``);
+  capillary wall, each point moved (at most 2 h, normal to the line) to the
+  centre of the largest inscribed circle there;
 * the villous distance: the distance from the capillary wall to the villous
   surface, mean and s.d. weighted by area over the WALL triangles (centroid
   rule).  Unlike the paper (which used the unpartitioned image), this is the
   partitioned geometry.
 
-Steps 2-3 and the distances run on rank 0 from gathered boundary triangles
-(WALL, VILLUS and the openings: a surface, small next to the volume mesh)
-and the reduced voxel mask; the results are broadcast.  Voxelisation and all
-volumes and areas are distributed.
+Distances are exact point-triangle distances (:func:`surface_distance`):
+every rank searches its own WALL or VILLUS facets (a k-d tree of facet
+midpoints bounds the candidates, ``trimesh.triangles.closest_point``
+measures them) and the minimum over ranks wins, so they are distributed
+like the volumes and areas; only the skeleton (a voxel mask) is on rank 0.
 """
 
 from __future__ import annotations
@@ -194,15 +200,16 @@ def surface_distance(vm: cmesh.VillusMesh, tag: int, points: np.ndarray,
 
 
 def inscribed_radius(vm: cmesh.VillusMesh, lines: list[np.ndarray], h: float,
-                     iterations: int = 10) -> list[np.ndarray]:
+                     iterations: int = 14, reach: float = 2.0) -> list[np.ndarray]:
     """Radius along each centreline polyline: the distance to the capillary
     wall (collective; ``lines`` the same on every rank).
 
-    A skeleton voxel lies up to ~h/2 off the true medial axis, which biases
-    the plain distance to the wall low; each point is therefore moved (by at
-    most h, in the plane normal to the line) away from its closest wall point
-    while the distance grows (the step halves on failure): the radius of the
-    largest inscribed circle there.
+    Skeleton voxels lie off the true medial axis (by up to ~h after Lee
+    thinning, observed), which biases the plain distance to the wall low;
+    each point is therefore moved (by at most ``reach`` h, in the plane
+    normal to the line) away from its closest wall point while the distance
+    grows (the step halves on failure): the radius of the largest inscribed
+    circle there.
     """
     if not lines:
         return []
@@ -217,7 +224,7 @@ def inscribed_radius(vm: cmesh.VillusMesh, lines: list[np.ndarray], h: float,
         u /= np.maximum(np.linalg.norm(u, axis=1), 1e-300)[:, None]
         Q = P + step[:, None] * u
         dq, cq = surface_distance(vm, tags.WALL, Q)
-        ok = (dq > d) & (moved + step <= h + 1e-12)
+        ok = (dq > d) & (moved + step <= reach * h + 1e-12)
         P[ok], c[ok], d[ok], moved[ok] = Q[ok], cq[ok], dq[ok], moved[ok] + step[ok]
         step[~ok] *= 0.5
     out, k = [], 0

@@ -664,11 +664,11 @@ def build_dilated_loop(p: DilatedLoopParams, seed: int = 0) -> BuiltVillus:
         Cc = X + off[:, None] * Nn
         _check_clearance([(Cc, R)], q.margin, "dilated-loop", skip=4.0 * q.dilation_radius)
         thick = _check_inside(env, Cc, R, q.margin, "dilated-loop")
-        # sections: every ~2.5 um, denser over the dilation
+        # sections: uniformly every ~3 um (unevenly spaced sections make the OCC loft
+        # oscillate: with extra sections over the dilation its radius strayed 5 % from R(s),
+        # uniform ones keep it within ~1 %)
         L = s[-1]
-        n_sec = int(max(24, L / 2.5))
-        targets = np.unique(np.concatenate([np.linspace(0, L, n_sec), np.linspace(sd - lam / 2, sd + lam / 2, 13)]))
-        targets = targets[(targets >= 0) & (targets <= L)]
+        targets = np.linspace(0, L, int(max(24, L / 3.0)))
         idx = np.unique(np.searchsorted(s, targets).clip(0, len(s) - 1))
         F = _transport_frame(T)
         wires = []

@@ -1,0 +1,324 @@
+"""Synthetic villi (capillary.geometry.villi): tags, mesh control, parallel
+loading, the lumen submesh, random families and bad input.
+
+Model building runs on rank 0 (as in the CLI); mesh loading is collective,
+so every test passes on any number of ranks.  Meshes are coarse except where
+a test says otherwise.  Morphometry against the exact values is in
+tests/test_morphometry.py.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from capillary import mesh as cm
+from capillary.cli import EXIT_USER_ERROR, main
+from capillary.geometry import model as gm
+from capillary.geometry import morphometry, tags, villi
+from capillary.geometry.model import GeometryError
+
+COARSE = dict(size=6.0, wall_size=2.0, wall_distance=6.0, curvature=12)
+#: number of outlets of every generator
+OUTLETS = {"straight": 1, "loop": 1, "dilated-loop": 1, "branched": 2}
+BULBS = ("loop", "dilated-loop", "branched")
+
+
+@pytest.fixture(autouse=True)
+def _detach_cli_logging():
+    """``main()`` attaches a handler to the (captured, later closed) stderr: detach it."""
+    yield
+    logger = logging.getLogger("capillary")
+    for h in list(logger.handlers):
+        logger.removeHandler(h)
+    logger.propagate = True
+
+
+def on_root(comm, fn, *args, **kwargs):
+    """Run ``fn`` on rank 0; every rank gets its result or its exception."""
+    out, err = None, None
+    if comm.rank == 0:
+        try:
+            out = fn(*args, **kwargs)
+        except Exception as exc:  # re-raised on every rank below
+            err = exc
+    err = comm.bcast(err, root=0)
+    if err is not None:
+        raise err
+    return comm.bcast(out, root=0)
+
+
+@pytest.fixture(scope="module")
+def coarse(shared_tmp, comm):
+    """{kind: (path, built)} coarse meshes of every generator."""
+    out = {}
+    for kind in villi.GENERATORS:
+        path = shared_tmp / f"coarse-{kind}.msh"
+        built, _ = on_root(comm, villi.generate_msh, kind, path, **COARSE)
+        out[kind] = (path, built)
+    return out
+
+
+def _facet_coords(vm, tag):
+    f = vm.facet_tags.find(tag).astype(np.int32)
+    g = cm.dolfinx.mesh.entities_to_geometry(vm.mesh, 2, f, False)[:, :3]
+    return vm.mesh.geometry.x[g]
+
+
+def _all(comm, a):
+    return np.concatenate([x.reshape(-1, 3) for x in comm.allgather(a)])
+
+
+# ------------------------------------------------------------- defaults
+
+
+@pytest.mark.parametrize("kind", BULBS)
+def test_defaults_resemble_table3(kind):
+    """Default bulb villi lie in the ranges of Table 3 (exact CAD values)."""
+    e = villi.exact_values(kind)
+    frac = e["lumen_volume"] / e["villus_volume"]
+    print(kind, f"V_vil {e['villus_volume']:.4g} um^3, L {e['capillary_length']:.4g} um, "
+                f"R0 {e['radius']:.3g} um, capillary volume {100 * frac:.1f} %")
+    assert 2.5e4 <= e["villus_volume"] <= 7e4
+    assert 90 <= e["capillary_length"] <= 185
+    assert 3 <= e["radius"] <= 7
+    assert 0.18 <= frac <= 0.34
+
+
+def test_exact_values_straight_are_the_cylinders():
+    """The CAD references of the straight villus are the analytic cylinder values."""
+    p = villi.StraightParams()
+    e = villi.exact_values("straight", p)
+    R0, Rv, L = p.radius, p.radius + p.thickness, p.length
+    np.testing.assert_allclose([e["lumen_volume"], e["tissue_volume"], e["wall_area"], e["villus_area"],
+                                e["inlet_area"], e["cut_area"]],
+                               [math.pi * R0**2 * L, math.pi * (Rv**2 - R0**2) * L, 2 * math.pi * R0 * L,
+                                2 * math.pi * Rv * L, math.pi * R0**2, 2 * math.pi * (Rv**2 - R0**2)], rtol=1e-9)
+
+
+# ------------------------------------------------------------ tags
+
+
+@pytest.mark.parametrize("kind", list(villi.GENERATORS))
+def test_same_physical_groups(coarse, comm, kind):
+    """Every generator: LUMEN, TISSUE, INLET, WALL, VILLUS, CUT and OUTLET_1..n with the
+    ids of capillary.geometry.tags; the outlets are identifiable together and one by one."""
+    vm = cm.load_msh(coarse[kind][0], comm)
+    cells = set().union(*comm.allgather(set(np.unique(vm.cell_tags.values).tolist())))
+    facets = set().union(*comm.allgather(set(np.unique(vm.facet_tags.values).tolist())))
+    n = OUTLETS[kind]
+    assert cells == {tags.LUMEN, tags.TISSUE}
+    assert facets == {tags.INLET, tags.WALL, tags.VILLUS, tags.CUT} | {tags.outlet_id(k) for k in range(1, n + 1)}
+    assert vm.outlet_ids() == tuple(tags.outlet_id(k) for k in range(1, n + 1))
+    assert [tags.facet_name(t) for t in vm.outlet_ids()] == [f"OUTLET_{k}" for k in range(1, n + 1)]
+
+
+@pytest.mark.parametrize("kind", list(villi.GENERATORS))
+def test_cut_plane_normal_to_z(coarse, comm, kind):
+    """INLET, OUTLET_k and CUT lie on the cut plane(s) z = const; VILLUS and WALL leave them;
+    the inlet is the opening at the generator's inlet point."""
+    path, built = coarse[kind]
+    vm = cm.load_msh(path, comm)
+    planes = np.asarray(built.z_planes)
+    for t in (tags.INLET, tags.CUT) + vm.outlet_ids():
+        z = _all(comm, _facet_coords(vm, t))[:, 2]
+        assert np.min(np.abs(z[:, None] - planes[None, :]), axis=1).max() < 1e-9, tags.facet_name(t)
+    for t in (tags.VILLUS, tags.WALL):
+        z = _all(comm, _facet_coords(vm, t))[:, 2]
+        assert z.max() - z.min() > 10.0
+    inlet = _all(comm, _facet_coords(vm, tags.INLET))
+    assert np.linalg.norm(inlet.mean(axis=0) - np.asarray(built.inlet_point)) < 1.0
+    assert built.transform.is_identity()
+
+
+# ------------------------------------------------------------ mesh control
+
+
+def test_refinement_toward_wall(shared_tmp, comm):
+    """Element size ~ wall_size on WALL and ~ size away from it (Distance + Threshold field)."""
+    path = shared_tmp / "refined.msh"
+    on_root(comm, villi.generate_msh, "straight", path, size=5.0, wall_size=1.0, wall_distance=3.0, curvature=0)
+    vm = cm.load_msh(path, comm)
+
+    def mean_edge(t):
+        X = _all(comm, _facet_coords(vm, t)).reshape(-1, 3, 3)
+        return float(np.linalg.norm(X - np.roll(X, 1, axis=1), axis=2).mean())
+
+    wall, villus = mean_edge(tags.WALL), mean_edge(tags.VILLUS)
+    print(f"mean edge: WALL {wall:.3g} um (wall_size 1), VILLUS {villus:.3g} um (size 5)")
+    assert 0.7 <= wall <= 1.3
+    assert 3.5 <= villus <= 6.5
+
+
+def test_msh_written_whole(tmp_path):
+    """generate_msh leaves the .msh and no temporary file."""
+    if MPI.COMM_WORLD.rank == 0:
+        built, n = villi.generate_msh("straight", tmp_path / "v.msh", **COARSE)
+        assert n > 1000
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["v.msh"]
+
+
+@pytest.mark.parametrize("kind", ["straight", "branched"])
+def test_lumen_submesh_keeps_facet_tags(coarse, comm, kind):
+    """The LUMEN submesh has the parent's LUMEN volume and its WALL (now exterior), INLET
+    and OUTLET_k facets with the parent's areas."""
+    vm = cm.load_msh(coarse[kind][0], comm)
+    sub = cm.extract(vm, tags.LUMEN)
+    assert math.isclose(cm.volume(sub.mesh), cm.volume(vm.mesh, vm.cell_tags, tags.LUMEN), rel_tol=1e-12)
+    present = set().union(*comm.allgather(set(np.unique(sub.facet_tags.values).tolist())))
+    assert present == {tags.INLET, tags.WALL} | set(vm.outlet_ids())
+    assert math.isclose(cm.area(sub.mesh, sub.facet_tags, tags.WALL),
+                        cm.area(vm.mesh, vm.facet_tags, tags.WALL, interior=True), rel_tol=1e-12)
+    for t in (tags.INLET,) + vm.outlet_ids():
+        assert math.isclose(cm.area(sub.mesh, sub.facet_tags, t), cm.area(vm.mesh, vm.facet_tags, t),
+                            rel_tol=1e-12)
+
+
+def test_shared_facet_ghosting(coarse, comm):
+    """Meshes are distributed with shared-facet ghosting."""
+    vm = cm.load_msh(coarse["straight"][0], comm)
+    assert vm.mesh.topology.index_map(3).size_local > 0
+    if comm.size > 1:
+        assert comm.allreduce(vm.mesh.topology.index_map(3).num_ghosts, op=MPI.SUM) > 0
+
+
+@pytest.mark.mpi
+def test_one_and_two_ranks_identical(shared_tmp, comm):
+    """The same .msh on 1 rank (COMM_SELF) and on 2 ranks: the same volume and area of
+    every tag (to round-off), and the same skeleton and distances."""
+    path = shared_tmp / "ranks-branched.msh"
+    on_root(comm, villi.generate_msh, "branched", path)  # the default mesh
+    two = cm.load_msh(path, comm)
+    one = cm.load_msh(path, MPI.COMM_SELF)
+    m2, m1 = morphometry.tag_measures(two), morphometry.tag_measures(one)
+    assert set(m1) == set(m2) == {"LUMEN", "TISSUE", "INLET", "WALL", "VILLUS", "CUT", "OUTLET_1", "OUTLET_2"}
+    rel = {k: abs(m2[k] - m1[k]) / m1[k] for k in m1}
+    print("1 vs 2 ranks, relative differences:", {k: f"{v:.1e}" for k, v in rel.items()})
+    assert max(rel.values()) < 1e-12
+    g2, g1 = morphometry.measure(two), morphometry.measure(one)
+    for f in ("capillary_length", "longest_path", "radius_mean", "villous_distance_mean", "villous_distance_sd"):
+        assert math.isclose(getattr(g2, f), getattr(g1, f), rel_tol=1e-9), f
+
+
+# ------------------------------------------------------------ random families
+
+
+def test_seed_zero_is_the_default_and_seeds_are_reproducible():
+    e0 = villi.exact_values("loop")
+    assert villi.exact_values("loop", villi.LoopParams(), seed=0) == e0
+    a, b = villi.exact_values("loop", seed=3), villi.exact_values("loop", seed=3)
+    assert a == b
+    assert a["lumen_volume"] != e0["lumen_volume"]
+    assert villi.exact_values("loop", seed=4)["lumen_volume"] != a["lumen_volume"]
+
+
+def test_invalid_draws_are_resampled():
+    """Policy: a random draw that violates a constraint is resampled (deterministically);
+    with too few draws allowed the seed is rejected with a clear message."""
+    with villi.gmsh_session():
+        built, groups = villi.build_model("loop", seed=1)
+    assert built.draws > 1  # seed 1's first draws are invalid and were resampled
+    assert set(groups) == {"LUMEN", "TISSUE", "INLET", "WALL", "VILLUS", "CUT", "OUTLET_1"}
+    assert built.exact["min_thickness"] >= built.params.margin
+    few = villi.LoopParams(max_draws=built.draws - 1)
+    with pytest.raises(GeometryError, match=rf"no valid random villus in {built.draws - 1} draw\(s\) for seed 1"):
+        villi.exact_values("loop", few, seed=1)
+
+
+@pytest.mark.parametrize("kind", BULBS)
+def test_random_look_alikes_are_valid(kind):
+    """Seeds 1-3: valid villi (tagged, capillary inside with the margin), all different."""
+    vols = set()
+    for seed in (1, 2, 3):
+        e = villi.exact_values(kind, seed=seed)
+        assert e["min_thickness"] >= villi.GENERATORS[kind][0]().margin
+        vols.add(round(e["lumen_volume"], 6))
+    assert len(vols) == 3
+
+
+# ------------------------------------------------------------ bad input
+
+
+@pytest.mark.parametrize("kind,values,match", [
+    ("straight", {"radius": 0.0}, "radius must be a finite number > 0"),
+    ("straight", {"length": -5.0}, "length must be a finite number > 0"),
+    ("loop", {"villus_radius": float("nan")}, "villus_radius must be a finite number > 0"),
+    ("branched", {"junction_height": 1.0}, "junction_height"),
+])
+def test_bad_degenerate_size(kind, values, match):
+    with pytest.raises(GeometryError, match=match):
+        villi.make_params(kind, **values)
+
+
+def test_bad_degenerate_mesh_size(tmp_path):
+    if MPI.COMM_WORLD.rank == 0:
+        with pytest.raises(GeometryError, match="mesh size must be a finite number > 0"):
+            villi.generate_msh("straight", tmp_path / "v.msh", size=0.0)
+        assert not any(tmp_path.iterdir())
+
+
+def test_bad_capillary_not_inside_villus(tmp_path):
+    """The hairpin's bend would pierce the cap: rejected before meshing, no file."""
+    if MPI.COMM_WORLD.rank == 0:
+        p = villi.make_params("loop", leg_height=70.0)
+        with pytest.raises(GeometryError, match="comes within .* of the villous surface"):
+            villi.generate_msh("loop", tmp_path / "v.msh", p, **COARSE)
+        assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("kind,values,match", [
+    ("loop", {"radius": 8.0}, "legs would touch|openings would not fit"),
+    ("branched", {"radius": 9.0}, "openings would not fit|would touch"),
+    ("dilated-loop", {"dilation_radius": 12.0}, "villous surface|fold|touch"),
+])
+def test_bad_radius_too_big(kind, values, match):
+    with pytest.raises(GeometryError, match=match):
+        villi.exact_values(kind, villi.make_params(kind, **values))
+
+
+def test_bad_no_opening_on_the_plane():
+    """A capillary closed inside the villus has no inlet/outlet on the cut plane."""
+    with villi.gmsh_session():
+        gmsh = pytest.importorskip("gmsh")
+        gmsh.model.add("closed")
+        occ = gmsh.model.occ
+        env = occ.addCylinder(0, 0, 0, 0, 0, 50, 15)
+        cap = occ.addSphere(0, 0, 25, 5)
+        _, m = occ.fragment([(3, env)], [(3, cap)])
+        occ.synchronize()
+        lumen = [t for d, t in m[1]]
+        tissue = [t for d, t in m[0] if t not in lumen]
+        with pytest.raises(GeometryError, match=r"found 0 lumen opening\(s\) on the cut plane"):
+            gm.tag_model(lumen, tissue, (0.0,), (0.0, 0.0, 0.0))
+
+
+def test_bad_capillary_crossing_the_villous_surface():
+    """A capillary that leaves the villus elsewhere than on the cut plane is rejected."""
+    with villi.gmsh_session():
+        import gmsh
+
+        gmsh.model.add("pierce")
+        occ = gmsh.model.occ
+        env = occ.addCylinder(0, 0, 0, 0, 0, 50, 15)
+        cap = occ.addCylinder(0, 0, 0, 0, 0, 50, 5)
+        occ.rotate([(3, cap)], 0, 0, 25, 1, 0, 0, math.pi / 2)  # across the villus, out of its side
+        out, m = occ.fragment([(3, env)], [(3, cap)])
+        occ.synchronize()
+        inside = [t for d, t in out if d == 3 and gmsh.model.isInside(3, t, [0.0, 0.0, 25.0])]
+        lumen = [t for d, t in m[1] if t in inside]
+        tissue = [t for d, t in m[0] if t not in [x for _, x in m[1]]]
+        with pytest.raises(GeometryError, match="neither the capillary wall nor on a cut plane"):
+            gm.tag_model(lumen, tissue, (0.0,), (0.0, 0.0, 0.0))
+
+
+def test_cli_bad_input_exit_code_and_no_output(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["geometry", "--kind", "loop", "--param", "leg_height=70", "--out", str(out)]) == EXIT_USER_ERROR
+    assert main(["geometry", "--kind", "loop", "--param", "no_such=1", "--out", str(out)]) == EXIT_USER_ERROR
+    assert main(["geometry", "--kind", "straight", "--size", "0", "--out", str(out)]) == EXIT_USER_ERROR
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
