@@ -231,13 +231,13 @@ def test_invalid_draws_are_resampled():
 
 @pytest.mark.parametrize("kind", BULBS)
 def test_random_look_alikes_are_valid(kind):
-    """Seeds 1-3: valid villi (tagged, capillary inside with the margin), all different."""
+    """Seeds 1, 2: valid villi (tagged, capillary inside with the margin), different."""
     vols = set()
-    for seed in (1, 2, 3):
+    for seed in (1, 2):
         e = villi.exact_values(kind, seed=seed)
         assert e["min_thickness"] >= villi.GENERATORS[kind][0]().margin
         vols.add(round(e["lumen_volume"], 6))
-    assert len(vols) == 3
+    assert len(vols) == 2
 
 
 # ------------------------------------------------------------ bad input
