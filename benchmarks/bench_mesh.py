@@ -10,7 +10,7 @@ every case runs in a fresh process so that the peak resident memory
 2. loading the .msh into DOLFINx on 1 rank (``capillary.mesh.load_msh``:
    ``model_to_mesh`` with shared-facet ghosting) and the tag volumes/areas.
 
-    flock /tmp/capillary-cpu.lock python benchmarks/bench_mesh.py [--factors 0.77 0.355] [--dir /tmp/bench-mesh]
+    flock /tmp/capillary-cpu.lock python benchmarks/bench_mesh.py [--factors 0.77 0.33] [--dir /tmp/bench-mesh]
 
 prints a table (rich) and writes ``DIR/bench_mesh.json``.
 """
@@ -55,8 +55,8 @@ def load(path: str) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--factors", type=float, nargs="+", default=[0.77, 0.355],
-                    help="size factors f (0.77: ~1e5 tetrahedra, 0.355: ~1e6)")
+    ap.add_argument("--factors", type=float, nargs="+", default=[0.77, 0.33],
+                    help="size factors f (0.77: ~1e5 tetrahedra, 0.33: ~1e6)")
     ap.add_argument("--dir", default="/tmp/bench-mesh")
     ap.add_argument("--_one", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
