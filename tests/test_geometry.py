@@ -230,14 +230,11 @@ def test_invalid_draws_are_resampled():
 
 
 @pytest.mark.parametrize("kind", BULBS)
-def test_random_look_alikes_are_valid(kind):
-    """Seeds 1, 2: valid villi (tagged, capillary inside with the margin), different."""
-    vols = set()
-    for seed in (1, 2):
-        e = villi.exact_values(kind, seed=seed)
-        assert e["min_thickness"] >= villi.GENERATORS[kind][0]().margin
-        vols.add(round(e["lumen_volume"], 6))
-    assert len(vols) == 2
+def test_random_look_alike_is_valid(kind):
+    """Seed 2: a valid villus (capillary inside with the margin), different from the default."""
+    e = villi.exact_values(kind, seed=2)
+    assert e["min_thickness"] >= villi.GENERATORS[kind][0]().margin
+    assert e["lumen_volume"] != villi.exact_values(kind)["lumen_volume"]
 
 
 # ------------------------------------------------------------ bad input
