@@ -80,6 +80,13 @@ def poiseuille_resistance(mu: float, L: float, R0: float) -> float:
 # --------------------------------------------------------- Eqs 12-15, 18, 19
 
 
+def poiseuille_dP(u_centre: float, R0: float, L: float, mu: float) -> float:
+    """Pressure drop giving the centreline speed u_c of Poiseuille flow in a
+    straight tube (Eq 11): u_c = dP R0^2 / (4 mu L)."""
+    _pos(R0=R0, L=L, mu=mu)
+    return 4.0 * mu * L * u_centre / R0**2
+
+
 def n_flow_leveque(c_mat: float, D: float, B: float, dP, L: float, R: float):
     """Eq (12): N_flow,1 = alpha c_mat (D^2 B dP L^2 / R)^(1/3) (short tube, Pe_eff >> 1)."""
     return ALPHA * c_mat * np.cbrt(D**2 * B * np.asarray(dP, dtype=float) * L**2 / R)
@@ -232,7 +239,7 @@ def graetz_n_flow(D: float, L: float, B: float, Q: float, c_w: float, n_terms: i
 
 
 __all__ = [
-    "ALPHA", "peclet_eff", "equivalent_radius", "poiseuille_resistance", "n_flow_leveque",
+    "ALPHA", "peclet_eff", "equivalent_radius", "poiseuille_resistance", "poiseuille_dP", "n_flow_leveque",
     "n_flow_equilibrated", "n_max_annulus", "n_max_annulus_exact", "n_flow_regression", "c_inner",
     "n_regression", "graetz_eigen", "graetz_theta_m", "graetz_nusselt_mean", "graetz_x_star", "graetz_n_flow",
 ]

@@ -8,7 +8,7 @@ from mpi4py import MPI  # noqa: F401  (before dolfinx)
 
 from capillary.dilation.model import AxisymmetricModel, MeshResolution
 from capillary.dilation.shape import RADIUS_DEFINITIONS, ShapeFamily, radius
-from capillary.graetz import graetz_uptake, mean_nusselt, theta_m
+from capillary.scaling import graetz_n_flow, graetz_nusselt_mean as mean_nusselt, graetz_theta_m as theta_m
 from capillary.params import PhysicalParams
 
 RAV = RADIUS_DEFINITIONS["rav"]
@@ -50,7 +50,7 @@ def test_straight_tube_graetz_uptake(model):
     ph = PhysicalParams()
     assert model.pe_eff()["u0_dP_R0^2/(mu_L)"] > 100
     r = model.solve([0.0, 0.0])
-    Ng = graetz_uptake(ph.B, r.Q, ph.c_mat_ug_um3, ph.D, RAV.lam)
+    Ng = graetz_n_flow(ph.D, RAV.lam, ph.B, r.Q, ph.c_mat_ug_um3)
     assert abs(r.N / Ng - 1) < 0.01
     # c = 0 far upstream: the inlet loss is negligible, and the balance is exact for a straight tube
     assert abs(r.N_inlet) < 1e-8 * r.N
@@ -104,7 +104,7 @@ def test_straight_tube_graetz_rmin():
     ph = PhysicalParams()
     m = AxisymmetricModel(RMIN, res=COARSE)
     r = m.solve([0.0])
-    Ng = graetz_uptake(ph.B, r.Q, ph.c_mat_ug_um3, ph.D, RMIN.lam)
+    Ng = graetz_n_flow(ph.D, RMIN.lam, ph.B, r.Q, ph.c_mat_ug_um3)
     assert abs(r.N / Ng - 1) < 0.01
 
 

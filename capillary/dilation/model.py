@@ -67,7 +67,7 @@ from dolfinx import fem, mesh as dmesh
 from petsc4py import PETSc
 
 from capillary.dilation.shape import Dilation, ShapeFamily, radius, rmax_over_r0
-from capillary.graetz import poiseuille_dP
+from capillary.scaling import poiseuille_dP
 from capillary.params import PhysicalParams
 from capillary.geometry import tags
 from capillary.solvers import check_converged

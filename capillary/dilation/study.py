@@ -14,7 +14,7 @@ from scipy.optimize import minimize_scalar
 
 from capillary.dilation.optimize import Objective, contour, contour_grid, optimize, sweep
 from capillary.dilation.shape import Dilation, ShapeFamily, asymmetry
-from capillary.graetz import graetz_uptake, regression_eq15, x_star
+from capillary.scaling import graetz_n_flow, graetz_x_star, n_flow_regression
 from capillary.params import PhysicalParams
 
 
@@ -26,8 +26,8 @@ def straight_check(model: AxisymmetricModel) -> dict:
     out = {"Q": r.Q, "Q_poiseuille": Q_exact, "Q_rel_err": r.Q / Q_exact - 1, "N": r.N,
            "N_inlet_loss_rel": r.N_inlet / r.N, "balance": r.balance, "pe_eff": model.pe_eff(), "dP": model.dP}
     if model.variant == "eq8":
-        N_g = graetz_uptake(ph.B, r.Q, ph.c_mat_ug_um3, ph.D, g.lam)
-        out.update({"N_graetz": N_g, "N_rel_err": r.N / N_g - 1, "x_star": x_star(ph.D, g.lam, ph.B, r.Q),
+        N_g = graetz_n_flow(ph.D, g.lam, ph.B, r.Q, ph.c_mat_ug_um3)
+        out.update({"N_graetz": N_g, "N_rel_err": r.N / N_g - 1, "x_star": graetz_x_star(ph.D, g.lam, ph.B, r.Q),
                     "compared": "advective outflow N vs B Q c_w (1 - theta_m(x*)), x* = pi D lambda/(4 B Q)"})
     else:  # O2 also enters through gamma_u: no Graetz problem
         out.update({"N_graetz": None, "N_rel_err": None, "x_star": None})
@@ -50,9 +50,9 @@ def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_
     results = sweep(model.solve, ps, comm)
     t_sweep = time.perf_counter() - t1
     ph = physics
-    eq15_0 = regression_eq15(model.dP, base.resistance, geom.lam, ph.c_mat_ug_um3, ph.B, ph.D)
+    eq15_0 = n_flow_regression(ph.c_mat_ug_um3, ph.D, ph.B, model.dP, geom.lam, base.resistance)
     ratio = [r.N / base.N for r in results]
-    eq15 = [regression_eq15(model.dP, r.resistance, geom.lam, ph.c_mat_ug_um3, ph.B, ph.D) / eq15_0
+    eq15 = [n_flow_regression(ph.c_mat_ug_um3, ph.D, ph.B, model.dP, geom.lam, r.resistance) / eq15_0
             for r in results]
     i = int(np.argmax(ratio))
     interior = 0 < i < len(ratio) - 1
