@@ -229,11 +229,13 @@ class StageContext:
         return on_root(self.comm, fn)
 
 
-def on_root(comm: MPI.Comm, fn: Callable[[], Any]) -> Any:
+def on_root(comm: MPI.Comm, fn: Callable[..., Any], *args, **kwargs) -> Any:
+    """Run ``fn(*args, **kwargs)`` on rank 0 only (Gmsh, file writes); every
+    rank returns its result or raises its exception (collective)."""
     value, error = None, None
     if comm.rank == 0:
         try:
-            value = fn()
+            value = fn(*args, **kwargs)
         except Exception as exc:  # re-raised on every rank below
             error = exc
     value, error = comm.bcast((value, error), root=0)

@@ -35,3 +35,16 @@ def shared_tmp(tmp_path_factory, comm):
     """A temporary directory that every rank sees (rank 0 creates it)."""
     path = str(tmp_path_factory.mktemp("shared")) if comm.rank == 0 else None
     return __import__("pathlib").Path(comm.bcast(path, root=0))
+
+
+@pytest.fixture(autouse=True)
+def _detach_cli_logging():
+    """``capillary.cli.main()`` attaches a handler to the stderr of the moment
+    (pytest's capture, closed after the test): detach it after every test."""
+    yield
+    import logging
+
+    logger = logging.getLogger("capillary")
+    for h in list(logger.handlers):
+        logger.removeHandler(h)
+    logger.propagate = True

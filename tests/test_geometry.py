@@ -9,7 +9,6 @@ tests/test_morphometry.py.
 
 from __future__ import annotations
 
-import logging
 import math
 
 import numpy as np
@@ -21,35 +20,12 @@ from capillary.cli import EXIT_USER_ERROR, main
 from capillary.geometry import model as gm
 from capillary.geometry import morphometry, tags, villi
 from capillary.geometry.model import GeometryError
+from capillary.pipeline import on_root
 
 COARSE = dict(size=6.0, wall_size=2.0, wall_distance=6.0, curvature=12)
 #: number of outlets of every generator
 OUTLETS = {"straight": 1, "loop": 1, "dilated-loop": 1, "branched": 2}
 BULBS = ("loop", "dilated-loop", "branched")
-
-
-@pytest.fixture(autouse=True)
-def _detach_cli_logging():
-    """``main()`` attaches a handler to the (captured, later closed) stderr: detach it."""
-    yield
-    logger = logging.getLogger("capillary")
-    for h in list(logger.handlers):
-        logger.removeHandler(h)
-    logger.propagate = True
-
-
-def on_root(comm, fn, *args, **kwargs):
-    """Run ``fn`` on rank 0; every rank gets its result or its exception."""
-    out, err = None, None
-    if comm.rank == 0:
-        try:
-            out = fn(*args, **kwargs)
-        except Exception as exc:  # re-raised on every rank below
-            err = exc
-    err = comm.bcast(err, root=0)
-    if err is not None:
-        raise err
-    return comm.bcast(out, root=0)
 
 
 @pytest.fixture(scope="module")

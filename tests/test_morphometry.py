@@ -13,13 +13,13 @@ distance (d, s.d. 0).
 from __future__ import annotations
 
 import json
-import logging
 
 import pytest
 
 from capillary import mesh as cm
 from capillary.cli import main
 from capillary.geometry import morphometry, villi
+from capillary.pipeline import on_root
 
 #: morphometry field -> key of villi.exact_values
 VOLUMES_AREAS = {
@@ -28,29 +28,6 @@ VOLUMES_AREAS = {
     "cut_area": "cut_area",
 }
 LENGTHS = {"capillary_length": "capillary_length", "longest_path": "longest_path"}
-
-
-@pytest.fixture(autouse=True)
-def _detach_cli_logging():
-    """``main()`` attaches a handler to the (captured, later closed) stderr: detach it."""
-    yield
-    logger = logging.getLogger("capillary")
-    for h in list(logger.handlers):
-        logger.removeHandler(h)
-    logger.propagate = True
-
-
-def on_root(comm, fn, *args, **kwargs):
-    out, err = None, None
-    if comm.rank == 0:
-        try:
-            out = fn(*args, **kwargs)
-        except Exception as exc:  # re-raised on every rank below
-            err = exc
-    err = comm.bcast(err, root=0)
-    if err is not None:
-        raise err
-    return comm.bcast(out, root=0)
 
 
 @pytest.fixture(scope="module", params=list(villi.GENERATORS))

@@ -22,6 +22,7 @@ from capillary.cli import EXIT_USER_ERROR, main
 from capillary.geometry import surfaces as su
 from capillary.geometry import tags, villi
 from capillary.geometry.model import GeometryError
+from capillary.pipeline import on_root
 
 trimesh = pytest.importorskip("trimesh")
 
@@ -29,20 +30,6 @@ SIZES = dict(size=4.0, wall_size=1.0, wall_distance=6.0)
 #: element sizes of the exported STL surfaces (villus, capillary), um
 EXPORT = dict(size=1.5, capillary_size=0.5)
 KINDS = ("straight", "branched")
-
-
-def on_root(comm, fn, *args, **kwargs):
-    """Run ``fn`` on rank 0; every rank gets its result or its exception."""
-    out, err = None, None
-    if comm.rank == 0:
-        try:
-            out = fn(*args, **kwargs)
-        except Exception as exc:  # re-raised on every rank below
-            err = exc
-    err = comm.bcast(err, root=0)
-    if err is not None:
-        raise err
-    return comm.bcast(out, root=0)
 
 
 def measures(path, comm):
