@@ -47,6 +47,15 @@ class SubDomain:
     vertex_map: dmesh.EntityMap
     geom_map: np.ndarray
 
+    def cell_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(submesh cells, their parent cells), owned and ghost: the cell
+        lists for ``Function.interpolate(..., cells0=, cells1=)`` between a
+        function on the submesh and one on the parent mesh."""
+        imap = self.mesh.topology.index_map(self.mesh.topology.dim)
+        sub_cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
+        parent_cells = np.asarray(self.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
+        return sub_cells, parent_cells
+
 
 @dataclass
 class VillusMesh:

@@ -565,6 +565,25 @@ def _rm(path: Path) -> None:
         path.unlink()
 
 
+def _attempt(st: Stage, ctx: StageContext, dest: Path, record: dict, w, root, t0: float) -> float:
+    """Run one stage or point into its empty temporary directory ``ctx.out``,
+    then move it to ``dest`` and mark ``record`` complete (the manifest save
+    is the commit marker, last).  On failure ``record`` is marked failed and
+    the temporary output removed.  Returns the wall time since ``t0``."""
+    tmp, comm = ctx.out, ctx.comm
+    root(lambda: (_rm(tmp), tmp.mkdir(parents=True)))
+    try:
+        result = _call_stage(st, ctx, comm)
+    except BaseException as exc:
+        _fail(w, record, exc, root, tmp)
+        raise
+    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    outputs = root(lambda: _commit_dir(tmp, dest))
+    record.update({"status": "complete", "finished": _now(), "wall_time": wall, "outputs": outputs, "result": result})
+    root(w.save)  # the marker, last
+    return wall
+
+
 def _call_stage(st: Stage, ctx: StageContext, comm: MPI.Comm) -> dict:
     """Call a stage function on every rank; any rank's exception is raised on all."""
     import pickle
@@ -712,20 +731,8 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
                 pe = {"params": pt.params, "status": "running", "started": _now(), "ranks": comm.size}
                 entry["points"][pid] = pe
                 root(w.save)
-                tmp = tmp_root / st.name / pid
-                root(lambda: (_rm(tmp), tmp.mkdir(parents=True)))
-                t1 = time.perf_counter()
-                ctx = StageContext(comm, config, run_dir, st.name, tmp, pt, m)
-                try:
-                    result = _call_stage(st, ctx, comm)
-                except BaseException as exc:
-                    _fail(w, pe, exc, root, tmp)
-                    raise
-                wall = comm.allreduce(time.perf_counter() - t1, op=MPI.MAX)
-                outputs = root(lambda: _commit_dir(tmp, run_dir / st.name / pid))
-                pe.update({"status": "complete", "finished": _now(), "wall_time": wall, "outputs": outputs,
-                           "result": result})
-                root(w.save)  # the marker, last
+                wall = _attempt(st, StageContext(comm, config, run_dir, st.name, tmp_root / st.name / pid, pt, m),
+                                run_dir / st.name / pid, pe, w, root, time.perf_counter())
                 done.append(pid)
                 _log.info("  %s %s: %.2f s", st.name, pid, wall)
             computed_points[st.name] = done
@@ -734,19 +741,8 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
             root(w.save)
         else:
             root(w.save)
-            tmp = tmp_root / st.name
-            root(lambda: (_rm(tmp), tmp.mkdir(parents=True)))
-            ctx = StageContext(comm, config, run_dir, st.name, tmp, None, m)
-            try:
-                result = _call_stage(st, ctx, comm)
-            except BaseException as exc:
-                _fail(w, entry, exc, root, tmp)
-                raise
-            wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
-            outputs = root(lambda: _commit_dir(tmp, run_dir / st.name))
-            entry.update({"status": "complete", "finished": _now(), "wall_time": wall, "outputs": outputs,
-                          "result": result})
-            root(w.save)  # the marker, last
+            wall = _attempt(st, StageContext(comm, config, run_dir, st.name, tmp_root / st.name, None, m),
+                            run_dir / st.name, entry, w, root, t0)
             _log.info("stage %s: %.2f s", st.name, wall)
         computed.append(st.name)
     m["history"][-1].update({"finished": _now(),

@@ -164,10 +164,7 @@ def velocity_on_lumen(lumen, w):
     deg = W.ufl_element().basix_element.degree
     Vl = fem.functionspace(lumen.mesh, _velocity_element(deg))
     ul = fem.Function(Vl, name="u")
-    tdim = lumen.mesh.topology.dim
-    imap = lumen.mesh.topology.index_map(tdim)
-    sub_cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
-    parent_cells = np.asarray(lumen.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
+    sub_cells, parent_cells = lumen.cell_pairs()
     ul.interpolate(w, cells0=parent_cells, cells1=sub_cells)
     ul.x.scatter_forward()
     return ul

@@ -131,10 +131,7 @@ def velocity_on_parent(vm: VillusMesh, lumen: SubDomain, u: fem.Function) -> fem
     shape = (vm.mesh.geometry.dim,)
     W = fem.functionspace(vm.mesh, ("Discontinuous Lagrange", deg, shape))
     w = fem.Function(W, name="u")
-    tdim = vm.mesh.topology.dim
-    imap = lumen.mesh.topology.index_map(tdim)
-    sub_cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
-    parent_cells = np.asarray(lumen.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
+    sub_cells, parent_cells = lumen.cell_pairs()
     w.interpolate(u, cells0=sub_cells, cells1=parent_cells)
     w.x.scatter_forward()
     return w
