@@ -2,7 +2,7 @@
 
 Studies, each printing a table (run from the worktree root, under the CPU lock)::
 
-    python benchmarks/bench_flow.py table --kind branched --levels 1.4,1.0,0.7 --ranks 1,2
+    python benchmarks/bench_flow.py table --kind branched --levels 1.4,1.0,0.7,0.5 --ranks 1,2   # 0.5: the largest MUMPS fits in 24 GB
     python benchmarks/bench_flow.py table --kind branched --levels 0.37 --ranks 2 --solvers fieldsplit   # ~1e6 tets
     python benchmarks/bench_flow.py poiseuille --levels 1.0,0.7,0.5 --ranks 2 --solvers fieldsplit
 

@@ -152,6 +152,9 @@ class FlowSettings:
     velocity_operator: str = _f("strain", "operator the velocity-block AMG is built on: the Stokes block "
                                 "2 mu eps(u):eps(v) itself, or the vector Laplacian mu grad(u):grad(v) "
                                 "(decoupled components, 1/3 of the non-zeros)", choices=("strain", "laplacian"))
+    velocity_sweeps: int = _f(1, "SSOR sweeps before and after the coarse correction on every level of the "
+                              "velocity AMG: 1 is the fastest; 2 takes 15-25 % fewer MINRES iterations for "
+                              "about 25 % more time (docs/flow.md)", check="positive_int")
     petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value; the "
                              "fieldsplit blocks are fieldsplit_u_ and fieldsplit_p_)")
 

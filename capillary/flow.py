@@ -46,10 +46,10 @@ Solvers (``FlowSettings.solver``, ``.preconditioner``, ``.ksp_type``)
     ``fieldsplit`` + ``diagonal`` (default): MINRES with the additive
     (block-diagonal) fieldsplit preconditioner diag(A_uu, (1/mu) M_p):
     smoothed-aggregation GAMG (block size 3, rigid-body-mode near-nullspace,
-    threshold 0.05, one SSOR sweep as smoother, MUMPS on the coarsest level)
-    on the velocity block and 3 Chebyshev-Jacobi steps on the viscosity-scaled
-    pressure mass matrix, which is spectrally equivalent to the Schur
-    complement B A^-1 B^T.  Nest matrices.  ``fieldsplit`` + ``triangular``:
+    threshold 0.02, two aggressive levels, one SSOR sweep as smoother, MUMPS
+    on the coarsest level) on the velocity block and 6 Chebyshev-Jacobi steps
+    on the viscosity-scaled pressure mass matrix, which is spectrally
+    equivalent to the Schur complement B A^-1 B^T.  Nest matrices.  ``fieldsplit`` + ``triangular``:
     (F)GMRES with the block upper-triangular (Schur ``upper``)
     preconditioner, the same blocks; the matrix is then assembled with
     +q div u (see :func:`stokes_forms`).  ``mumps``: direct LU of the
@@ -275,7 +275,7 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
 
     if block:
         options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type,
-                                                    settings.preconditioner)
+                                                    settings.preconditioner, settings.velocity_sweeps)
         options.update(settings.petsc_options)
         A = fpetsc.assemble_matrix(a, bcs=bcs, kind="nest")
         A.assemble()

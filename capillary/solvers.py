@@ -85,22 +85,27 @@ def attach_monitor(ksp: PETSc.KSP, what: str) -> None:
 # what the options asked for.
 
 #: velocity block: smoothed-aggregation AMG (block size 3, rigid-body
-#: near-nullspace set by the caller), one V-cycle per application.  Tuned on
-#: the branched villus (1.8e4 lumen cells, 1.0e5 dofs, MINRES rtol 1e-8,
-#: see docs/flow.md): PETSc's default smoother (2 Chebyshev-Jacobi steps)
-#: with threshold 0.02 took 169 iterations / 22.9 s; threshold 0.05: 156;
-#: 3 Chebyshev steps: 145 / 17.5 s; one local symmetric SOR sweep (SSOR) as
-#: smoother, threshold 0.05: 141 iterations / 11.7 s, the fastest; Chebyshev
-#: accelerated SSOR: 110 iterations but 17.5 s; exact LU velocity block: 87.
-#: Every component is a fixed symmetric positive linear operator (SSOR pre-
-#: and post-smoothing are adjoint), as MINRES needs.
+#: near-nullspace set by the caller), one V-cycle per application, one local
+#: symmetric SOR sweep (SSOR) before and after the coarse correction (adjoint
+#: pair: the V-cycle is a fixed SPD operator, as MINRES needs), MUMPS on the
+#: coarsest level.  Tuned on the branched villus on the idle machine
+#: (2026-12-15, MINRES rtol 1e-8, docs/flow.md has the table): against the
+#: previous defaults (threshold 0.05, one aggressive level, 3 pressure steps:
+#: 153 iterations / 55.7 s at 2.5e5 dofs, 1 rank) the strength threshold 0.02
+#: drops fewer weak graph edges, so the aggregates are larger and the hierarchy
+#: smaller (1e5 dofs: first coarse level 3444 instead of 5112 rows, operator
+#: complexity 1.18 instead of 1.36, 3 levels instead of 4), which makes the
+#: Galerkin products (most of the set-up) and each V-cycle cheaper; a second
+#: aggressive (MIS-2) level shrinks it further: 139 iterations / 39.7 s.
+#: Unsmoothed aggregation (``pc_gamg_agg_nsmooths 0``) set up 10x faster but
+#: its iterations grew 1.3-1.4x per halving of h; it stays an option.
 STOKES_VELOCITY_GAMG: dict[str, object] = {
     "ksp_type": "preonly",
     "pc_type": "gamg",
     "pc_gamg_type": "agg",
     "pc_gamg_agg_nsmooths": 1,
-    "pc_gamg_threshold": 0.05,
-    "pc_gamg_aggressive_coarsening": 1,
+    "pc_gamg_threshold": 0.02,
+    "pc_gamg_aggressive_coarsening": 2,
     "pc_gamg_coarse_eq_limit": 1000,
     "mg_levels_ksp_type": "richardson",
     "mg_levels_ksp_max_it": 1,
@@ -111,11 +116,15 @@ STOKES_VELOCITY_GAMG: dict[str, object] = {
 }
 
 #: pressure block: the viscosity-scaled pressure mass matrix (1/mu) M_p,
-#: approximated by a few Chebyshev-Jacobi steps (a fixed SPD polynomial; the
-#: mass matrix is spectrally equivalent to its diagonal).
+#: approximated by a fixed number of Chebyshev-Jacobi steps (a fixed SPD
+#: polynomial; the mass matrix is spectrally equivalent to its diagonal).
+#: 6 steps instead of 3 cut the MINRES iterations by 10-15 % (131 -> 125 at
+#: 1e5 dofs with the old velocity block, 181 -> 154 with unsmoothed
+#: aggregation) for a negligible cost (the block is 3 % of the dofs); 10 or
+#: 20 steps gave no further gain.
 STOKES_PRESSURE_MASS: dict[str, object] = {
     "ksp_type": "chebyshev",
-    "ksp_max_it": 3,
+    "ksp_max_it": 6,
     "ksp_chebyshev_esteig_steps": 20,
     "pc_type": "jacobi",
     "ksp_norm_type": "none",
@@ -124,7 +133,7 @@ STOKES_PRESSURE_MASS: dict[str, object] = {
 
 
 def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres",
-                              preconditioner: str = "diagonal") -> dict[str, object]:
+                              preconditioner: str = "diagonal", velocity_sweeps: int = 1) -> dict[str, object]:
     """Krylov method + fieldsplit block preconditioner: GAMG on u, (1/mu) M_p on p.
 
     ``diagonal``: the additive (block-diagonal) preconditioner diag(A, (1/mu) M_p),
@@ -136,6 +145,9 @@ def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres"
     preconditioned operator has the eigenvalue 1 (velocity) and the spectrum of
     S~^-1 S (pressure), one cluster instead of MINRES's two intervals on
     either side of zero, hence about half the iterations for the same blocks.
+
+    ``velocity_sweeps``: SSOR sweeps per smoothing step on every AMG level of
+    the velocity block (``fieldsplit_u_mg_levels_ksp_max_it``).
 
     Keys are relative to the KSP's prefix.  With an inner Krylov solve that is
     not a fixed linear operator (e.g. ``fieldsplit_p_ksp_type = cg``) the outer
@@ -167,7 +179,10 @@ def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres"
         # works on the preconditioning matrix (1/mu) M_p only
         pressure = {"fieldsplit_p_ksp_type": "preonly", "fieldsplit_p_pc_type": "ksp"}
         pressure.update({f"fieldsplit_p_ksp_{k}": v for k, v in STOKES_PRESSURE_MASS.items()})
+    if int(velocity_sweeps) < 1:
+        raise ValueError(f"velocity_sweeps must be a positive integer, got {velocity_sweeps!r}")
     opts.update({f"fieldsplit_u_{k}": v for k, v in STOKES_VELOCITY_GAMG.items()})
+    opts["fieldsplit_u_mg_levels_ksp_max_it"] = int(velocity_sweeps)
     opts.update(pressure)
     return opts
 

@@ -162,3 +162,22 @@ def test_multistart_dealt_over_two_ranks():
     assert [r.p for r in par.runs] == [r.p for r in ser.runs]
     assert np.allclose(par.p, p_star, atol=1e-4)
     assert par.n_solves == ser.n_solves
+
+
+def test_optimum_plateau_of_a_known_curve():
+    """ratio(p) = 1.2 - 0.1 (p - 1)^2: N >= (1 - d) 1.2 for |p - 1| <= sqrt(1.2 d / 0.1)."""
+    import math
+
+    from capillary.dilation.study import optimum_plateau
+
+    f = lambda q: 1.2 - 0.1 * (q - 1.0) ** 2  # noqa: E731
+    R0 = 4.7
+    for drop in (0.005, 0.01):
+        w = math.sqrt(1.2 * drop / 0.1)
+        pl = optimum_plateau(f, 1.0, 1.2, 3.0, drop, R0)
+        assert abs(pl["R_max_low"] - R0 * (1 + 1.0 - w)) < 1e-5
+        assert abs(pl["R_max_high"] - R0 * (1 + 1.0 + w)) < 1e-5
+        assert abs(pl["ratio_level"] - (1 - drop) * 1.2) < 1e-15
+    # the curve does not fall far enough inside the sweep on the right: no upper end
+    pl = optimum_plateau(f, 1.0, 1.2, 1.2, 0.01, R0)
+    assert pl["R_max_high"] is None and pl["R_max_low"] is not None

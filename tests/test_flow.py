@@ -21,7 +21,7 @@ from mpi4py import MPI
 
 from capillary import flow
 from capillary import mesh as cmesh
-from capillary.config import FlowSettings
+from capillary.config import ConfigError, FlowSettings, parse_config
 from capillary.geometry import tags, villi
 from capillary.solvers import SolverError
 
@@ -155,6 +155,19 @@ def test_fieldsplit_matches_mumps(lumen, sol):
     # AMG built on the vector Laplacian instead of the strain operator: same discrete solution
     lap = flow.solve_stokes(lumen, DP, MU, FlowSettings(velocity_operator="laplacian"))
     assert flow.resistance(lap) == pytest.approx(flow.resistance(direct), rel=1e-6)
+
+
+def test_velocity_sweeps_stronger_smoother(branched):
+    """Two SSOR sweeps per AMG level: a stronger velocity block (fewer MINRES
+    iterations), the same discrete solution; the setting reaches PETSc."""
+    one = flow.solve_stokes(branched, DP, MU, FlowSettings())
+    two = flow.solve_stokes(branched, DP, MU, FlowSettings(velocity_sweeps=2))
+    assert two.iterations < one.iterations
+    assert flow.resistance(two) == pytest.approx(flow.resistance(one), rel=1e-6)
+    assert two.info["unused_options"] == []
+    with pytest.raises(ConfigError, match="velocity_sweeps"):
+        parse_config("[flow]\nvelocity_sweeps = 0\n")
+    assert parse_config("[flow]\nvelocity_sweeps = 2\n").flow.velocity_sweeps == 2
 
 
 def test_non_convergence_raises(lumen):

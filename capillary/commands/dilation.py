@@ -158,6 +158,10 @@ def run_sweep(args) -> int:
                  "optimum R_max = %.2f um, N/N0 = %.4f (interior: %s); %d shapes in %.1f s",
                  k, st["Q_rel_err"], graetz, r["optimum"]["R_max"],
                  r["optimum"]["ratio"], r["optimum"]["interior"], args.n_shapes, r["time_sweep_s"])
+        for drop, pl in r["optimum"]["plateau"].items():
+            fmt = lambda v: "beyond the sweep" if v is None else f"{v:.2f} um"  # noqa: E731
+            log.info("%s: N within %s of the optimum for R_max from %s to %s", k, drop, fmt(pl["R_max_low"]),
+                     fmt(pl["R_max_high"]))
         if args.starts_2dof:
             o2, _ = run_opt(RADIUS_DEFINITIONS[k], phys, dofs=(2,), n_starts=args.starts_2dof, hi=args.rmax_max,
                             res=res, variant=args.variant, comm=comm, villous_thickness=args.villous_thickness,

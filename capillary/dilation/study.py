@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from capillary.dilation.model import AxisymmetricModel, MeshResolution
-from scipy.optimize import minimize_scalar
+from scipy.optimize import brentq, minimize_scalar
 
 from capillary.dilation.optimize import Objective, contour, contour_grid, optimize, sweep
 from capillary.dilation.shape import Dilation, ShapeFamily, asymmetry
@@ -32,6 +32,28 @@ def straight_check(model: AxisymmetricModel) -> dict:
     else:  # O2 also enters through gamma_u: no Graetz problem
         out.update({"N_graetz": None, "N_rel_err": None, "x_star": None})
     return out
+
+
+#: relative drops of N below its optimum that bound the reported plateau of the 1-DOF curve
+PLATEAU_DROPS = (0.005, 0.01)
+
+
+def optimum_plateau(ratio, p_opt: float, ratio_opt: float, p_max: float, drop: float, R0: float) -> dict:
+    """How sharply the 1-DOF optimum is defined: the R_max interval on which
+    N >= (1 - drop) N_opt.
+
+    ``ratio(p)`` is N/N_straight of the 1-DOF shape R_max = R0 (1 + p), maximal
+    (``ratio_opt``) at ``p_opt``; each end is the root of
+    ratio(p) = (1 - drop) ratio_opt found by Brent's method on [0, p_opt] and
+    [p_opt, p_max] (``None`` if the curve does not fall that far inside the
+    swept range).  A wide plateau means the optimal R_max is ill-conditioned:
+    a small change in the model moves it far."""
+    level = (1.0 - drop) * ratio_opt
+    g = lambda q: ratio(q) - level  # noqa: E731
+    lo = brentq(g, 0.0, p_opt, xtol=1e-6) if g(0.0) < 0 else None
+    hi = brentq(g, p_opt, p_max, xtol=1e-6) if g(p_max) < 0 else None
+    return {"R_max_low": None if lo is None else R0 * (1 + lo),
+            "R_max_high": None if hi is None else R0 * (1 + hi), "ratio_level": level}
 
 
 def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_over_r0_max: float = 3.0,
@@ -62,13 +84,18 @@ def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_
         br = minimize_scalar(lambda q: -model.solve([q]).N / base.N, bounds=(ps[i - 1], ps[i + 1]),
                              method="bounded", options={"xatol": 1e-5})
         p_opt, ratio_opt, n_refine = float(br.x), float(-br.fun), int(br.nfev)
+    plateau = {}
+    if interior:
+        f = lambda q: model.solve([q]).N / base.N  # noqa: E731
+        plateau = {f"{100 * d:g}%": optimum_plateau(f, p_opt, ratio_opt, float(ps[-1]), d, geom.R0)
+                   for d in PLATEAU_DROPS}
     return {
         "geometry": geom.__dict__, "variant": variant, "dP": model.dP, "n_cells": model.n_cells,
         "n_dofs": model.n_dofs, "straight": straight_check(model),
         "p": ps.tolist(), "R_max": [r.R_max for r in results], "ratio": ratio, "eq15_ratio": eq15,
         "N": [r.N for r in results], "Q": [r.Q for r in results], "balance": [r.balance for r in results],
         "optimum": {"interior": interior, "p": p_opt, "R_max": geom.R0 * (1 + p_opt), "ratio": ratio_opt,
-                    "refine_solves": n_refine},
+                    "refine_solves": n_refine, "plateau": plateau},
         "pe_eff": model.pe_eff(), "villous_thickness": villous_thickness if variant == "s3" else None,
         "time_build_s": t_build, "time_sweep_s": t_sweep, "n_shapes": n_shapes,
     }
