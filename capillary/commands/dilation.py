@@ -176,7 +176,8 @@ def run_sweep(args) -> int:
     with _Staging(args.out) as tmp:
         _dump(tmp / "sweep.json", results)
         curves = {f"{k}: R0 = {RADIUS_DEFINITIONS[k].R0} um, lambda = {RADIUS_DEFINITIONS[k].lam} um":
-                  {"R_max": r["R_max"], "ratio": r["ratio"], "eq15": r["eq15_ratio"]} for k, r in results.items()}
+                  {"R_max": r["R_max"], "ratio": r["ratio"], "eq15": r["eq15_ratio"],
+                   "plateau": _plateau_bar(r["optimum"], "1%")} for k, r in results.items()}
         marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k}: 1-DOF optimum",
                   "marker": "s", "color": f"C{i}"} for i, (k, r) in enumerate(results.items())]
         marks += [{"R_max": r["optimum_2dof"]["R_max"], "ratio": r["optimum_2dof"]["value"],
@@ -186,6 +187,12 @@ def run_sweep(args) -> int:
     comm.barrier()
     log.info("wrote %s", args.out)
     return 0
+
+
+def _plateau_bar(optimum: dict, drop: str) -> dict | None:
+    """The ``drop`` plateau of a sweep's optimum, as :func:`figures.fig4b` draws it."""
+    pl = optimum.get("plateau", {}).get(drop)
+    return dict(pl, drop=drop) if pl else None
 
 
 def run_optimize(args) -> int:

@@ -14,7 +14,9 @@ from capillary.dilation.shape import ShapeFamily, sample_points  # noqa: E402
 
 def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float | None = None):
     """N/N_straight (%) vs R_max.  ``curves``: label -> dict(R_max, ratio, eq15 (optional)).
-    ``markers``: list of dict(R_max, ratio, label, marker)."""
+    ``markers``: list of dict(R_max, ratio, label, marker).  A curve's optional
+    ``plateau`` dict(R_max_low, R_max_high, ratio_level, drop) is drawn as a
+    bar at that level: where N is within ``drop`` of the optimum."""
     fig, ax = plt.subplots(figsize=(6, 4.2))
     styles = ["-", "--", ":", "-."]
     for i, (label, c) in enumerate(curves.items()):
@@ -22,12 +24,21 @@ def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float 
         if c.get("eq15") is not None:
             ax.plot(c["R_max"], 100 * (np.asarray(c["eq15"]) - 1), "-.", color=line.get_color(), alpha=0.6,
                     label=f"{label}: Eq (15)")
+        pl = c.get("plateau")
+        if pl:
+            lo = pl["R_max_low"] if pl["R_max_low"] is not None else min(c["R_max"])
+            hi = pl["R_max_high"] if pl["R_max_high"] is not None else max(c["R_max"])
+            ax.hlines(100 * (pl["ratio_level"] - 1), lo, hi, colors=line.get_color(), lw=4, alpha=0.35,
+                      label=f"N within {pl['drop']} of the optimum")
     for m in markers or []:
         kw = {"color": m["color"]} if m.get("color") else {}
         ax.plot([m["R_max"]], [100 * (m["ratio"] - 1)], m.get("marker", "s"), ms=9 if m.get("marker") == "*" else 7,
                 label=m["label"], ls="none", **kw)
     if measured_rmax:
         ax.axvline(measured_rmax, color="k", lw=0.8, ls=":", label=f"measured R_max = {measured_rmax} um")
+        # the paper's claim: the optimal R_max lies within about 33 % of the measured one
+        ax.axvspan(measured_rmax * (1 - 0.33), measured_rmax * 1.33, color="k", alpha=0.06,
+                   label="paper: optimum within ~33 % of it")
     ax.set_xlabel("R_max (um)")
     ax.set_ylabel("increase in N over a straight tube (%)")
     ax.legend(fontsize=7)
