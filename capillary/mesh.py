@@ -56,6 +56,34 @@ class SubDomain:
         parent_cells = np.asarray(self.cell_map.sub_topology_to_topology(sub_cells, False), dtype=np.int32)
         return sub_cells, parent_cells
 
+    def to_parent(self, parent: dmesh.Mesh, f: fem.Function, name: str | None = None) -> fem.Function:
+        """``f`` (Lagrange on this submesh) as a *discontinuous* Lagrange field
+        of the same degree and shape on ``parent``, zero outside the submesh.
+
+        On every submesh cell the DG space holds the same polynomials as f's
+        space on the identical parent cell, so the cell-by-cell interpolation
+        copies f exactly (to round-off), whatever f does on the submesh
+        boundary.  :meth:`from_parent` is its inverse."""
+        el = f.function_space.ufl_element().basix_element
+        shape = f.function_space.value_shape
+        W = fem.functionspace(parent, ("Discontinuous Lagrange", el.degree, shape))
+        w = fem.Function(W, name=name or f.name)
+        sub_cells, parent_cells = self.cell_pairs()
+        w.interpolate(f, cells0=sub_cells, cells1=parent_cells)
+        w.x.scatter_forward()
+        return w
+
+    def from_parent(self, w: fem.Function, element: tuple, name: str | None = None) -> fem.Function:
+        """The submesh part of the parent-mesh field ``w`` in the space
+        ``element`` on this submesh, interpolated cell by cell (exact when w
+        came from :meth:`to_parent` of a field of that space)."""
+        V = fem.functionspace(self.mesh, element)
+        f = fem.Function(V, name=name or w.name)
+        sub_cells, parent_cells = self.cell_pairs()
+        f.interpolate(w, cells0=parent_cells, cells1=sub_cells)
+        f.x.scatter_forward()
+        return f
+
 
 @dataclass
 class VillusMesh:

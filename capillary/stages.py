@@ -12,15 +12,19 @@ committed atomically) directory::
                              the whole villus, zero in the tissue)
                 vtx/u.bp, vtx/p.bp, vtx/wss.bp (ParaView)
     transport/max/       c_max.bp   tissue submesh, facet_tags, c (N_max problem)
-    transport/dP_<v>/    c_full.bp  villus mesh, tags, u, c    (N)
-                         c_flow.bp  lumen submesh, facet_tags, u, c  (N_flow)
-                         vtx/c_*.bp
+    transport/dP_<v>/    c.bp  c_full (P2: N) and c_flow (DG2, lumen cells:
+                               N_flow) on the mesh of flow/velocity.bp, no mesh
+                         vtx/c_full.bp, vtx/c_flow.bp
     postprocess/ summary.json (docs/summary-schema.md)
 
-Every checkpoint holds its own mesh (adios4dolfinx: one mesh per file, the
-mesh before the functions), so it is read back on any number of ranks
-(N-to-M) without reference to another file.  The velocity is stored at the
-reference pressure drop :data:`FLOW_DP_REF`; Stokes is linear, so
+Every checkpoint but the sweep points' ``c.bp`` holds its own mesh
+(adios4dolfinx: one mesh per file, the mesh before the functions), so it is
+read back on any number of ranks (N-to-M) without reference to another file.
+A sweep point stores only its two concentrations, in the input ordering of
+``flow/velocity.bp``'s mesh (``write_function_on_input_mesh``), so it is read
+back N-to-M onto that mesh; the point's mesh and velocity are not repeated
+(on the demo, 11 MB a point instead of 38 MB).  The velocity is stored at
+the reference pressure drop :data:`FLOW_DP_REF`; Stokes is linear, so
 u(dP) = dP / FLOW_DP_REF * u.
 
 Post-processing (:func:`postprocess_stage`) recomputes every reported
@@ -36,7 +40,7 @@ import json
 import math
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from mpi4py import MPI
@@ -51,6 +55,11 @@ VILLUS_MSH = "villus.msh"
 MESH_CHECKPOINT = "mesh.bp"
 FLOW_CHECKPOINT = "flow.bp"
 VELOCITY_CHECKPOINT = "velocity.bp"
+#: one sweep point's concentrations (no mesh: see the module docstring)
+POINT_FIELDS = "c.bp"
+#: version of the sweep points' file layout (a stage input: a run written by an
+#: older layout is recomputed, not misread)
+POINT_FORMAT = 2
 SUMMARY = "summary.json"
 ENGINE = "BP4"
 #: pressure drop of the stored flow solution (Pa): Table 3 gives u_max at 0.5 Pa
@@ -74,6 +83,12 @@ def _needs(module: str, stage: str):
 # ------------------------------------------------------------- checkpoints
 
 
+def _write_attrs(adios4dolfinx, path: Path, comm: MPI.Comm, attrs: dict) -> None:
+    adios4dolfinx.write_attributes(path, comm, "capillary",
+                                   {k: np.atleast_1d(np.asarray(v, dtype=np.float64)) for k, v in attrs.items()},
+                                   engine=ENGINE)
+
+
 def write_checkpoint(path: Path, mesh, meshtags: dict | None = None, functions: dict | None = None,
                      attrs: dict | None = None) -> None:
     """One self-contained adios4dolfinx checkpoint: the mesh, then named
@@ -86,15 +101,60 @@ def write_checkpoint(path: Path, mesh, meshtags: dict | None = None, functions: 
     for name, f in (functions or {}).items():
         adios4dolfinx.write_function(path, f, engine=ENGINE, name=name)
     if attrs:
-        adios4dolfinx.write_attributes(path, mesh.comm, "capillary",
-                                       {k: np.atleast_1d(np.asarray(v, dtype=np.float64)) for k, v in attrs.items()},
-                                       engine=ENGINE)
+        _write_attrs(adios4dolfinx, path, mesh.comm, attrs)
+
+
+def write_fields_on_input_mesh(path: Path, msh, functions: dict, attrs: dict | None = None) -> None:
+    """Functions on ``msh`` (a mesh read from a checkpoint) without the mesh,
+    in that checkpoint's input ordering, plus numeric attributes
+    (collective).  Read back with :func:`read_fields_on_input_mesh` onto the
+    mesh read again from the same checkpoint, on any number of ranks."""
+    adios4dolfinx = _needs("adios4dolfinx", "checkpoint")
+    path = Path(path)
+    for name, f in functions.items():
+        if f.function_space.mesh is not msh:
+            raise ValueError(f"function {name!r} is not on the given mesh")
+        adios4dolfinx.write_function_on_input_mesh(path, f, engine=ENGINE, name=name)
+    if attrs:
+        _write_attrs(adios4dolfinx, path, msh.comm, attrs)
 
 
 def _check_readable(path: Path, comm: MPI.Comm) -> None:
     ok = comm.bcast(Path(path).is_dir() if comm.rank == 0 else None, root=0)
     if not ok:
         raise PipelineError(f"checkpoint not found: {path}")
+
+
+def _collective_read(path: Path, comm: MPI.Comm, read: Callable[[], dict]) -> dict:
+    """``read()`` on every rank; any rank's failure (ADIOS2 raises plain
+    RuntimeErrors/KeyErrors on damaged files) raises :class:`PipelineError`
+    on every rank."""
+    _check_readable(path, comm)
+    out, error = {}, None
+    try:
+        out = read()
+    except Exception as exc:
+        error = f"{type(exc).__name__}: {exc}"
+    errors = comm.allgather(error)
+    first = next((e for e in errors if e is not None), None)
+    if first is not None:
+        raise PipelineError(f"checkpoint {path} cannot be read ({first}); it is damaged: rerun with --force")
+    return out
+
+
+def _read_fields(adios4dolfinx, path: Path, msh, functions: dict[str, tuple], attrs: bool) -> dict[str, Any]:
+    from dolfinx import fem
+
+    out: dict[str, Any] = {}
+    for name, element in functions.items():
+        f = fem.Function(fem.functionspace(msh, element), name=name)
+        adios4dolfinx.read_function(path, f, engine=ENGINE, name=name)
+        f.x.scatter_forward()
+        out[name] = f
+    if attrs:
+        out["attrs"] = {k: np.asarray(v) for k, v in
+                        adios4dolfinx.read_attributes(path, msh.comm, "capillary", engine=ENGINE).items()}
+    return out
 
 
 def read_checkpoint(path: Path, comm: MPI.Comm, meshtags: tuple[str, ...] = (),
@@ -104,36 +164,31 @@ def read_checkpoint(path: Path, comm: MPI.Comm, meshtags: tuple[str, ...] = (),
     ``functions`` maps a name to its element (``("Lagrange", 1)``); returns
     {"mesh", <meshtag names>, <function names>, "attrs"}.  An unreadable
     (damaged) file raises :class:`PipelineError` on every rank."""
-    from dolfinx import fem
     from dolfinx.mesh import GhostMode
 
     adios4dolfinx = _needs("adios4dolfinx", "reading a checkpoint")
     path = Path(path)
-    _check_readable(path, comm)
-    out: dict[str, Any] = {}
-    error = None
-    try:
+
+    def read():
         msh = adios4dolfinx.read_mesh(path, comm, engine=ENGINE, ghost_mode=GhostMode.shared_facet)
         tdim = msh.topology.dim
         msh.topology.create_connectivity(tdim - 1, tdim)
-        out["mesh"] = msh
+        out: dict[str, Any] = {"mesh": msh}
         for name in meshtags:
             out[name] = adios4dolfinx.read_meshtags(path, msh, meshtag_name=name, engine=ENGINE)
-        for name, element in (functions or {}).items():
-            f = fem.Function(fem.functionspace(msh, element), name=name)
-            adios4dolfinx.read_function(path, f, engine=ENGINE, name=name)
-            f.x.scatter_forward()
-            out[name] = f
-        if attrs:
-            out["attrs"] = {k: np.asarray(v) for k, v in
-                            adios4dolfinx.read_attributes(path, comm, "capillary", engine=ENGINE).items()}
-    except Exception as exc:  # ADIOS2 raises plain RuntimeErrors/KeyErrors on damaged files
-        error = f"{type(exc).__name__}: {exc}"
-    errors = comm.allgather(error)
-    first = next((e for e in errors if e is not None), None)
-    if first is not None:
-        raise PipelineError(f"checkpoint {path} cannot be read ({first}); it is damaged: rerun with --force")
-    return out
+        out.update(_read_fields(adios4dolfinx, path, msh, functions or {}, attrs))
+        return out
+
+    return _collective_read(path, comm, read)
+
+
+def read_fields_on_input_mesh(path: Path, msh, functions: dict[str, tuple], attrs: bool = False) -> dict[str, Any]:
+    """Read :func:`write_fields_on_input_mesh` files onto ``msh`` (read from
+    the checkpoint they were written against); ``functions`` maps a name to
+    its element.  An unreadable file raises :class:`PipelineError` on every rank."""
+    adios4dolfinx = _needs("adios4dolfinx", "reading a checkpoint")
+    path = Path(path)
+    return _collective_read(path, msh.comm, lambda: _read_fields(adios4dolfinx, path, msh, functions, attrs))
 
 
 def _vm(ck: dict):
@@ -158,16 +213,8 @@ def velocity_on_lumen(lumen, w):
     made by :func:`capillary.transport.velocity_on_parent`) as the same DG
     field on the lumen submesh: the same polynomials on identical cells, so the
     cell-by-cell interpolation is exact (to round-off)."""
-    from dolfinx import fem
-
-    W = w.function_space
-    deg = W.ufl_element().basix_element.degree
-    Vl = fem.functionspace(lumen.mesh, _velocity_element(deg))
-    ul = fem.Function(Vl, name="u")
-    sub_cells, parent_cells = lumen.cell_pairs()
-    ul.interpolate(w, cells0=parent_cells, cells1=sub_cells)
-    ul.x.scatter_forward()
-    return ul
+    deg = w.function_space.ufl_element().basix_element.degree
+    return lumen.from_parent(w, _velocity_element(deg), name="u")
 
 
 # ------------------------------------------------------------------ geometry
@@ -428,13 +475,14 @@ def transport_stage(ctx: StageContext) -> dict:
         return {"variant": "max", "N_max": res.N_max, "inflow": res.inflow, "balance_error": res.balance.error,
                 "iterations": res.iterations}
     dP = float(ctx.point.params["dP"])
-    vm, lumen, ul, full, flw, w = _flow_problems(ctx)
+    vm, lumen, ul, full, flw, _w = _flow_problems(ctx)
     rf = full.solve(dP)
     rl = flw.solve(dP)
-    write_checkpoint(ctx.out / "c_full.bp", vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags},
-                     {"u": w, "c": rf.c}, {"dP": dP, "dP_ref": full.dP_ref})
-    write_checkpoint(ctx.out / "c_flow.bp", lumen.mesh, {"facet_tags": lumen.facet_tags}, {"u": ul, "c": rl.c},
-                     {"dP": dP, "dP_ref": flw.dP_ref})
+    # only the two concentrations, against velocity.bp's mesh (vm was read from it); c_flow lives on the
+    # lumen submesh, which adios4dolfinx cannot write "on input mesh": it goes as its exact DG copy on vm
+    write_fields_on_input_mesh(ctx.out / POINT_FIELDS, vm.mesh,
+                               {"c_full": rf.c, "c_flow": lumen.to_parent(vm.mesh, rl.c, name="c_flow")},
+                               {"dP": dP, "dP_ref": full.dP_ref})
     if cfg.output.vtx:
         checkpoint.write_vtx(ctx.out / "vtx" / "c_full.bp", rf.c)
         checkpoint.write_vtx(ctx.out / "vtx" / "c_flow.bp", rl.c)
@@ -516,28 +564,32 @@ def postprocess_stage(ctx: StageContext) -> dict:
     pmax.destroy()
     N_max = rmax.N_max
     N_max_eq14 = (scaling.n_max_annulus(phys.D, A_wall, phys.c_mat_ug_um3, R0, d_mean) if d_mean else None)
-    # the sweep
+    # the sweep: every point's concentrations live on velocity.bp's mesh, so the mesh, the lumen and
+    # the two problems' operators are read and built once; evaluate() scales the velocity to each dP
+    points = [(p, d) for p, d, _res in ctx.points_of("transport") if p.id != MAX_POINT]
     rows = []
-    for point, d, _res in ctx.points_of("transport"):
-        if point.id == MAX_POINT:
-            continue
+    if points:
+        vck = read_checkpoint(ctx.input("flow") / VELOCITY_CHECKPOINT, comm, ("cell_tags", "facet_tags"),
+                              {"u": _velocity_element()}, attrs=True)
+        vm = _vm(vck)
+        lumen = extract(vm, tags.LUMEN)
+        ul = velocity_on_lumen(lumen, vck["u"])
+        dP_ref = float(vck["attrs"]["dP"][0])
+        pf = tr.full_problem(vm, lumen, ul, dP_ref, phys, cfg.transport)
+        pl = tr.flow_limited_problem(lumen, ul, dP_ref, phys, cfg.transport)
+    for point, d in points:
         dP = float(point.params["dP"])
         s = dP / sol.dP
-        ck = read_checkpoint(d / "c_full.bp", comm, ("cell_tags", "facet_tags"),
-                             {"u": _velocity_element(), "c": ("Lagrange", deg)}, attrs=True)
-        vm = _vm(ck)
-        lumen = extract(vm, tags.LUMEN)
-        pf = tr.full_problem(vm, lumen, velocity_on_lumen(lumen, ck["u"]), float(ck["attrs"]["dP_ref"][0]), phys,
-                             cfg.transport)
-        rf = pf.evaluate(ck["c"], dP)
-        pf.destroy()
-        del ck, vm, lumen, pf
-        lk = read_checkpoint(d / "c_flow.bp", comm, ("facet_tags",), {"u": _velocity_element(), "c": ("Lagrange", deg)},
-                             attrs=True)
-        pl = tr.flow_limited_problem(_sub(lk), lk["u"], float(lk["attrs"]["dP_ref"][0]), phys, cfg.transport)
-        rl = pl.evaluate(lk["c"], dP)
-        pl.destroy()
-        del lk, pl
+        ck = read_fields_on_input_mesh(d / POINT_FIELDS, vm.mesh,
+                                       {"c_full": ("Lagrange", deg), "c_flow": ("Discontinuous Lagrange", deg)},
+                                       attrs=True)
+        if abs(float(ck["attrs"]["dP_ref"][0]) / dP_ref - 1) > 1e-12:
+            raise PipelineError(f"{d / POINT_FIELDS} was computed with the velocity at dP_ref = "
+                                f"{float(ck['attrs']['dP_ref'][0])} Pa, flow/velocity.bp holds {dP_ref} Pa: "
+                                f"rerun with --force")
+        rf = pf.evaluate(ck["c_full"], dP)
+        rl = pl.evaluate(lumen.from_parent(ck["c_flow"], ("Lagrange", deg), name="c"), dP)
+        del ck
         rows.append({
             "dP": dP, "Q": s * Q_ref, "u_max": s * umax_ref,
             "Pe_eff": scaling.peclet_eff(phys.B, s * umax_ref, R0, phys.D),
@@ -546,6 +598,9 @@ def postprocess_stage(ctx: StageContext) -> dict:
             "wall_inflow_flow": rl.inflow.get("WALL", 0.0), "inlet_inflow_flow": rl.inflow.get("INLET", 0.0),
             "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error,
         })
+    if points:
+        pf.destroy()
+        pl.destroy()
     rows.sort(key=lambda r: r["dP"])
     m = ctx.manifest
     summary = {
@@ -585,6 +640,7 @@ def default_stages() -> list[Stage]:
         Stage("mesh", mesh_stage, help="distributed mesh, tag check, morphometry, mesh checkpoint"),
         Stage("flow", flow_stage, depends=("physics.mu", "flow", "output.vtx"), help="Stokes u, p; R, Q, WSS"),
         Stage("transport", transport_stage, depends=("physics", "transport", "output.vtx"),
+              inputs=lambda config: {"point_format": POINT_FORMAT},
               points=transport_points, help="O2 c: N_max, and for each dP N, N_flow"),
         Stage("postprocess", postprocess_stage, help="summary.json from the checkpoints"),
     ]

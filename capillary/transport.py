@@ -127,14 +127,7 @@ def velocity_on_parent(vm: VillusMesh, lumen: SubDomain, u: fem.Function) -> fem
     does on the wall.)  tests/test_transport.py checks that the outlet flow
     rate and max |u| are unchanged.
     """
-    deg = u.function_space.ufl_element().basix_element.degree
-    shape = (vm.mesh.geometry.dim,)
-    W = fem.functionspace(vm.mesh, ("Discontinuous Lagrange", deg, shape))
-    w = fem.Function(W, name="u")
-    sub_cells, parent_cells = lumen.cell_pairs()
-    w.interpolate(u, cells0=sub_cells, cells1=parent_cells)
-    w.x.scatter_forward()
-    return w
+    return lumen.to_parent(vm.mesh, u, name="u")
 
 
 def max_speed(u: fem.Function) -> float:

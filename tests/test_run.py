@@ -144,9 +144,13 @@ def _check_run(run: Path, ranks: int):
     assert list(m["stages"]["transport"]["points"]) == ["max", "dP_0.5", "dP_5"]
     assert {"DOLFINx", "PETSc", "ADIOS2", "adios4dolfinx", "capillary"} <= set(m["versions"])
     for f in ("geometry/villus.msh", "mesh/mesh.bp", "flow/flow.bp", "flow/velocity.bp", "flow/vtx/u.bp",
-              "flow/vtx/p.bp", "flow/vtx/wss.bp", "transport/max/c_max.bp", "transport/dP_0.5/c_full.bp",
-              "transport/dP_5/c_flow.bp", "transport/dP_5/vtx/c_full.bp", "postprocess/summary.json"):
+              "flow/vtx/p.bp", "flow/vtx/wss.bp", "transport/max/c_max.bp", "transport/dP_0.5/c.bp",
+              "transport/dP_5/c.bp", "transport/dP_5/vtx/c_full.bp", "transport/dP_5/vtx/c_flow.bp",
+              "postprocess/summary.json"):
         assert (run / f).exists(), f
+    # a sweep point stores its two concentrations only (the mesh and u are in flow/velocity.bp)
+    size = lambda p: sum(f.stat().st_size for f in p.rglob("*") if f.is_file())  # noqa: E731
+    assert size(run / "transport" / "dP_5" / "c.bp") < 0.5 * size(run / "flow" / "velocity.bp")
     assert not (run / ".tmp").exists()
     s = validate_summary(summary(run))
     assert s["run"]["run_ranks"] == ranks
@@ -228,8 +232,8 @@ def test_a_run_directory_of_another_configuration_is_refused(tiny_run, shared_tm
 
 def test_missing_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys):
     run = copytree(comm, tiny_run, shared_tmp / f"missing-{comm.size}")
-    on_root(comm, lambda: (run / "transport" / "dP_5" / "c_full.bp" / "data.0").unlink())
-    _refused(["postprocess", str(run)], run, "c_full.bp/data.0 is missing", capsys, comm)
+    on_root(comm, lambda: (run / "transport" / "dP_5" / "c.bp" / "data.0").unlink())
+    _refused(["postprocess", str(run)], run, "c.bp/data.0 is missing", capsys, comm)
     _refused(["run", str(tiny_run.parent / "tiny.toml"), "--out", str(run)], run, "is damaged", capsys, comm)
 
 
