@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class SummaryError(ValueError):
@@ -80,6 +80,7 @@ SUMMARY_FIELDS: tuple[Field, ...] = (
     Field("oxygen.N_max", "number", "ug/s", "Upper bound on O2 transfer N_max"),
     Field("oxygen.N_max_eq14", "number", "ug/s", "N_max predicted by Eq (14)", nullable=True),
     Field("oxygen.N_max_balance_error", "number", "1", "O2 balance error of the N_max problem"),
+    Field("oxygen.law", "str", "", "Haemoglobin law of N and N_flow: linear (Eq 6) or hill(P50, n) (Eq 2-4)"),
 )
 
 #: fields of each row of ``sweep`` (one per pressure drop, ascending dP)

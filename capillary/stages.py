@@ -419,10 +419,31 @@ def release(comm: MPI.Comm = MPI.COMM_WORLD) -> None:
         pass
 
 
-def _check_linear(config) -> None:
-    if config.transport.nonlinear:
-        raise PipelineError("transport.nonlinear = true is not supported by `capillary run` yet (the "
-                            "post-processing evaluates the linear law's residual fluxes); set it to false")
+def haemoglobin_law(config):
+    """The configured haemoglobin law: ``None`` for the linear one (Eq 6, B),
+    else the Hill law of Eq (2)-(4) (``transport.hill_P50``, ``hill_n``) with
+    the configured B, so that its linearisation is the linear model."""
+    if not config.transport.nonlinear:
+        return None
+    from capillary.hemoglobin import HaemoglobinLaw, HillCurve
+
+    return HaemoglobinLaw(curve=HillCurve(P50=config.transport.hill_P50, n=config.transport.hill_n),
+                          B=config.physics.B)
+
+
+def _law_name(config) -> str:
+    t = config.transport
+    return f"hill(P50={t.hill_P50:g}, n={t.hill_n:g})" if t.nonlinear else "linear"
+
+
+def _solve_point(problem, dP: float, law):
+    """One sweep point of an advective problem: the linear solve, or Newton for ``law``."""
+    return problem.solve(dP) if law is None else problem.solve_nonlinear(dP, law)
+
+
+def _evaluate_point(problem, c, dP: float, law):
+    """The fluxes of a stored concentration under the law it was computed with."""
+    return problem.evaluate(c, dP) if law is None else problem.evaluate_nonlinear(c, dP, law)
 
 
 def _flow_problems(ctx: StageContext):
@@ -462,7 +483,6 @@ def transport_stage(ctx: StageContext) -> dict:
     from capillary.mesh import extract
 
     cfg = ctx.config
-    _check_linear(cfg)
     if ctx.point.id == MAX_POINT:
         vm = read_mesh_checkpoint(ctx.input("mesh") / MESH_CHECKPOINT, ctx.comm)
         tissue = extract(vm, tags.TISSUE)
@@ -476,8 +496,9 @@ def transport_stage(ctx: StageContext) -> dict:
                 "iterations": res.iterations}
     dP = float(ctx.point.params["dP"])
     vm, lumen, ul, full, flw, _w = _flow_problems(ctx)
-    rf = full.solve(dP)
-    rl = flw.solve(dP)
+    law = haemoglobin_law(cfg)
+    rf = _solve_point(full, dP, law)
+    rl = _solve_point(flw, dP, law)
     # only the two concentrations, against velocity.bp's mesh (vm was read from it); c_flow lives on the
     # lumen submesh, which adios4dolfinx cannot write "on input mesh": it goes as its exact DG copy on vm
     write_fields_on_input_mesh(ctx.out / POINT_FIELDS, vm.mesh,
@@ -488,7 +509,9 @@ def transport_stage(ctx: StageContext) -> dict:
         checkpoint.write_vtx(ctx.out / "vtx" / "c_flow.bp", rl.c)
     return {"dP": dP, "N": rf.N, "N_flow": rl.N, "inflow": rf.inflow, "inflow_flow": rl.inflow,
             "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error, "Q": rf.Q,
-            "iterations": rf.iterations, "iterations_flow": rl.iterations}
+            "iterations": rf.iterations, "iterations_flow": rl.iterations, "law": _law_name(cfg),
+            "newton_iterations": rf.newton_iterations, "newton_iterations_flow": rl.newton_iterations,
+            "enhancement": rf.enhancement}
 
 
 # --------------------------------------------------------------- postprocess
@@ -535,7 +558,6 @@ def postprocess_stage(ctx: StageContext) -> dict:
     from capillary.report import SCHEMA_VERSION, write_summary
 
     cfg, comm = ctx.config, ctx.comm
-    _check_linear(cfg)
     phys = cfg.physics
     deg = cfg.transport.degree
     # geometry
@@ -567,6 +589,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
     # the sweep: every point's concentrations live on velocity.bp's mesh, so the mesh, the lumen and
     # the two problems' operators are read and built once; evaluate() scales the velocity to each dP
     points = [(p, d) for p, d, _res in ctx.points_of("transport") if p.id != MAX_POINT]
+    law = haemoglobin_law(cfg)
     rows = []
     if points:
         vck = read_checkpoint(ctx.input("flow") / VELOCITY_CHECKPOINT, comm, ("cell_tags", "facet_tags"),
@@ -587,8 +610,8 @@ def postprocess_stage(ctx: StageContext) -> dict:
             raise PipelineError(f"{d / POINT_FIELDS} was computed with the velocity at dP_ref = "
                                 f"{float(ck['attrs']['dP_ref'][0])} Pa, flow/velocity.bp holds {dP_ref} Pa: "
                                 f"rerun with --force")
-        rf = pf.evaluate(ck["c_full"], dP)
-        rl = pl.evaluate(lumen.from_parent(ck["c_flow"], ("Lagrange", deg), name="c"), dP)
+        rf = _evaluate_point(pf, ck["c_full"], dP, law)
+        rl = _evaluate_point(pl, lumen.from_parent(ck["c_flow"], ("Lagrange", deg), name="c"), dP, law)
         del ck
         rows.append({
             "dP": dP, "Q": s * Q_ref, "u_max": s * umax_ref,
@@ -623,7 +646,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
             "wall_shear_stress": wss,
         },
         "oxygen": {"N_max": N_max, "N_max_eq14": N_max_eq14, "N_max_balance_error": rmax.balance.error,
-                   "c_mat": phys.c_mat_ug_um3},
+                   "c_mat": phys.c_mat_ug_um3, "law": _law_name(cfg)},
         "sweep": rows,
     }
     summary = json.loads(json.dumps(_jsonable(summary)))

@@ -517,6 +517,34 @@ class TransportProblem:
         self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
                     fem.form(beff * dx_adv(metadata=md)), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
 
+    def evaluate_nonlinear(self, c: fem.Function | np.ndarray, dP: float, law) -> TransportResult:
+        """The fluxes of a given concentration at dP under the haemoglobin law
+        ``law`` without solving: N = int_out s q(c) u.n ds and the consistent
+        residual fluxes of Eq (2) at c, exactly as :meth:`solve_nonlinear`
+        computes them at its solution (post-processing from checkpoints)."""
+        if not self.advective:
+            raise ValueError("the nonlinear haemoglobin law applies to problems with flow (full, flow)")
+        dP = float(dP)
+        t0 = time.perf_counter()
+        if self._nl is None or self._nl[0] is not law:
+            self._build_nonlinear(law)
+        self.scale.value = dP / self.dP_ref
+        self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
+        self.c.x.scatter_forward()
+        self._law_used = law
+        return self._nonlinear_fluxes(dP, 0, t0, 0)
+
+    def _nonlinear_fluxes(self, dP: float, its: int, t0: float, newton: int | None) -> TransportResult:
+        """N, the lumen-averaged enhancement and the residual fluxes of Eq (2) at the current c."""
+        _, _problem, F_form, N_form, enh_form, vol_form = self._nl
+        residual = fem_petsc.assemble_vector(F_form)
+        residual.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        N = flx.boundary_integral(N_form, self.comm)
+        enh = flx.boundary_integral(enh_form, self.comm) / flx.boundary_integral(vol_form, self.comm)
+        out = self._finish(dP, its, t0, residual, N, enhancement=enh, newton=newton)
+        residual.destroy()
+        return out
+
     def solve_nonlinear(self, dP: float | None, law, initial_guess: bool = False) -> TransportResult:
         """Solve Eq (2)/(4) with the haemoglobin law ``law`` (capillary.hemoglobin) by SNES Newton.
 
@@ -532,7 +560,7 @@ class TransportProblem:
         t0 = time.perf_counter()
         if self._nl is None or self._nl[0] is not law:
             self._build_nonlinear(law)
-        _, problem, F_form, N_form, enh_form, vol_form = self._nl
+        problem = self._nl[1]
         self.scale.value = dP / self.dP_ref
         start = self.comm.allreduce(float(np.abs(self.c.x.array).max(initial=0.0)), op=MPI.MAX)
         if not initial_guess or start == 0.0:
@@ -548,14 +576,8 @@ class TransportProblem:
         newton = check_snes_converged(snes, f"O2 nonlinear ({self.variant}, dP = {dP:g} Pa)")
         its = snes.getLinearSolveIterations()
         self.c.x.scatter_forward()
-        residual = fem_petsc.assemble_vector(F_form)
-        residual.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-        N = flx.boundary_integral(N_form, self.comm)
-        enh = flx.boundary_integral(enh_form, self.comm) / flx.boundary_integral(vol_form, self.comm)
         self._law_used = law
-        out = self._finish(dP, its, t0, residual, N, enhancement=enh, newton=newton)
-        residual.destroy()
-        return out
+        return self._nonlinear_fluxes(dP, its, t0, newton)
 
 
 # ---------------------------------------------------------------- the three variants

@@ -201,6 +201,30 @@ def test_rerun_of_a_finished_run_does_nothing(tiny_run, tiny_config, comm, capsy
         assert out.count("already complete") == 5 and "Villous volume" in out
 
 
+def test_run_with_the_nonlinear_haemoglobin_law(tiny_run, shared_tmp, comm):
+    """transport.nonlinear = true: Newton at every point; post-processing
+    recomputes N and the residual fluxes of Eq (2) from the stored c alone and
+    gets the solver's values; the law changes N (Fig 3C vs 3D) but not N_max."""
+    cfg = shared_tmp / f"tiny-nl-{comm.size}.toml"
+    on_root(comm, lambda: cfg.write_text(TINY.replace("[transport]\n", "[transport]\nnonlinear = true\n")))
+    comm.barrier()
+    run = shared_tmp / f"tiny-nl-run-{comm.size}"
+    assert main(["-q", "run", str(cfg), "--out", str(run)]) == 0
+    comm.barrier()
+    nl, lin = summary(run), summary(tiny_run)
+    assert nl["oxygen"]["law"] == "hill(P50=20, n=2.6)" and lin["oxygen"]["law"] == "linear"
+    assert nl["oxygen"]["N_max"] == pytest.approx(lin["oxygen"]["N_max"], rel=1e-12)
+    m = json.loads((run / "manifest.json").read_text())
+    for row, row_lin in zip(nl["sweep"], lin["sweep"]):
+        res = m["stages"]["transport"]["points"][f"dP_{row['dP']:g}"]["result"]
+        assert res["law"] == "hill(P50=20, n=2.6)" and res["newton_iterations"] >= 1
+        assert row["N"] == pytest.approx(res["N"], rel=1e-10)
+        assert row["N_flow"] == pytest.approx(res["N_flow"], rel=1e-10)
+        assert row["balance_error"] < 1e-6 and row["balance_error_flow"] < 1e-6
+        assert row["N"] != pytest.approx(row_lin["N"], rel=1e-3)  # the law matters ...
+        assert row["N"] == pytest.approx(row_lin["N"], rel=0.3)  # ... but stays close (Fig 3C/3D)
+
+
 def test_summary_schema_is_documented():
     doc = (ROOT / "docs" / "summary-schema.md").read_text()
     for f in SUMMARY_FIELDS + SWEEP_FIELDS:

@@ -155,6 +155,15 @@ def test_nonlinear_law(straight):
     assert 1.0 < res.enhancement < emax
     assert res.N == pytest.approx(lin.N, rel=0.3)  # Fig 3C vs 3D: close to the linear law
     assert 1 <= res.newton_iterations <= 20
+    # post-processing: the fluxes of the converged c, recomputed without solving, are the solver's
+    c = prob.c.x.array.copy()
+    prob.solve(0.5)  # the problem's own state moves elsewhere first
+    ev = prob.evaluate_nonlinear(c, 2.0, hill)
+    assert ev.N == pytest.approx(res.N, rel=1e-12)
+    assert ev.enhancement == pytest.approx(res.enhancement, rel=1e-12)
+    for k, v in res.inflow.items():
+        assert ev.inflow[k] == pytest.approx(v, rel=1e-10, abs=1e-12 * abs(res.N)), k
+    assert ev.balance.error == pytest.approx(res.balance.error, rel=1e-6, abs=1e-14)
 
 
 def test_mumps_matches_iterative(straight):

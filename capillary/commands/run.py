@@ -39,9 +39,6 @@ def prepare_config(path: str, out: str | None):
         s = dataclasses.replace(g.surfaces, villus=resolve("geometry.surfaces.villus", g.surfaces.villus),
                                 capillary=resolve("geometry.surfaces.capillary", g.surfaces.capillary))
         config = dataclasses.replace(config, geometry=dataclasses.replace(g, surfaces=s))
-    if config.transport.nonlinear:
-        raise ConfigError(f"{path}: transport.nonlinear: `capillary run` supports the linear law only "
-                          "(set it to false)")
     if out is not None:
         config = dataclasses.replace(config, output=dataclasses.replace(config.output, directory=str(out)))
     return config
