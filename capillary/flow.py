@@ -49,8 +49,8 @@ Solvers (``FlowSettings.solver``, ``.preconditioner``, ``.ksp_type``)
     threshold 0.02, two aggressive levels, one SSOR sweep as smoother, MUMPS
     on the coarsest level) on the velocity block and 6 Chebyshev-Jacobi steps
     on the viscosity-scaled pressure mass matrix, which is spectrally
-    equivalent to the Schur complement B A^-1 B^T.  Nest matrices.  ``fieldsplit`` + ``triangular``:
-    (F)GMRES with the block upper-triangular (Schur ``upper``)
+    equivalent to the Schur complement B A^-1 B^T.  Nest matrices.
+    ``fieldsplit`` + ``triangular``: (F)GMRES with the block upper-triangular (Schur ``upper``)
     preconditioner, the same blocks; the matrix is then assembled with
     +q div u (see :func:`stokes_forms`).  ``mumps``: direct LU of the
     monolithic matrix, for comparison.  Extra PETSc options pass through

@@ -107,8 +107,7 @@ STOKES_VELOCITY_GAMG: dict[str, object] = {
     "pc_gamg_threshold": 0.02,
     "pc_gamg_aggressive_coarsening": 2,
     "pc_gamg_coarse_eq_limit": 1000,
-    "mg_levels_ksp_type": "richardson",
-    "mg_levels_ksp_max_it": 1,
+    "mg_levels_ksp_type": "richardson",  # sweeps per level: stokes_fieldsplit_options(velocity_sweeps=)
     "mg_levels_pc_type": "sor",
     "mg_coarse_ksp_type": "preonly",
     "mg_coarse_pc_type": "lu",

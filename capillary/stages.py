@@ -182,13 +182,13 @@ def read_checkpoint(path: Path, comm: MPI.Comm, meshtags: tuple[str, ...] = (),
     return _collective_read(path, comm, read)
 
 
-def read_fields_on_input_mesh(path: Path, msh, functions: dict[str, tuple], attrs: bool = False) -> dict[str, Any]:
+def read_fields_on_input_mesh(path: Path, msh, functions: dict[str, tuple]) -> dict[str, Any]:
     """Read :func:`write_fields_on_input_mesh` files onto ``msh`` (read from
     the checkpoint they were written against); ``functions`` maps a name to
     its element.  An unreadable file raises :class:`PipelineError` on every rank."""
     adios4dolfinx = _needs("adios4dolfinx", "reading a checkpoint")
     path = Path(path)
-    return _collective_read(path, msh.comm, lambda: _read_fields(adios4dolfinx, path, msh, functions, attrs))
+    return _collective_read(path, msh.comm, lambda: _read_fields(adios4dolfinx, path, msh, functions, False))
 
 
 def _vm(ck: dict):
@@ -406,7 +406,7 @@ def release(comm: MPI.Comm = MPI.COMM_WORLD) -> None:
     import gc
 
     for entry in _CACHE.values():
-        for prob in entry[3:5]:
+        for prob in entry[2:4]:
             prob.destroy()
     _CACHE.clear()
     gc.collect()
@@ -436,37 +436,33 @@ def _law_name(config) -> str:
     return f"hill(P50={t.hill_P50:g}, n={t.hill_n:g})" if t.nonlinear else "linear"
 
 
-def _solve_point(problem, dP: float, law):
-    """One sweep point of an advective problem: the linear solve, or Newton for ``law``."""
-    return problem.solve(dP) if law is None else problem.solve_nonlinear(dP, law)
-
-
-def _evaluate_point(problem, c, dP: float, law):
-    """The fluxes of a stored concentration under the law it was computed with."""
-    return problem.evaluate(c, dP) if law is None else problem.evaluate_nonlinear(c, dP, law)
-
-
-def _flow_problems(ctx: StageContext):
-    """(vm, lumen, u_lumen, full problem, flow-limited problem), built once per process and run."""
+def o2_problems(flow_dir: Path, comm: MPI.Comm, config):
+    """(villus mesh, lumen, full problem, flow-limited problem) on the mesh of
+    ``flow_dir/velocity.bp``, with its velocity at dP_ref (collective).  The
+    sweep points' concentrations are stored against this mesh, so the
+    transport stage and the post-processing build the same problems here."""
     from capillary import transport as tr
     from capillary.geometry import tags
     from capillary.mesh import extract
 
-    cfg = ctx.config
-    flow_dir = ctx.input("flow")
+    ck = read_checkpoint(Path(flow_dir) / VELOCITY_CHECKPOINT, comm, ("cell_tags", "facet_tags"),
+                         {"u": _velocity_element()}, attrs=True)
+    vm = _vm(ck)
+    dP_ref = float(ck["attrs"]["dP"][0])
+    lumen = extract(vm, tags.LUMEN)
+    ul = velocity_on_lumen(lumen, ck["u"])
+    full = tr.full_problem(vm, lumen, ul, dP_ref, config.physics, config.transport)
+    flw = tr.flow_limited_problem(lumen, ul, dP_ref, config.physics, config.transport)
+    return vm, lumen, full, flw
+
+
+def _flow_problems(ctx: StageContext):
+    """:func:`o2_problems`, built once per process and run (the sweep's points reuse them)."""
     key = (str(ctx.run_dir), ctx.manifest["stages"]["flow"].get("finished"), ctx.manifest["stages"][ctx.stage]["key"],
            ctx.comm.size)
     if key not in _CACHE:
         release(ctx.comm)
-        ck = read_checkpoint(flow_dir / VELOCITY_CHECKPOINT, ctx.comm, ("cell_tags", "facet_tags"),
-                             {"u": _velocity_element()}, attrs=True)
-        vm = _vm(ck)
-        dP_ref = float(ck["attrs"]["dP"][0])
-        lumen = extract(vm, tags.LUMEN)
-        ul = velocity_on_lumen(lumen, ck["u"])
-        full = tr.full_problem(vm, lumen, ul, dP_ref, cfg.physics, cfg.transport)
-        flw = tr.flow_limited_problem(lumen, ul, dP_ref, cfg.physics, cfg.transport)
-        _CACHE[key] = (vm, lumen, ul, full, flw, ck["u"])
+        _CACHE[key] = o2_problems(ctx.input("flow"), ctx.comm, ctx.config)
     return _CACHE[key]
 
 
@@ -495,15 +491,15 @@ def transport_stage(ctx: StageContext) -> dict:
         return {"variant": "max", "N_max": res.N_max, "inflow": res.inflow, "balance_error": res.balance.error,
                 "iterations": res.iterations}
     dP = float(ctx.point.params["dP"])
-    vm, lumen, ul, full, flw, _w = _flow_problems(ctx)
+    vm, lumen, full, flw = _flow_problems(ctx)
     law = haemoglobin_law(cfg)
-    rf = _solve_point(full, dP, law)
-    rl = _solve_point(flw, dP, law)
+    rf = full.solve_point(dP, law)
+    rl = flw.solve_point(dP, law)
     # only the two concentrations, against velocity.bp's mesh (vm was read from it); c_flow lives on the
     # lumen submesh, which adios4dolfinx cannot write "on input mesh": it goes as its exact DG copy on vm
     write_fields_on_input_mesh(ctx.out / POINT_FIELDS, vm.mesh,
                                {"c_full": rf.c, "c_flow": lumen.to_parent(vm.mesh, rl.c, name="c_flow")},
-                               {"dP": dP, "dP_ref": full.dP_ref})
+                               {"dP": dP})
     if cfg.output.vtx:
         checkpoint.write_vtx(ctx.out / "vtx" / "c_full.bp", rf.c)
         checkpoint.write_vtx(ctx.out / "vtx" / "c_flow.bp", rl.c)
@@ -554,7 +550,6 @@ def postprocess_stage(ctx: StageContext) -> dict:
     import capillary
     from capillary.geometry import tags
     from capillary.geometry.morphometry import tag_measures
-    from capillary.mesh import extract
     from capillary.report import SCHEMA_VERSION, write_summary
 
     cfg, comm = ctx.config, ctx.comm
@@ -591,39 +586,27 @@ def postprocess_stage(ctx: StageContext) -> dict:
     points = [(p, d) for p, d, _res in ctx.points_of("transport") if p.id != MAX_POINT]
     law = haemoglobin_law(cfg)
     rows = []
-    if points:
-        vck = read_checkpoint(ctx.input("flow") / VELOCITY_CHECKPOINT, comm, ("cell_tags", "facet_tags"),
-                              {"u": _velocity_element()}, attrs=True)
-        vm = _vm(vck)
-        lumen = extract(vm, tags.LUMEN)
-        ul = velocity_on_lumen(lumen, vck["u"])
-        dP_ref = float(vck["attrs"]["dP"][0])
-        pf = tr.full_problem(vm, lumen, ul, dP_ref, phys, cfg.transport)
-        pl = tr.flow_limited_problem(lumen, ul, dP_ref, phys, cfg.transport)
-    for point, d in points:
-        dP = float(point.params["dP"])
-        s = dP / sol.dP
-        ck = read_fields_on_input_mesh(d / POINT_FIELDS, vm.mesh,
-                                       {"c_full": ("Lagrange", deg), "c_flow": ("Discontinuous Lagrange", deg)},
-                                       attrs=True)
-        if abs(float(ck["attrs"]["dP_ref"][0]) / dP_ref - 1) > 1e-12:
-            raise PipelineError(f"{d / POINT_FIELDS} was computed with the velocity at dP_ref = "
-                                f"{float(ck['attrs']['dP_ref'][0])} Pa, flow/velocity.bp holds {dP_ref} Pa: "
-                                f"rerun with --force")
-        rf = _evaluate_point(pf, ck["c_full"], dP, law)
-        rl = _evaluate_point(pl, lumen.from_parent(ck["c_flow"], ("Lagrange", deg), name="c"), dP, law)
-        del ck
-        rows.append({
-            "dP": dP, "Q": s * Q_ref, "u_max": s * umax_ref,
-            "Pe_eff": scaling.peclet_eff(phys.B, s * umax_ref, R0, phys.D),
-            "N": rf.N, "N_flow": rl.N, "N_ratio": rf.N / rl.N,
-            "villus_inflow": rf.inflow.get("VILLUS", 0.0), "inlet_inflow": rf.inflow.get("INLET", 0.0),
-            "wall_inflow_flow": rl.inflow.get("WALL", 0.0), "inlet_inflow_flow": rl.inflow.get("INLET", 0.0),
-            "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error,
-        })
-    if points:
-        pf.destroy()
-        pl.destroy()
+    vm, lumen, pf, pl = o2_problems(ctx.input("flow"), comm, cfg) if points else (None,) * 4
+    try:
+        for point, d in points:
+            dP = float(point.params["dP"])
+            s = dP / sol.dP
+            ck = read_fields_on_input_mesh(d / POINT_FIELDS, vm.mesh, {"c_full": ("Lagrange", deg),
+                                                                      "c_flow": ("Discontinuous Lagrange", deg)})
+            rf = pf.evaluate(ck["c_full"], dP, law=law)
+            rl = pl.evaluate(lumen.from_parent(ck["c_flow"], ("Lagrange", deg), name="c"), dP, law=law)
+            rows.append({
+                "dP": dP, "Q": s * Q_ref, "u_max": s * umax_ref,
+                "Pe_eff": scaling.peclet_eff(phys.B, s * umax_ref, R0, phys.D),
+                "N": rf.N, "N_flow": rl.N, "N_ratio": rf.N / rl.N,
+                "villus_inflow": rf.inflow.get("VILLUS", 0.0), "inlet_inflow": rf.inflow.get("INLET", 0.0),
+                "wall_inflow_flow": rl.inflow.get("WALL", 0.0), "inlet_inflow_flow": rl.inflow.get("INLET", 0.0),
+                "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error,
+            })
+    finally:
+        for prob in (pf, pl):
+            if prob is not None:
+                prob.destroy()
     rows.sort(key=lambda r: r["dP"])
     m = ctx.manifest
     summary = {

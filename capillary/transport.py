@@ -454,15 +454,35 @@ class TransportProblem:
         self._law_used = None
         return self._finish(dP, its, t0, residual, N)
 
-    def evaluate(self, c: fem.Function | np.ndarray, dP: float | None = None) -> TransportResult:
-        """The fluxes of a given concentration at dP without solving (linear law).
+    def solve_point(self, dP: float, law=None) -> TransportResult:
+        """One point of a dP sweep: the linear solve of Eq (6) (warm-started
+        from the current c), or with the haemoglobin law ``law`` Newton on
+        Eq (2)-(4) from the linearised solution (:meth:`solve_nonlinear`).
+        The law enters through the advected quantity only, so a problem
+        without flow (the tissue's N_max problem) ignores it."""
+        if law is None or not self.advective:
+            return self.solve(dP)
+        return self.solve_nonlinear(dP, law)
+
+    def evaluate(self, c: fem.Function | np.ndarray, dP: float | None = None, law=None) -> TransportResult:
+        """The fluxes of a given concentration at dP without solving.
 
         ``c`` (a Function on this problem's space, e.g. read from a
         checkpoint, or its array) replaces the current one; N and the
         consistent residual fluxes are computed exactly as :meth:`solve`
-        does at its solution (post-processing from checkpoints)."""
+        (linear law) or, with the haemoglobin law ``law``,
+        :meth:`solve_nonlinear` does at its solution (post-processing from
+        checkpoints)."""
         dP = self.dP_ref if dP is None else float(dP)
         t0 = time.perf_counter()
+        if law is not None and self.advective:
+            if self._nl is None or self._nl[0] is not law:
+                self._build_nonlinear(law)
+            self.scale.value = dP / self.dP_ref
+            self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
+            self.c.x.scatter_forward()
+            self._law_used = law
+            return self._nonlinear_fluxes(dP, 0, t0, 0)
         s = dP / self.dP_ref
         self._operator(s)  # sets the scale and assembles the SUPG matrix at s
         self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
@@ -516,23 +536,6 @@ class TransportProblem:
         problem = fem_petsc.NonlinearProblem(F, c, bcs=bcs, petsc_options_prefix=prefix, petsc_options=opts)
         self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
                     fem.form(beff * dx_adv(metadata=md)), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
-
-    def evaluate_nonlinear(self, c: fem.Function | np.ndarray, dP: float, law) -> TransportResult:
-        """The fluxes of a given concentration at dP under the haemoglobin law
-        ``law`` without solving: N = int_out s q(c) u.n ds and the consistent
-        residual fluxes of Eq (2) at c, exactly as :meth:`solve_nonlinear`
-        computes them at its solution (post-processing from checkpoints)."""
-        if not self.advective:
-            raise ValueError("the nonlinear haemoglobin law applies to problems with flow (full, flow)")
-        dP = float(dP)
-        t0 = time.perf_counter()
-        if self._nl is None or self._nl[0] is not law:
-            self._build_nonlinear(law)
-        self.scale.value = dP / self.dP_ref
-        self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
-        self.c.x.scatter_forward()
-        self._law_used = law
-        return self._nonlinear_fluxes(dP, 0, t0, 0)
 
     def _nonlinear_fluxes(self, dP: float, its: int, t0: float, newton: int | None) -> TransportResult:
         """N, the lumen-averaged enhancement and the residual fluxes of Eq (2) at the current c."""
@@ -662,10 +665,7 @@ def sweep(problems: list[TransportProblem], pressures, R0: float, nonlinear_law=
             pt = SweepPoint(dP, ref.peclet(dP, R0) if ref.advective else float("nan"))
             for prob in problems:
                 bar.update(task, description=f"{prob.variant} dP={dP:.3g} Pa")
-                if nonlinear_law is not None and prob.advective:
-                    res = prob.solve_nonlinear(dP, nonlinear_law)
-                else:
-                    res = prob.solve(dP)
+                res = prob.solve_point(dP, nonlinear_law)
                 res.pe_eff = pt.pe_eff
                 setattr(pt, prob.variant, res)
                 bar.advance(task)

@@ -158,7 +158,7 @@ def test_nonlinear_law(straight):
     # post-processing: the fluxes of the converged c, recomputed without solving, are the solver's
     c = prob.c.x.array.copy()
     prob.solve(0.5)  # the problem's own state moves elsewhere first
-    ev = prob.evaluate_nonlinear(c, 2.0, hill)
+    ev = prob.evaluate(c, 2.0, law=hill)
     assert ev.N == pytest.approx(res.N, rel=1e-12)
     assert ev.enhancement == pytest.approx(res.enhancement, rel=1e-12)
     for k, v in res.inflow.items():

@@ -159,9 +159,8 @@ def run_sweep(args) -> int:
                  k, st["Q_rel_err"], graetz, r["optimum"]["R_max"],
                  r["optimum"]["ratio"], r["optimum"]["interior"], args.n_shapes, r["time_sweep_s"])
         for drop, pl in r["optimum"]["plateau"].items():
-            fmt = lambda v: "beyond the sweep" if v is None else f"{v:.2f} um"  # noqa: E731
-            log.info("%s: N within %s of the optimum for R_max from %s to %s", k, drop, fmt(pl["R_max_low"]),
-                     fmt(pl["R_max_high"]))
+            log.info("%s: N within %s of the optimum for R_max from %s to %s", k, drop,
+                     _um_or_beyond(pl["R_max_low"]), _um_or_beyond(pl["R_max_high"]))
         if args.starts_2dof:
             o2, _ = run_opt(RADIUS_DEFINITIONS[k], phys, dofs=(2,), n_starts=args.starts_2dof, hi=args.rmax_max,
                             res=res, variant=args.variant, comm=comm, villous_thickness=args.villous_thickness,
@@ -187,6 +186,10 @@ def run_sweep(args) -> int:
     comm.barrier()
     log.info("wrote %s", args.out)
     return 0
+
+
+def _um_or_beyond(v: float | None) -> str:
+    return "beyond the sweep" if v is None else f"{v:.2f} um"
 
 
 def _plateau_bar(optimum: dict, drop: str) -> dict | None:
