@@ -1,8 +1,12 @@
 """``capillary dilation sweep|optimize``: the idealised axisymmetric dilation
 study (Eqs 8-10, Fig 4).  Figures as PNG, results as JSON, fields as VTX.
 
-    capillary dilation sweep    --out DIR [--definition rav|rmin|both] [--n-shapes 30] [--starts-2dof 10]
-    capillary dilation optimize --out DIR [--definition rav] [--dofs 1,2,4,6] [--starts 10]
+    capillary dilation sweep       --out DIR [--definition rav|rmin|both] [--n-shapes 30] [--starts-2dof 10]
+    capillary dilation optimize    --out DIR [--definition rav] [--dofs 1,2,4,6] [--starts 10]
+    capillary dilation sensitivity --out DIR [--definition rav] --parameter lam --values 15,23,31,40
+
+``--length``, ``--radius`` and ``--dilation-length`` replace L, R0 and lambda
+of the chosen definition (a user's own measured dilation).
 
 Outputs are written to a temporary directory beside DIR and moved into DIR
 only when everything succeeded (bad input: a message, exit 2, no files).
@@ -23,6 +27,11 @@ from pathlib import Path
 from capillary.config import ConfigError
 
 
+def _min_int(name, v, least):
+    if v < least:
+        raise ConfigError(f"--{name}: expected an integer >= {least}, got {v}")
+
+
 def _positive_float(name, v, above=0.0):
     if not (math.isfinite(v) and v > above):
         raise ConfigError(f"--{name}: expected a finite number > {above}, got {v!r}")
@@ -39,6 +48,9 @@ def _common(p):
     p.add_argument("--u-centre", type=float, default=300.0,
                    help="centreline speed of the undilated tube that sets dP (um/s)")
     p.add_argument("--mesh-scale", type=float, default=1.0, help="refinement factor of the reference mesh")
+    p.add_argument("--length", type=float, help="capillary length L (um) instead of the definition's 76")
+    p.add_argument("--radius", type=float, help="undilated radius R0 (um) instead of the definition's")
+    p.add_argument("--dilation-length", type=float, help="dilation length lambda (um) instead of the definition's")
 
 
 def register(sub) -> None:
@@ -70,6 +82,18 @@ def register(sub) -> None:
     o.add_argument("--sweep-shapes", type=int, default=30, help="1-DOF sweep shapes for the global check")
     o.add_argument("--convergence", action="store_true", help="mesh convergence of N at the best optimum")
     o.set_defaults(func=run_optimize)
+    t = dsub.add_parser("sensitivity", help="optimal R_max and N against one input (lambda, L, R0 or u_centre)")
+    _common(t)
+    t.add_argument("--definition", choices=("rav", "rmin"), default="rav")
+    t.add_argument("--parameter", choices=("lam", "L", "R0", "u_centre"), default="lam",
+                   help="the input to vary (lam, L, R0 in um; u_centre in um/s)")
+    t.add_argument("--values", required=True, help="comma-separated values of --parameter")
+    t.add_argument("--dofs", default="1,2", help="comma-separated numbers of shape DOF")
+    t.add_argument("--starts", type=int, default=3, help="SLSQP starts per DOF count above 1")
+    t.add_argument("--n-shapes", type=int, default=16, help="shapes of the 1-DOF sweep of each value")
+    t.add_argument("--hi", type=float, default=4.0, help="largest R_max / R0 (sweep and upper bound of R/R0)")
+    t.add_argument("--seed", type=int, default=0)
+    t.set_defaults(func=run_sensitivity)
 
 
 def _physics(args):
@@ -91,6 +115,35 @@ def _check_common(args):
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
+
+
+def _geometry(args, key: str):
+    """The definition ``key`` of Fig 4 with the user's --length/--radius/--dilation-length."""
+    from dataclasses import replace
+
+    from capillary.dilation.shape import RADIUS_DEFINITIONS
+
+    over = {f: v for f, v in (("L", args.length), ("R0", args.radius), ("lam", args.dilation_length))
+            if v is not None}
+    try:
+        return replace(RADIUS_DEFINITIONS[key], **over)
+    except ValueError as e:
+        flag = {"L": "length", "R0": "radius", "lam": "dilation-length"}
+        raise ConfigError(f"--{'/--'.join(flag[f] for f in over)}: {e}") from None
+
+
+def _overridden(args) -> bool:
+    return any(v is not None for v in (args.length, args.radius, args.dilation_length))
+
+
+def _dofs(text: str) -> tuple:
+    try:
+        dofs = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--dofs: expected comma-separated integers, got {text!r}") from None
+    if not dofs or any(d < 1 or d > 12 for d in dofs):
+        raise ConfigError(f"--dofs: each DOF count must be in 1..12, got {text!r}")
+    return dofs
 
 
 def _comm():
@@ -131,25 +184,26 @@ def _dump(path: Path, data) -> None:
 
 def run_sweep(args) -> int:
     _check_common(args)
-    if args.n_shapes < 3:
-        raise ConfigError(f"--n-shapes: expected an integer >= 3, got {args.n_shapes}")
-    if args.starts_2dof < 0:
-        raise ConfigError(f"--starts-2dof: expected an integer >= 0, got {args.starts_2dof}")
+    _min_int("n-shapes", args.n_shapes, 3)
+    _min_int("starts-2dof", args.starts_2dof, 0)
     _positive_float("rmax-max", args.rmax_max, above=1.0)
+    if args.definition == "both" and _overridden(args):
+        raise ConfigError("--length/--radius/--dilation-length: choose one --definition (rav or rmin) to change")
+    keys = ("rmin", "rav") if args.definition == "both" else (args.definition,)
+    geoms = {k: _geometry(args, k) for k in keys}
     phys = _physics(args)
     from capillary.dilation import figures
     from capillary.dilation.model import MeshResolution
-    from capillary.dilation.shape import MEASURED_RMAX, RADIUS_DEFINITIONS
+    from capillary.dilation.shape import MEASURED_RMAX
     from capillary.dilation.study import run_optimize as run_opt, run_sweep as sweep
     from capillary.log import get_logger
 
     log = get_logger("dilation")
     comm = _comm()
-    keys = ("rmin", "rav") if args.definition == "both" else (args.definition,)
     res = MeshResolution(scale=args.mesh_scale)
     results = {}
     for k in keys:
-        r = sweep(RADIUS_DEFINITIONS[k], phys, args.n_shapes, args.rmax_max, res, args.variant, comm=comm,
+        r = sweep(geoms[k], phys, args.n_shapes, args.rmax_max, res, args.variant, comm=comm,
                   villous_thickness=args.villous_thickness, u_centre=args.u_centre)
         st = r["straight"]
         graetz = (f"N/Graetz - 1 = {st['N_rel_err']:.4f} (x* = {st['x_star']:.4f})" if st["N_rel_err"] is not None
@@ -162,7 +216,7 @@ def run_sweep(args) -> int:
             log.info("%s: N within %s of the optimum for R_max from %s to %s", k, drop,
                      _um_or_beyond(pl["R_max_low"]), _um_or_beyond(pl["R_max_high"]))
         if args.starts_2dof:
-            o2, _ = run_opt(RADIUS_DEFINITIONS[k], phys, dofs=(2,), n_starts=args.starts_2dof, hi=args.rmax_max,
+            o2, _ = run_opt(geoms[k], phys, dofs=(2,), n_starts=args.starts_2dof, hi=args.rmax_max,
                             res=res, variant=args.variant, comm=comm, villous_thickness=args.villous_thickness,
                             u_centre=args.u_centre)
             r["optimum_2dof"] = o2["optima"][0]
@@ -174,7 +228,7 @@ def run_sweep(args) -> int:
         return 0
     with _Staging(args.out) as tmp:
         _dump(tmp / "sweep.json", results)
-        curves = {f"{k}: R0 = {RADIUS_DEFINITIONS[k].R0} um, lambda = {RADIUS_DEFINITIONS[k].lam} um":
+        curves = {f"{k}: R0 = {geoms[k].R0:g} um, lambda = {geoms[k].lam:g} um, L = {geoms[k].L:g} um":
                   {"R_max": r["R_max"], "ratio": r["ratio"], "eq15": r["eq15_ratio"],
                    "plateau": _plateau_bar(r["optimum"], "1%")} for k, r in results.items()}
         marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k}: 1-DOF optimum",
@@ -200,14 +254,9 @@ def _plateau_bar(optimum: dict, drop: str) -> dict | None:
 
 def run_optimize(args) -> int:
     _check_common(args)
-    try:
-        dofs = tuple(int(x) for x in args.dofs.split(","))
-    except ValueError:
-        raise ConfigError(f"--dofs: expected comma-separated integers, got {args.dofs!r}") from None
-    if not dofs or any(d < 1 or d > 12 for d in dofs):
-        raise ConfigError(f"--dofs: each DOF count must be in 1..12, got {args.dofs!r}")
-    if args.starts < 1:
-        raise ConfigError(f"--starts: expected an integer >= 1, got {args.starts}")
+    dofs = _dofs(args.dofs)
+    geom = _geometry(args, args.definition)
+    _min_int("starts", args.starts, 1)
     if not (0 < args.lo < 1):
         raise ConfigError(f"--lo: expected 0 < lo < 1 (R/R0; lo > 0 keeps the channel open), got {args.lo}")
     _positive_float("hi", args.hi, above=1.0)
@@ -218,13 +267,12 @@ def run_optimize(args) -> int:
 
     from capillary.dilation import figures
     from capillary.dilation.model import MeshResolution
-    from capillary.dilation.shape import MEASURED_RMAX, RADIUS_DEFINITIONS
+    from capillary.dilation.shape import MEASURED_RMAX
     from capillary.dilation.study import family_for, mesh_convergence, run_optimize as opt, run_sweep
     from capillary.log import get_logger
 
     log = get_logger("dilation")
     comm = _comm()
-    geom = RADIUS_DEFINITIONS[args.definition]
     res = MeshResolution(scale=args.mesh_scale)
     out, models = opt(geom, phys, dofs, args.starts, args.seed, args.lo, args.hi, res, args.variant,
                       args.asymmetric_from, args.contour if 2 in dofs else 0, log=log.info, comm=comm,
@@ -283,6 +331,54 @@ def run_optimize(args) -> int:
         if not vtx:
             out["vtx_note"] = "ADIOS2 python bindings not importable: VTX not written"
         _dump(tmp / "optimize.json", out)
+    comm.barrier()
+    log.info("wrote %s", args.out)
+    return 0
+
+
+def run_sensitivity(args) -> int:
+    _check_common(args)
+    dofs = _dofs(args.dofs)
+    geom = _geometry(args, args.definition)
+    _min_int("starts", args.starts, 1)
+    _min_int("n-shapes", args.n_shapes, 3)
+    _positive_float("hi", args.hi, above=1.0)
+    try:
+        values = [float(x) for x in args.values.split(",")]
+    except ValueError:
+        raise ConfigError(f"--values: expected comma-separated numbers, got {args.values!r}") from None
+    if len(values) < 2 or any(b <= a for a, b in zip(values, values[1:])):
+        raise ConfigError(f"--values: expected at least two increasing numbers, got {args.values!r}")
+    from capillary.dilation.study import optimum_sensitivity, sensitivity_case
+
+    for v in values:
+        try:
+            sensitivity_case(geom, args.parameter, v, args.u_centre)
+        except ValueError as e:
+            raise ConfigError(f"--values: {args.parameter} = {v:g}: {e}") from None
+    phys = _physics(args)
+    from capillary.dilation import figures
+    from capillary.dilation.model import MeshResolution
+    from capillary.dilation.shape import MEASURED_RMAX
+    from capillary.log import get_logger
+
+    log = get_logger("dilation")
+    comm = _comm()
+    out = optimum_sensitivity(geom, phys, args.parameter, values, dofs, args.starts, args.n_shapes, args.hi,
+                              args.seed, MeshResolution(scale=args.mesh_scale),
+                              args.variant, args.villous_thickness, args.u_centre, comm=comm)
+    for row in out["rows"]:
+        log.info("%s = %g: %s", args.parameter, row["value"], "; ".join(
+            f"{o['n_dof']} DOF R_max = {o['R_max']:.2f} um, N/N0 = {o['ratio']:.4f}"
+            f"{'' if o['interior'] else ' (at a bound)'}" for o in row["optima"]))
+    log.info("d ln R_max*/d ln %s (1 DOF) between consecutive values: %s", args.parameter,
+             ", ".join("n/a" if e is None else f"{e:.3f}" for e in out["elasticity_1dof"]))
+    if comm.rank != 0:
+        comm.barrier()
+        return 0
+    with _Staging(args.out) as tmp:
+        _dump(tmp / "sensitivity.json", out)
+        figures.sensitivity(tmp / f"sensitivity_{args.parameter}.png", out, MEASURED_RMAX)
     comm.barrier()
     log.info("wrote %s", args.out)
     return 0

@@ -12,6 +12,12 @@ import numpy as np  # noqa: E402
 from capillary.dilation.shape import ShapeFamily, sample_points  # noqa: E402
 
 
+def _save(fig, path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
 def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float | None = None):
     """N/N_straight (%) vs R_max.  ``curves``: label -> dict(R_max, ratio, eq15 (optional)).
     ``markers``: list of dict(R_max, ratio, label, marker).  A curve's optional
@@ -43,9 +49,7 @@ def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float 
     ax.set_ylabel("increase in N over a straight tube (%)")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def fig4c(path, shapes: list, lam: float):
@@ -59,9 +63,7 @@ def fig4c(path, shapes: list, lam: float):
     ax.set_ylabel("R / R0 (%)")
     ax.legend(fontsize=7, loc="lower center")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def contour_map(path, p1, p2, values, optima: list | None = None, labels=("p1", "p2")):
@@ -83,9 +85,7 @@ def contour_map(path, p1, p2, values, optima: list | None = None, labels=("p1", 
     ax.set_title("N over the feasible 2-DOF plane (blank: bounds violated)", fontsize=9)
     ax.set_xlabel(labels[0])
     ax.set_ylabel(labels[1])
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def fig4d(path, model):
@@ -108,6 +108,48 @@ def fig4d(path, model):
         a.set_ylabel("r (um)")
         a.set_aspect("equal")
     axs[1].set_xlabel("z (um)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    _save(fig, path)
+
+
+#: axis labels of the inputs ``study.optimum_sensitivity`` varies
+_PARAMETER_LABELS = {"lam": "dilation length lambda (um)", "L": "capillary length L (um)",
+                     "R0": "undilated radius R0 (um)", "u_centre": "undilated centreline speed (um/s)"}
+
+
+def sensitivity(path, result: dict, measured_rmax: float | None = None):
+    """Optimal R_max and N/N_straight against one input (``study.optimum_sensitivity``):
+    a line per DOF count, the 1-DOF 1 % plateau shaded, the measured R_max with the
+    paper's ~33 % band."""
+    rows = result["rows"]
+    x = np.array([r["value"] for r in rows])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.8))
+    for j, k in enumerate(result["dofs"]):
+        rmax = [r["optima"][j]["R_max"] for r in rows]
+        ratio = [100 * (r["optima"][j]["ratio"] - 1) for r in rows]
+        mk = ["o" if r["optima"][j]["interior"] else "x" for r in rows]
+        (line,) = a1.plot(x, rmax, "-", label=f"{k} DOF optimum")
+        for xi, yi, m in zip(x, rmax, mk):
+            a1.plot([xi], [yi], m, color=line.get_color())
+        a2.plot(x, ratio, "-o", color=line.get_color(), label=f"{k} DOF")
+        if k == 1:
+            # an end beyond the swept range (None) is drawn at the range's end
+            o1 = [r["optima"][j] for r in rows]
+            pl = [o.get("plateau_1%") or {} for o in o1]
+            lo = [p["R_max_low"] if p.get("R_max_low") is not None else r0 for p, r0 in
+                  zip(pl, (r["geometry"]["R0"] for r in rows))]
+            hi = [p["R_max_high"] if p.get("R_max_high") is not None else o["R_max_swept"] for p, o in zip(pl, o1)]
+            a1.fill_between(x, lo, hi, color=line.get_color(), alpha=0.15,
+                            label="1 DOF: N within 1 % of it (to the swept range)")
+    if measured_rmax:
+        a1.axhline(measured_rmax, color="k", lw=0.8, ls=":", label=f"measured R_max = {measured_rmax} um")
+        a1.axhspan(measured_rmax * 0.67, measured_rmax * 1.33, color="k", alpha=0.06, label="within ~33 %")
+    base = result["base_u_centre"] if result["parameter"] == "u_centre" else result["base_geometry"][result["parameter"]]
+    for a in (a1, a2):
+        a.axvline(base, color="grey", lw=0.8, ls="--")
+        a.set_xlabel(_PARAMETER_LABELS[result["parameter"]])
+        a.grid(alpha=0.3)
+    a1.set_ylabel("optimal R_max (um)  (x: at a bound)")
+    a2.set_ylabel("increase in N at the optimum (%)")
+    a1.legend(fontsize=7)
+    a2.legend(fontsize=7)
+    _save(fig, path)

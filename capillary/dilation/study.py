@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from capillary.dilation.model import AxisymmetricModel, MeshResolution
 from scipy.optimize import brentq, minimize_scalar
 
-from capillary.dilation.optimize import Objective, contour, contour_grid, optimize, sweep
+from capillary.dilation.optimize import Objective, contour, contour_grid, optimize, parallel_map, sweep
 from capillary.dilation.shape import Dilation, ShapeFamily, asymmetry
 from capillary.scaling import graetz_n_flow, graetz_x_star, n_flow_regression
 from capillary.params import PhysicalParams
@@ -179,3 +180,72 @@ def mesh_convergence(geom: Dilation, physics: PhysicalParams, family: ShapeFamil
         row["N_rel"] = row["N"] / rows[-1]["N"] - 1
         row["ratio_diff"] = row["ratio"] - rows[-1]["ratio"]
     return rows
+
+
+#: inputs whose effect on the optimum ``optimum_sensitivity`` measures: the geometry of
+#: ``Dilation`` (um) and the undilated centreline speed that sets dP (um/s)
+SENSITIVITY_PARAMETERS = ("lam", "L", "R0", "u_centre")
+
+
+def sensitivity_case(geom: Dilation, parameter: str, value: float, u_centre: float = 300.0) -> tuple[Dilation, float]:
+    """(geometry, centreline speed) with ``parameter`` set to ``value`` (ValueError if
+    the result is not a valid capillary, e.g. lam >= L, or the speed is not > 0)."""
+    if parameter not in SENSITIVITY_PARAMETERS:
+        raise ValueError(f"parameter must be one of {', '.join(SENSITIVITY_PARAMETERS)}, got {parameter!r}")
+    if parameter == "u_centre":
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"u_centre must be a finite number > 0, got {value!r}")
+        return geom, float(value)
+    return replace(geom, **{parameter: float(value)}), u_centre
+
+
+def optimum_sensitivity(geom: Dilation, physics: PhysicalParams, parameter: str, values, dofs=(1, 2),
+                        n_starts: int = 3, n_shapes: int = 16, hi: float = 4.0, seed: int = 0,
+                        res: MeshResolution | None = None, variant: str = "eq8",
+                        villous_thickness: float = 51.0, u_centre: float = 300.0, comm=None) -> dict:
+    """How the optimal dilation (its R_max and N/N_straight) moves when one input
+    varies: the lengths L, R0, lambda of Eq (8)'s capillary or the centreline speed
+    that fixes dP.  The paper measured lambda and R0 on a noisy radius profile
+    (Fig 4A, "subjective due to noise"), so this is the uncertainty of its
+    predicted optimum.
+
+    For each value: the 1-DOF optimum from ``run_sweep`` (sweep of ``n_shapes``
+    shapes up to R_max = ``hi`` R0, Brent refinement, 1 % plateau) and for each
+    further DOF count the best of ``n_starts`` SLSQP starts (``run_optimize``).
+    The values are dealt over the ranks of ``comm``.  ``elasticity`` is
+    d ln R_max* / d ln value between consecutive values (1 DOF)."""
+    values = [float(v) for v in values]
+    cases = [sensitivity_case(geom, parameter, v, u_centre) for v in values]
+    dofs = tuple(dofs)
+
+    def one(i):
+        g, u = cases[i]
+        t0 = time.perf_counter()
+        row = {"value": values[i], "geometry": g.__dict__, "u_centre": u, "optima": []}
+        for k in dofs:
+            if k == 1:
+                sw = run_sweep(g, physics, n_shapes, hi, res, variant, villous_thickness=villous_thickness,
+                               u_centre=u)
+                o = sw["optimum"]
+                row["dP"], row["pe_eff"] = sw["dP"], sw["pe_eff"]
+                row["optima"].append({"n_dof": 1, "R_max": o["R_max"], "ratio": o["ratio"],
+                                      "interior": o["interior"], "plateau_1%": o["plateau"].get("1%"),
+                                      "R_max_swept": max(sw["R_max"])})
+            else:
+                out, _ = run_optimize(g, physics, dofs=(k,), n_starts=n_starts, seed=seed, hi=hi, res=res,
+                                      variant=variant, villous_thickness=villous_thickness, u_centre=u)
+                o = out["optima"][0]
+                row["optima"].append({"n_dof": k, "R_max": o["R_max"], "ratio": o["value"],
+                                      "interior": not max(o["runs"], key=lambda r: r["value"])["active_bounds"]})
+        row["seconds"] = time.perf_counter() - t0
+        return row
+
+    rows = parallel_map(one, range(len(values)), comm)
+    elasticity = []
+    for a, b in zip(rows, rows[1:]):
+        ra, rb = a["optima"][0]["R_max"], b["optima"][0]["R_max"]
+        elasticity.append(math.log(rb / ra) / math.log(b["value"] / a["value"])
+                          if a["value"] != b["value"] else None)
+    return {"parameter": parameter, "base_geometry": geom.__dict__, "base_u_centre": u_centre,
+            "variant": variant, "dofs": list(dofs), "n_starts": n_starts, "rows": rows,
+            "elasticity_1dof": elasticity}

@@ -1,0 +1,128 @@
+"""The sensitivity of the optimal dilation to its inputs (``study.optimum_sensitivity``,
+``capillary dilation sensitivity``) and the user's own geometry (--length, --radius,
+--dilation-length)."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from capillary.dilation.model import AxisymmetricModel, MeshResolution
+from capillary.dilation.shape import RADIUS_DEFINITIONS, Dilation, ShapeFamily
+from capillary.dilation.study import optimum_sensitivity, sensitivity_case
+from capillary.params import PhysicalParams
+
+COARSE = dict(nr=6, hz_d=1.6, hz_edge=0.3, hz_u=6.0)
+
+
+def test_dynamic_similarity_is_exact():
+    """Eqs (1, 6, 8) with every length times k and the speed divided by k have the same
+    Pe_eff = B u R0 / D and the same solution in scaled coordinates: N/N_straight is
+    unchanged, the optimal R_max scales by k.  With k = 2 and the mesh sizes scaled too
+    the meshes are the same scaled mesh, so this holds to round-off."""
+    g = RADIUS_DEFINITIONS["rmin"]
+    k = 2.0
+    g2 = Dilation(L=k * g.L, R0=k * g.R0, lam=k * g.lam)
+    res = MeshResolution(**COARSE)
+    res2 = MeshResolution(nr=6, hz_d=k * 1.6, hz_edge=k * 0.3, hz_u=k * 6.0)
+    m1 = AxisymmetricModel(g, ShapeFamily(2, True), res=res, u_centre=300.0)
+    m2 = AxisymmetricModel(g2, ShapeFamily(2, True), res=res2, u_centre=300.0 / k)
+    p = [0.9, -0.2]
+    a, b = m1.solve(p), m2.solve(p)
+    assert abs(b.N / a.N / k - 1) < 1e-10          # N ~ B c u (area): k^-1 k^2
+    assert abs(b.Q / a.Q / k - 1) < 1e-10
+    assert abs(b.R_max / a.R_max / k - 1) < 1e-12
+    phys = PhysicalParams()
+    s1 = optimum_sensitivity(g, phys, "lam", [g.lam], dofs=(1,), n_shapes=6, res=res)
+    s2 = optimum_sensitivity(g2, phys, "lam", [g2.lam], dofs=(1,), n_shapes=6, res=res2, u_centre=300.0 / k)
+    o1, o2 = s1["rows"][0]["optima"][0], s2["rows"][0]["optima"][0]
+    assert o1["interior"] and o2["interior"]
+    assert abs(o2["ratio"] - o1["ratio"]) < 1e-9
+    assert abs(o2["R_max"] / o1["R_max"] / k - 1) < 1e-4   # Brent's tolerance on the same curve
+    pe1, pe2 = s1["rows"][0]["pe_eff"], s2["rows"][0]["pe_eff"]
+    for key in ("u0_centreline", "u0_dP_R0^2/(mu_L)"):
+        assert pe2[key] == pytest.approx(pe1[key], rel=1e-12)
+
+
+def test_sensitivity_rows_and_elasticity():
+    """One row per value, in order, with the value set in the geometry (or the speed);
+    the elasticity is d ln R* / d ln value between neighbours."""
+    g = RADIUS_DEFINITIONS["rmin"]
+    s = optimum_sensitivity(g, PhysicalParams(), "u_centre", [150.0, 300.0], dofs=(1,), n_shapes=6,
+                            res=MeshResolution(**COARSE))
+    assert [r["value"] for r in s["rows"]] == [150.0, 300.0]
+    assert [r["u_centre"] for r in s["rows"]] == [150.0, 300.0]
+    assert all(r["geometry"] == g.__dict__ for r in s["rows"])
+    r1, r2 = (r["optima"][0]["R_max"] for r in s["rows"])
+    assert s["elasticity_1dof"] == [pytest.approx(np.log(r2 / r1) / np.log(2.0), rel=1e-12)]
+    # the row equals the stand-alone 1-DOF sweep of the same inputs
+    from capillary.dilation.study import run_sweep
+
+    sw = run_sweep(g, PhysicalParams(), 6, 4.0, MeshResolution(**COARSE), u_centre=150.0)
+    assert s["rows"][0]["optima"][0]["R_max"] == sw["optimum"]["R_max"]
+    assert s["rows"][0]["optima"][0]["plateau_1%"] == sw["optimum"]["plateau"]["1%"]
+
+
+def test_sensitivity_case_validation():
+    g = RADIUS_DEFINITIONS["rav"]
+    assert sensitivity_case(g, "lam", 23.0) == (replace(g, lam=23.0), 300.0)
+    assert sensitivity_case(g, "u_centre", 600.0) == (g, 600.0)
+    with pytest.raises(ValueError, match="shorter than L"):
+        sensitivity_case(g, "lam", 80.0)
+    with pytest.raises(ValueError, match="R0 must be"):
+        sensitivity_case(g, "R0", -1.0)
+    with pytest.raises(ValueError, match="u_centre"):
+        sensitivity_case(g, "u_centre", 0.0)
+    with pytest.raises(ValueError, match="parameter must be one of"):
+        sensitivity_case(g, "mu", 1.0)
+
+
+def test_cli_sensitivity_and_own_geometry(tmp_path):
+    """`dilation sensitivity` writes its JSON and figure; its row at the definition's
+    lambda is the `dilation sweep` optimum; a sweep of rav with R0 and lambda of rmin
+    given on the command line is the rmin sweep."""
+    from capillary.cli import main
+
+    common = ["--n-shapes", "5", "--mesh-scale", "0.5"]
+    out = tmp_path / "sens"
+    assert main(["-q", "dilation", "sensitivity", "--definition", "rmin", "--parameter", "lam",
+                 "--values", "20,23", "--dofs", "1", *common, "--out", str(out)]) == 0
+    sens = json.loads((out / "sensitivity.json").read_text())
+    assert (out / "sensitivity_lam.png").stat().st_size > 1000
+    assert [r["geometry"]["lam"] for r in sens["rows"]] == [20.0, 23.0]
+    sw = tmp_path / "sweep"
+    assert main(["-q", "dilation", "sweep", "--definition", "rmin", "--rmax-max", "4", *common,
+                 "--out", str(sw)]) == 0
+    rmin = json.loads((sw / "sweep.json").read_text())["rmin"]
+    assert sens["rows"][1]["optima"][0]["R_max"] == rmin["optimum"]["R_max"]
+    own = tmp_path / "own"
+    assert main(["-q", "dilation", "sweep", "--definition", "rav", "--radius", "2.8", "--dilation-length", "23",
+                 "--rmax-max", "4", *common, "--out", str(own)]) == 0
+    mine = json.loads((own / "sweep.json").read_text())["rav"]
+    assert mine["geometry"] == {"L": 76.0, "R0": 2.8, "lam": 23.0}
+    assert mine["ratio"] == rmin["ratio"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["own", "sens", "sweep"]
+
+
+@pytest.mark.parametrize("argv", [
+    ["dilation", "sensitivity", "--values", "31"],
+    ["dilation", "sensitivity", "--values", "40,31"],
+    ["dilation", "sensitivity", "--values", "a,b"],
+    ["dilation", "sensitivity", "--values", "31,80"],
+    ["dilation", "sensitivity", "--parameter", "u_centre", "--values=-1,2"],
+    ["dilation", "sensitivity", "--values", "20,30", "--dofs", "0"],
+    ["dilation", "sensitivity", "--values", "20,30", "--n-shapes", "2"],
+    ["dilation", "optimize", "--dilation-length", "80"],
+    ["dilation", "optimize", "--radius", "-2"],
+    ["dilation", "sweep", "--radius", "3"],
+    ["dilation", "sweep", "--definition", "rav", "--length", "20"],
+])
+def test_cli_bad_input(tmp_path, argv, capsys):
+    from capillary.cli import main
+
+    out = tmp_path / "out"
+    assert main(argv + ["--out", str(out)]) == 2
+    assert list(tmp_path.iterdir()) == []  # no output, no staging leftovers
+    err = capsys.readouterr().err
+    assert "--" in err and "Traceback" not in err
