@@ -15,6 +15,8 @@ dealt over the ranks.  Printed tables (rank 0):
 3. the 10-start 4-DOF SLSQP optimisation (target <= 5 min on 2 cores);
 4. the mesh convergence of N (and N / N_straight) at the 4-DOF optimum, for
    the mapped mesh and for Gmsh remeshing;
+5. the mesh convergence of the 1-DOF optimum itself (R_max* and N/N0 by
+   Brent's method around the sweep's optimum), with and without SUPG;
 plus the peak resident memory per rank.  The machine is shared: wall-clock
 times include other users' load (the load average is printed).
 """
@@ -158,6 +160,30 @@ def main(argv=None) -> int:
             f"{r['N_rel']:+.2e} | {r['ratio']:.6f} | {r['ratio_diff']:+.2e} | {r['balance']:+.1e} | "
             f"{r['solve_s']:.3f} |")
     say(f"({t_conv:.1f} s)")
+
+    # 5. the optimal R_max itself against the mesh, with and without SUPG
+    from scipy.optimize import minimize_scalar
+
+    p1 = sw["optimum"]["p"]
+    jobs5 = [(sc, True) for sc in scales] + [(sc, False) for sc in scales if sc >= 1.5]
+
+    def optimum_at(job):
+        sc, supg = job
+        m = AxisymmetricModel(geom, ShapeFamily(1, True), phys, MeshResolution(scale=sc), supg=supg)
+        n0 = m.solve([0.0]).N
+        br = minimize_scalar(lambda q: -m.solve([q]).N / n0, bounds=(p1 - 0.25, p1 + 0.25), method="bounded",
+                             options={"xatol": 1e-5})
+        return {"scale": sc, "supg": supg, "n_cells": m.n_cells, "R_max": geom.R0 * (1 + br.x), "ratio": -br.fun}
+
+    t = time.perf_counter()
+    rows5 = parallel_map(optimum_at, jobs5, comm)
+    out["optimum_convergence"] = rows5
+    say("\n## 5. mesh convergence of the 1-DOF optimum (Brent's method, xatol 1e-5 in R_max/R0 - 1)")
+    say("| scale | SUPG | cells | R_max* (um) | N/N0 at it |")
+    say("|---|---|---|---|---|")
+    for r in rows5:
+        say(f"| {r['scale']} | {'yes' if r['supg'] else 'no'} | {r['n_cells']} | {r['R_max']:.3f} | {r['ratio']:.5f} |")
+    say(f"({time.perf_counter() - t:.1f} s)")
 
     mem = comm.gather(peak_mb(), root=0)
     out["peak_rss_mb_per_rank"] = mem
