@@ -105,6 +105,21 @@ def test_cli_sensitivity_and_own_geometry(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["own", "sens", "sweep"]
 
 
+def test_measured_rmax_marks():
+    """The paper's 6.8 um and its 33 % band for the paper's geometries; nothing for the
+    user's own unless given; 0 turns it off."""
+    from capillary.cli import build_parser
+    from capillary.commands.dilation import _measured
+
+    def marks(*extra):
+        return _measured(build_parser().parse_args(["dilation", "sweep", "--out", "o", *extra]))
+
+    assert marks() == (6.8, True)
+    assert marks("--definition", "rav", "--dilation-length", "20") == (None, False)
+    assert marks("--definition", "rav", "--radius", "3", "--measured-rmax", "5.5") == (5.5, False)
+    assert marks("--measured-rmax", "0") == (None, False)
+
+
 @pytest.mark.parametrize("argv", [
     ["dilation", "sensitivity", "--values", "31"],
     ["dilation", "sensitivity", "--values", "40,31"],
@@ -117,6 +132,7 @@ def test_cli_sensitivity_and_own_geometry(tmp_path):
     ["dilation", "optimize", "--radius", "-2"],
     ["dilation", "sweep", "--radius", "3"],
     ["dilation", "sweep", "--definition", "rav", "--length", "20"],
+    ["dilation", "sweep", "--measured-rmax", "-1"],
 ])
 def test_cli_bad_input(tmp_path, argv, capsys):
     from capillary.cli import main

@@ -51,6 +51,9 @@ def _common(p):
     p.add_argument("--length", type=float, help="capillary length L (um) instead of the definition's 76")
     p.add_argument("--radius", type=float, help="undilated radius R0 (um) instead of the definition's")
     p.add_argument("--dilation-length", type=float, help="dilation length lambda (um) instead of the definition's")
+    p.add_argument("--measured-rmax", type=float,
+                   help="measured maximum radius (um) marked in the figures; default the paper's 6.8 um for "
+                        "its definitions, none with --length/--radius/--dilation-length; 0: none")
 
 
 def register(sub) -> None:
@@ -112,6 +115,7 @@ def _check_common(args):
         raise ConfigError(f"--mesh-scale: at most 6 (a 2D problem; {args.mesh_scale} is very large)")
     if not (math.isfinite(args.villous_thickness) and args.villous_thickness >= 0):
         raise ConfigError(f"--villous-thickness: expected a finite number >= 0, got {args.villous_thickness!r}")
+    _measured(args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
@@ -130,6 +134,23 @@ def _geometry(args, key: str):
     except ValueError as e:
         flag = {"L": "length", "R0": "radius", "lam": "dilation-length"}
         raise ConfigError(f"--{'/--'.join(flag[f] for f in over)}: {e}") from None
+
+
+def _label(key: str, geom) -> str:
+    return f"{key}: R0 = {geom.R0:g} um, lambda = {geom.lam:g} um, L = {geom.L:g} um"
+
+
+def _measured(args) -> tuple[float | None, bool]:
+    """(the R_max the figures mark, whether to draw the paper's ~33 % band around it):
+    --measured-rmax, else Image 1's 6.8 um (Fig 4A) with the band for the paper's own
+    geometries, nothing for the user's geometry."""
+    from capillary.dilation.shape import MEASURED_RMAX
+
+    if args.measured_rmax is None:
+        return (None, False) if _overridden(args) else (MEASURED_RMAX, True)
+    if not (math.isfinite(args.measured_rmax) and args.measured_rmax >= 0):
+        raise ConfigError(f"--measured-rmax: expected a finite number >= 0, got {args.measured_rmax!r}")
+    return args.measured_rmax or None, False
 
 
 def _overridden(args) -> bool:
@@ -194,7 +215,6 @@ def run_sweep(args) -> int:
     phys = _physics(args)
     from capillary.dilation import figures
     from capillary.dilation.model import MeshResolution
-    from capillary.dilation.shape import MEASURED_RMAX
     from capillary.dilation.study import run_optimize as run_opt, run_sweep as sweep
     from capillary.log import get_logger
 
@@ -228,7 +248,7 @@ def run_sweep(args) -> int:
         return 0
     with _Staging(args.out) as tmp:
         _dump(tmp / "sweep.json", results)
-        curves = {f"{k}: R0 = {geoms[k].R0:g} um, lambda = {geoms[k].lam:g} um, L = {geoms[k].L:g} um":
+        curves = {_label(k, geoms[k]):
                   {"R_max": r["R_max"], "ratio": r["ratio"], "eq15": r["eq15_ratio"],
                    "plateau": _plateau_bar(r["optimum"], "1%")} for k, r in results.items()}
         marks = [{"R_max": r["optimum"]["R_max"], "ratio": r["optimum"]["ratio"], "label": f"{k}: 1-DOF optimum",
@@ -236,7 +256,7 @@ def run_sweep(args) -> int:
         marks += [{"R_max": r["optimum_2dof"]["R_max"], "ratio": r["optimum_2dof"]["value"],
                    "label": f"{k}: 2-DOF optimum", "marker": "*", "color": f"C{i}"}
                   for i, (k, r) in enumerate(results.items()) if "optimum_2dof" in r]
-        figures.fig4b(tmp / "fig4b_sweep.png", curves, marks, MEASURED_RMAX)
+        figures.fig4b(tmp / "fig4b_sweep.png", curves, marks, *_measured(args))
     comm.barrier()
     log.info("wrote %s", args.out)
     return 0
@@ -267,7 +287,6 @@ def run_optimize(args) -> int:
 
     from capillary.dilation import figures
     from capillary.dilation.model import MeshResolution
-    from capillary.dilation.shape import MEASURED_RMAX
     from capillary.dilation.study import family_for, mesh_convergence, run_optimize as opt, run_sweep
     from capillary.log import get_logger
 
@@ -307,8 +326,8 @@ def run_optimize(args) -> int:
             marks = [{"R_max": o["R_max"], "ratio": o["value"], "label": f"{o['n_dof']} DOF optimum",
                       "marker": "s*^v"[i % 4]} for i, o in enumerate(out["optima"])]
             figures.fig4b(tmp / "fig4b_optima.png",
-                          {f"{args.definition}": {"R_max": sw["R_max"], "ratio": sw["ratio"], "eq15": sw["eq15_ratio"]}},
-                          marks, MEASURED_RMAX)
+                          {_label(args.definition, geom): {"R_max": sw["R_max"], "ratio": sw["ratio"], "eq15": sw["eq15_ratio"]}},
+                          marks, *_measured(args))
         for o in out["optima"]:
             if "contour" in o:
                 c = o["contour"]
@@ -359,7 +378,6 @@ def run_sensitivity(args) -> int:
     phys = _physics(args)
     from capillary.dilation import figures
     from capillary.dilation.model import MeshResolution
-    from capillary.dilation.shape import MEASURED_RMAX
     from capillary.log import get_logger
 
     log = get_logger("dilation")
@@ -378,7 +396,7 @@ def run_sensitivity(args) -> int:
         return 0
     with _Staging(args.out) as tmp:
         _dump(tmp / "sensitivity.json", out)
-        figures.sensitivity(tmp / f"sensitivity_{args.parameter}.png", out, MEASURED_RMAX)
+        figures.sensitivity(tmp / f"sensitivity_{args.parameter}.png", out, *_measured(args))
     comm.barrier()
     log.info("wrote %s", args.out)
     return 0

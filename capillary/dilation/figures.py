@@ -18,7 +18,8 @@ def _save(fig, path) -> None:
     plt.close(fig)
 
 
-def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float | None = None):
+def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float | None = None,
+          paper_band: bool = True):
     """N/N_straight (%) vs R_max.  ``curves``: label -> dict(R_max, ratio, eq15 (optional)).
     ``markers``: list of dict(R_max, ratio, label, marker).  A curve's optional
     ``plateau`` dict(R_max_low, R_max_high, ratio_level, drop) is drawn as a
@@ -42,6 +43,7 @@ def fig4b(path, curves: dict, markers: list | None = None, measured_rmax: float 
                 label=m["label"], ls="none", **kw)
     if measured_rmax:
         ax.axvline(measured_rmax, color="k", lw=0.8, ls=":", label=f"measured R_max = {measured_rmax} um")
+    if measured_rmax and paper_band:
         # the paper's claim: the optimal R_max lies within about 33 % of the measured one
         ax.axvspan(measured_rmax * (1 - 0.33), measured_rmax * 1.33, color="k", alpha=0.06,
                    label="paper: optimum within ~33 % of it")
@@ -116,7 +118,7 @@ _PARAMETER_LABELS = {"lam": "dilation length lambda (um)", "L": "capillary lengt
                      "R0": "undilated radius R0 (um)", "u_centre": "undilated centreline speed (um/s)"}
 
 
-def sensitivity(path, result: dict, measured_rmax: float | None = None):
+def sensitivity(path, result: dict, measured_rmax: float | None = None, paper_band: bool = True):
     """Optimal R_max and N/N_straight against one input (``study.optimum_sensitivity``):
     a line per DOF count, the 1-DOF 1 % plateau shaded, the measured R_max with the
     paper's ~33 % band."""
@@ -142,7 +144,9 @@ def sensitivity(path, result: dict, measured_rmax: float | None = None):
                             label="1 DOF: N within 1 % of it (to the swept range)")
     if measured_rmax:
         a1.axhline(measured_rmax, color="k", lw=0.8, ls=":", label=f"measured R_max = {measured_rmax} um")
-        a1.axhspan(measured_rmax * 0.67, measured_rmax * 1.33, color="k", alpha=0.06, label="within ~33 %")
+    if measured_rmax and paper_band:
+        a1.axhspan(measured_rmax * 0.67, measured_rmax * 1.33, color="k", alpha=0.06,
+                   label="paper: optimum within ~33 % of it")
     base = result["base_u_centre"] if result["parameter"] == "u_centre" else result["base_geometry"][result["parameter"]]
     for a in (a1, a2):
         a.axvline(base, color="grey", lw=0.8, ls="--")
