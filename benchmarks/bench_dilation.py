@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from capillary.dilation.model import AxisymmetricModel, MeshResolution  # noqa: E402
 from capillary.dilation.optimize import Objective, optimize, parallel_map  # noqa: E402
 from capillary.dilation.shape import RADIUS_DEFINITIONS, ShapeFamily  # noqa: E402
-from capillary.dilation.study import family_for, mesh_convergence, run_sweep  # noqa: E402
+from capillary.dilation.study import family_for, mesh_convergence, refine_1dof_optimum, run_sweep  # noqa: E402
 from capillary.params import PhysicalParams  # noqa: E402
 
 
@@ -162,18 +162,14 @@ def main(argv=None) -> int:
     say(f"({t_conv:.1f} s)")
 
     # 5. the optimal R_max itself against the mesh, with and without SUPG
-    from scipy.optimize import minimize_scalar
-
     p1 = sw["optimum"]["p"]
     jobs5 = [(sc, True) for sc in scales] + [(sc, False) for sc in scales if sc >= 1.5]
 
     def optimum_at(job):
         sc, supg = job
         m = AxisymmetricModel(geom, ShapeFamily(1, True), phys, MeshResolution(scale=sc), supg=supg)
-        n0 = m.solve([0.0]).N
-        br = minimize_scalar(lambda q: -m.solve([q]).N / n0, bounds=(p1 - 0.25, p1 + 0.25), method="bounded",
-                             options={"xatol": 1e-5})
-        return {"scale": sc, "supg": supg, "n_cells": m.n_cells, "R_max": geom.R0 * (1 + br.x), "ratio": -br.fun}
+        p, ratio, _ = refine_1dof_optimum(m, m.solve([0.0]).N, p1 - 0.25, p1 + 0.25)
+        return {"scale": sc, "supg": supg, "n_cells": m.n_cells, "R_max": geom.R0 * (1 + p), "ratio": ratio}
 
     t = time.perf_counter()
     rows5 = parallel_map(optimum_at, jobs5, comm)

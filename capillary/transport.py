@@ -479,18 +479,20 @@ class TransportProblem:
             if self._nl is None or self._nl[0] is not law:
                 self._build_nonlinear(law)
             self.scale.value = dP / self.dP_ref
-            self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
-            self.c.x.scatter_forward()
+            self._set_c(c)
             self._law_used = law
             return self._nonlinear_fluxes(dP, 0, t0, 0)
         s = dP / self.dP_ref
         self._operator(s)  # sets the scale and assembles the SUPG matrix at s
-        self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
-        self.c.x.scatter_forward()
+        self._set_c(c)
         residual = self._residual(self.c.x.petsc_vec, s)
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
         self._law_used = None  # the linear law (feat/transport's outlet_fluxes reads it)
         return self._finish(dP, 0, t0, residual, N)
+
+    def _set_c(self, c: fem.Function | np.ndarray) -> None:
+        self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
+        self.c.x.scatter_forward()
 
     def destroy(self) -> None:
         """Free the PETSc objects and clear this problem's PETSc options

@@ -39,7 +39,8 @@ def test_dynamic_similarity_is_exact():
     o1, o2 = s1["rows"][0]["optima"][0], s2["rows"][0]["optima"][0]
     assert o1["interior"] and o2["interior"]
     assert abs(o2["ratio"] - o1["ratio"]) < 1e-9
-    assert abs(o2["R_max"] / o1["R_max"] / k - 1) < 1e-4   # Brent's tolerance on the same curve
+    # Brent stops within xatol = 1e-5 in p = R_max/R0 - 1 (~1.9): 2 xatol / (1 + p) < 1e-5 in R_max
+    assert abs(o2["R_max"] / o1["R_max"] / k - 1) < 1e-5
     pe1, pe2 = s1["rows"][0]["pe_eff"], s2["rows"][0]["pe_eff"]
     for key in ("u0_centreline", "u0_dP_R0^2/(mu_L)"):
         assert pe2[key] == pytest.approx(pe1[key], rel=1e-12)
@@ -55,7 +56,8 @@ def test_sensitivity_rows_and_elasticity():
     assert [r["u_centre"] for r in s["rows"]] == [150.0, 300.0]
     assert all(r["geometry"] == g.__dict__ for r in s["rows"])
     r1, r2 = (r["optima"][0]["R_max"] for r in s["rows"])
-    assert s["elasticity_1dof"] == [pytest.approx(np.log(r2 / r1) / np.log(2.0), rel=1e-12)]
+    assert s["elasticity"] == {"1": [pytest.approx(np.log(r2 / r1) / np.log(2.0), rel=1e-12)]}
+    assert s["rows"][0]["dP"] == pytest.approx(4 * 1e-3 * g.L * 150.0 / g.R0**2, rel=1e-12)  # Poiseuille
     # the row equals the stand-alone 1-DOF sweep of the same inputs
     from capillary.dilation.study import run_sweep
 

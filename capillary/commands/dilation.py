@@ -389,8 +389,9 @@ def run_sensitivity(args) -> int:
         log.info("%s = %g: %s", args.parameter, row["value"], "; ".join(
             f"{o['n_dof']} DOF R_max = {o['R_max']:.2f} um, N/N0 = {o['ratio']:.4f}"
             f"{'' if o['interior'] else ' (at a bound)'}" for o in row["optima"]))
-    log.info("d ln R_max*/d ln %s (1 DOF) between consecutive values: %s", args.parameter,
-             ", ".join("n/a" if e is None else f"{e:.3f}" for e in out["elasticity_1dof"]))
+    for k, el in out["elasticity"].items():
+        log.info("d ln R_max*/d ln %s (%s DOF) between consecutive values: %s", args.parameter, k,
+                 ", ".join(f"{e:.3f}" for e in el))
     if comm.rank != 0:
         comm.barrier()
         return 0

@@ -57,6 +57,15 @@ def optimum_plateau(ratio, p_opt: float, ratio_opt: float, p_max: float, drop: f
             "R_max_high": None if hi is None else R0 * (1 + hi), "ratio_level": level}
 
 
+def refine_1dof_optimum(model: AxisymmetricModel, n_straight: float, p_lo: float, p_hi: float,
+                        xatol: float = 1e-5) -> tuple[float, float, int]:
+    """(p, N/N_straight, solves) at the maximum of the 1-DOF curve on [p_lo, p_hi]
+    (R_max = R0 (1 + p)) by Brent's method, to ``xatol`` in p."""
+    br = minimize_scalar(lambda q: -model.solve([q]).N / n_straight, bounds=(p_lo, p_hi), method="bounded",
+                         options={"xatol": xatol})
+    return float(br.x), float(-br.fun), int(br.nfev)
+
+
 def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_over_r0_max: float = 3.0,
               res: MeshResolution | None = None, variant: str = "eq8", comm=None,
               villous_thickness: float = 51.0, u_centre: float = 300.0) -> dict:
@@ -82,9 +91,7 @@ def run_sweep(geom: Dilation, physics: PhysicalParams, n_shapes: int = 30, rmax_
     # refine the maximum by Brent's method inside the bracket around the best sample
     p_opt, ratio_opt, n_refine = float(ps[i]), ratio[i], 0
     if interior:
-        br = minimize_scalar(lambda q: -model.solve([q]).N / base.N, bounds=(ps[i - 1], ps[i + 1]),
-                             method="bounded", options={"xatol": 1e-5})
-        p_opt, ratio_opt, n_refine = float(br.x), float(-br.fun), int(br.nfev)
+        p_opt, ratio_opt, n_refine = refine_1dof_optimum(model, base.N, ps[i - 1], ps[i + 1])
     plateau = {}
     if interior:
         f = lambda q: model.solve([q]).N / base.N  # noqa: E731
@@ -212,8 +219,9 @@ def optimum_sensitivity(geom: Dilation, physics: PhysicalParams, parameter: str,
     For each value: the 1-DOF optimum from ``run_sweep`` (sweep of ``n_shapes``
     shapes up to R_max = ``hi`` R0, Brent refinement, 1 % plateau) and for each
     further DOF count the best of ``n_starts`` SLSQP starts (``run_optimize``).
-    The values are dealt over the ranks of ``comm``.  ``elasticity`` is
-    d ln R_max* / d ln value between consecutive values (1 DOF)."""
+    The values (distinct, positive) are dealt over the ranks of ``comm``.
+    ``elasticity[str(n_dof)]`` is d ln R_max* / d ln value between consecutive
+    values."""
     values = [float(v) for v in values]
     cases = [sensitivity_case(geom, parameter, v, u_centre) for v in values]
     dofs = tuple(dofs)
@@ -235,17 +243,16 @@ def optimum_sensitivity(geom: Dilation, physics: PhysicalParams, parameter: str,
                 out, _ = run_optimize(g, physics, dofs=(k,), n_starts=n_starts, seed=seed, hi=hi, res=res,
                                       variant=variant, villous_thickness=villous_thickness, u_centre=u)
                 o = out["optima"][0]
+                row["dP"], row["pe_eff"] = out["dP"], out["pe_eff"]
                 row["optima"].append({"n_dof": k, "R_max": o["R_max"], "ratio": o["value"],
                                       "interior": not max(o["runs"], key=lambda r: r["value"])["active_bounds"]})
         row["seconds"] = time.perf_counter() - t0
         return row
 
     rows = parallel_map(one, range(len(values)), comm)
-    elasticity = []
-    for a, b in zip(rows, rows[1:]):
-        ra, rb = a["optima"][0]["R_max"], b["optima"][0]["R_max"]
-        elasticity.append(math.log(rb / ra) / math.log(b["value"] / a["value"])
-                          if a["value"] != b["value"] else None)
+    elasticity = {str(k): [math.log(b["optima"][j]["R_max"] / a["optima"][j]["R_max"])
+                           / math.log(b["value"] / a["value"]) for a, b in zip(rows, rows[1:])]
+                  for j, k in enumerate(dofs)}
     return {"parameter": parameter, "base_geometry": geom.__dict__, "base_u_centre": u_centre,
             "variant": variant, "dofs": list(dofs), "n_starts": n_starts, "rows": rows,
-            "elasticity_1dof": elasticity}
+            "elasticity": elasticity}
