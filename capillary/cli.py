@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "capillary.commands.config",
     "capillary.commands.geometry",
     "capillary.commands.surfaces",
+    "capillary.commands.image",
+    "capillary.commands.phantom",
     "capillary.commands.dilation",
     "capillary.commands.run",
     "capillary.commands.postprocess",
@@ -61,9 +63,35 @@ def user_errors() -> tuple[type[BaseException], ...]:
     return tuple(errs)
 
 
+#: options whose value is a comma-separated list of numbers, which may start
+#: with a minus sign (a rotated plane's point): argparse would take
+#: ``--plane -40,24.1,...`` for a new option, so such values are glued on
+#: (``--plane=-40,24.1,...``) before parsing
+NUMBER_LIST_OPTIONS = ("--plane", "--inlet", "--voxel-size", "--spacing")
+
+
+def glue_negative_values(argv: list[str]) -> list[str]:
+    """``[--plane, -40,1,2,0,0,1]`` -> ``[--plane=-40,1,2,0,0,1]`` for the
+    options of :data:`NUMBER_LIST_OPTIONS`."""
+    import re
+
+    number = re.compile(r"^-[0-9.]")
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a in NUMBER_LIST_OPTIONS and i + 1 < len(argv) and number.match(argv[i + 1]):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(glue_negative_values(list(sys.argv[1:] if argv is None else argv)))
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USER_ERROR

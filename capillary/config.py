@@ -94,10 +94,65 @@ class SurfacesConfig:
 
 
 @dataclass(frozen=True)
+class ImageConfig:
+    """A segmented image stack (kind = 'image'): one label image with the label
+    values of villous tissue and capillary lumen, or two binary masks (see
+    :mod:`capillary.geometry.image`).  Lengths in um; 0 or empty: the default."""
+
+    file: str = _f("", "label image (TIFF stack, NRRD, NIfTI or .npy), indexed (z, y, x)")
+    villus_label: list = _f([1], "label value(s) of the villous tissue in `file`")
+    capillary_label: list = _f([2], "label value(s) of the capillary lumen in `file`")
+    villus_mask: str = _f("", "binary mask of the villus (instead of `file`; nonzero = inside)")
+    capillary_mask: str = _f("", "binary mask of the capillary lumen (with `villus_mask`)")
+    voxel_size: list = _f([], "voxel size [X, Y, Z] (um); empty: from the file's metadata")
+    voxel: float = _f(0.0, "isotropic voxel size after resampling (0: the finest input spacing)", "um",
+                      "nonnegative")
+    sigma: float = _f(0.0, "standard deviation of the Gaussian filter (0: one resampled voxel)", "um", "nonnegative")
+    edge: float = _f(0.0, "target edge length of the surface triangles (0: one voxel, at most mesh.wall_size / 2)", "um",
+                     "nonnegative")
+    smooth: int = _f(10, "Taubin smoothing steps of the isosurface", check="nonnegative_int")
+    max_clip: float = _f(0.05, "largest fraction of the capillary outside the villus that is clipped, not refused",
+                         check="fraction")
+    planes: list = _f([], "cut planes [PX, PY, PZ, NX, NY, NZ] (um); empty: the stack's first and last slices")
+    inlet: list = _f([], "a point [X, Y, Z] nearest to the inlet opening (um); empty: the branching-angle rule")
+
+    def __post_init__(self):
+        if self.file and (self.villus_mask or self.capillary_mask):
+            raise ConfigError("geometry.image: give either `file` (a label image) or `villus_mask` and "
+                              "`capillary_mask`, not both")
+        if bool(self.villus_mask) != bool(self.capillary_mask):
+            raise ConfigError("geometry.image: `villus_mask` and `capillary_mask` go together")
+        for key in ("villus_label", "capillary_label"):
+            v = getattr(self, key)
+            if not v or any(isinstance(x, bool) or not isinstance(x, int) for x in v):
+                raise ConfigError(f"geometry.image.{key}: expected a non-empty list of integer labels, got {v!r}")
+        if set(self.villus_label) & set(self.capillary_label):
+            raise ConfigError("geometry.image: villus_label and capillary_label share a value")
+        if self.voxel_size:
+            v = _numbers("geometry.image.voxel_size", self.voxel_size, 3)
+            if min(v) <= 0:
+                raise ConfigError(f"geometry.image.voxel_size: every size must be > 0 (um), got {list(v)}")
+        if not 0 <= len(self.planes) <= 2:
+            raise ConfigError(f"geometry.image.planes: give one or two planes, got {len(self.planes)}")
+        for i, p in enumerate(self.planes):
+            v = _numbers(f"geometry.image.planes[{i}]", p, 6)
+            if math.hypot(*v[3:]) == 0:
+                raise ConfigError(f"geometry.image.planes[{i}]: the normal (last 3 numbers) is zero")
+        if self.inlet:
+            _numbers("geometry.image.inlet", self.inlet, 3)
+        if self.max_clip >= 1:
+            raise ConfigError(f"geometry.image.max_clip: expected a fraction < 1, got {self.max_clip!r}")
+
+    def files(self) -> dict[str, str]:
+        """{key: path} of the input files given."""
+        return {k: getattr(self, k) for k in ("file", "villus_mask", "capillary_mask") if getattr(self, k)}
+
+
+@dataclass(frozen=True)
 class GeometryConfig:
     """Which villus: a synthetic generator, or user surfaces, or a ready .msh."""
 
-    kind: str = _f("branched", "geometry source", choices=tuple(GENERATORS) + ("surfaces", "msh"))
+    kind: str = _f("branched", "geometry source", choices=tuple(GENERATORS) + ("surfaces", "image", "msh"))
     seed: int = _f(0, "random seed for synthetic villi (0: the defaults; > 0: random look-alikes)",
                    check="nonnegative_int")
     msh: str = _f("", "path of a Gmsh .msh with capillary's physical groups (kind = 'msh')")
@@ -107,6 +162,7 @@ class GeometryConfig:
                                                "shape of the 'dilated-loop' villus (Image 1's dilated bend)")
     branched: villi.BranchedParams = _f(villi.BranchedParams(), "shape of the 'branched' villus (Images 1, 3)")
     surfaces: SurfacesConfig = _f(SurfacesConfig(), "user surfaces (kind = 'surfaces')")
+    image: ImageConfig = _f(ImageConfig(), "a segmented image stack (kind = 'image')")
 
     def generator_params(self) -> villi.GeneratorParams:
         """The parameters of the chosen generator (``kind`` must be a generator)."""
@@ -120,6 +176,9 @@ class GeometryConfig:
             missing = [k for k in ("villus", "capillary", "planes") if not getattr(s, k)]
             if missing:
                 raise ConfigError(f"geometry.surfaces.{missing[0]}: required when geometry.kind = 'surfaces'")
+        if self.kind == "image" and not self.image.files():
+            raise ConfigError("geometry.image.file: a label image (or villus_mask and capillary_mask) is required "
+                              "when geometry.kind = 'image'")
 
 
 @dataclass(frozen=True)

@@ -55,6 +55,46 @@ def setup_logging(verbosity: int = 0, comm: MPI.Comm = MPI.COMM_WORLD, stream=No
     return logger
 
 
+class Steps:
+    """Progress of a long sequence of steps, each logged with its elapsed time.
+
+    ``with steps("mesh 3D"): ...`` logs ``[12.3 s] mesh 3D ...`` when the step
+    starts and ``[45.6 s] mesh 3D: done in 33.3 s (detail)`` when it ends, so a
+    long run never looks hung (times from the creation of ``Steps``).
+    ``steps.note(text)`` logs a line with the same clock.  ``steps.times``
+    keeps {step: seconds} for the record.
+    """
+
+    def __init__(self, logger: logging.Logger):
+        import time
+
+        self._time = time.perf_counter
+        self.log = logger
+        self.t0 = self._time()
+        self.times: dict[str, float] = {}
+
+    def elapsed(self) -> float:
+        return self._time() - self.t0
+
+    def note(self, text: str, *args) -> None:
+        self.log.info("[%6.1f s] " + text, self.elapsed(), *args)
+
+    def __call__(self, name: str):
+        import contextlib
+
+        @contextlib.contextmanager
+        def step():
+            self.note("%s ...", name)
+            t = self._time()
+            detail: list[str] = []
+            yield detail
+            dt = self._time() - t
+            self.times[name] = self.times.get(name, 0.0) + dt
+            self.note("%s: done in %.1f s%s", name, dt, f" ({'; '.join(detail)})" if detail else "")
+
+        return step()
+
+
 def verbose() -> bool:
     """True when DEBUG output (``-v``) is on."""
     return logging.getLogger(LOGGER_NAME).isEnabledFor(logging.DEBUG)

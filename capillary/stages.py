@@ -233,6 +233,8 @@ def _geometry_inputs(config) -> dict:
         return {"msh_sha256": h(g.msh)}
     if g.kind == "surfaces":
         return {"villus_sha256": h(g.surfaces.villus), "capillary_sha256": h(g.surfaces.capillary)}
+    if g.kind == "image":
+        return {f"{k}_sha256": h(p) for k, p in g.image.files().items()}
     return {}
 
 
@@ -254,6 +256,8 @@ def geometry_stage(ctx: StageContext) -> dict:
     A synthetic ``kind`` (:data:`capillary.geometry.villi.GENERATORS`) is
     built and meshed by :func:`capillary.geometry.villi.generate_msh`;
     ``surfaces`` by :func:`capillary.geometry.surfaces.surfaces_to_msh`;
+    ``image`` by :func:`capillary.geometry.image.image_to_msh` (which writes
+    the surfaces it made, ``villus.stl`` and ``capillary.stl``, beside it);
     ``msh`` copies the user's mesh."""
     from capillary.geometry import villi
     from capillary.geometry.model import GeometryError
@@ -269,6 +273,10 @@ def geometry_stage(ctx: StageContext) -> dict:
             from capillary.geometry.surfaces import pipeline_geometry
 
             rec = pipeline_geometry(g.surfaces, m, ctx.out)
+        elif g.kind == "image":
+            from capillary.geometry.image import pipeline_geometry
+
+            rec = pipeline_geometry(g.image, m, ctx.out)
         elif g.kind in villi.GENERATORS:
             built, n = villi.generate_msh(g.kind, target, g.generator_params(), seed=g.seed, size=m.size,
                                           wall_size=m.wall_size, wall_distance=m.wall_distance, order=m.order,
@@ -277,7 +285,7 @@ def geometry_stage(ctx: StageContext) -> dict:
                    "z_planes": list(built.z_planes), "inlet_point": list(built.inlet_point)}
         else:
             raise GeometryError(f"geometry.kind = {g.kind!r} is not available (available: "
-                                f"{', '.join(list(villi.GENERATORS) + ['surfaces', 'msh'])})")
+                                f"{', '.join(list(villi.GENERATORS) + ['surfaces', 'image', 'msh'])})")
         (ctx.out / "geometry.json").write_text(json.dumps(rec, indent=2) + "\n")
         return {k: v for k, v in rec.items() if k != "exact"}
 

@@ -304,8 +304,12 @@ def test_inlet_by_branching_angle(shared_tmp, comm, mirror):
 def test_inlet_rule_explicit_point_and_two_openings():
     loop = np.zeros((3, 3))
     ops = [su.Opening(0, (0.0, 0.0, 0.0), 1.0, loop), su.Opening(1, (0.0, 0.0, 100.0), 1.0, loop)]
-    assert su.choose_inlet(ops, (0.0, 0.0, 90.0)) == (1, "point", None)
-    assert su.choose_inlet(ops, (0.0, 0.0, 10.0)) == (0, "point", None)
+    assert su.choose_inlet(ops, (0.0, 0.0, 95.0)) == (1, "point", None)
+    assert su.choose_inlet(ops, (0.0, 0.0, 5.0)) == (0, "point", None)
+    # beyond 3 r + 5 um (r = sqrt(1 / pi) = 0.564 um: 6.69 um) of every opening: refused
+    with pytest.raises(GeometryError, match=r"the inlet point is 6.7 um from the nearest lumen opening, more than "
+                                            r"6.69 um .* 1: \(0, 0, 0\), r = 0.564 um; 2: \(0, 0, 100\)"):
+        su.choose_inlet(ops, (0.0, 0.0, 6.7))
     # two openings, no point: deterministic (lowest z, then x, then y), whatever the order
     assert su.choose_inlet(ops)[:2] == (0, "deterministic")
     assert su.choose_inlet(ops[::-1])[:2] == (1, "deterministic")

@@ -39,6 +39,9 @@ def prepare_config(path: str, out: str | None):
         s = dataclasses.replace(g.surfaces, villus=resolve("geometry.surfaces.villus", g.surfaces.villus),
                                 capillary=resolve("geometry.surfaces.capillary", g.surfaces.capillary))
         config = dataclasses.replace(config, geometry=dataclasses.replace(g, surfaces=s))
+    elif g.kind == "image":
+        im = dataclasses.replace(g.image, **{k: resolve(f"geometry.image.{k}", v) for k, v in g.image.files().items()})
+        config = dataclasses.replace(config, geometry=dataclasses.replace(g, image=im))
     if out is not None:
         config = dataclasses.replace(config, output=dataclasses.replace(config.output, directory=str(out)))
     return config

@@ -2,6 +2,7 @@
 
     capillary surfaces VILLUS.stl CAPILLARY.stl --plane PX,PY,PZ,NX,NY,NZ [--plane ...]
                        [--inlet X,Y,Z] --out DIR [--size H --wall-size H --wall-distance D --curvature N --order 1]
+                       [--repair] [--remesh auto|0|EDGE]
 
 writes ``DIR/villus.msh`` (physical groups of :mod:`capillary.geometry.tags`)
 and ``DIR/surfaces.json`` (the normalising transform and its inverse, the
@@ -26,6 +27,20 @@ def _point(text: str) -> tuple[float, float, float]:
     return v
 
 
+def _remesh(text: str):
+    from capillary.geometry.model import GeometryError
+
+    if text == "auto":
+        return "auto"
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not v >= 0 or v != v or v == float("inf"):
+        raise GeometryError(f"--remesh takes 'auto', 0 (off) or an edge length > 0 (um), got {text!r}")
+    return v or None
+
+
 def run(args) -> int:
     from mpi4py import MPI
 
@@ -43,7 +58,8 @@ def run(args) -> int:
             result = surfaces.surfaces_to_msh(args.villus, args.capillary, planes, args.out, inlet=inlet,
                                               size=args.size, wall_size=args.wall_size,
                                               wall_distance=args.wall_distance, order=args.order,
-                                              curvature=args.curvature)
+                                              curvature=args.curvature, repair=args.repair,
+                                              remesh=_remesh(args.remesh))
         except (GeometryError, FileNotFoundError) as exc:
             error = (type(exc).__name__, str(exc))
     error = comm.bcast(error, root=0)
@@ -74,4 +90,11 @@ def register(sub) -> None:
     p.add_argument("--curvature", type=int, default=30,
                    help="elements per 2 pi on curved surfaces (bounds the faceting error; 0: off) [30]")
     p.add_argument("--order", type=int, default=1, choices=(1, 2), help="geometry order [1]")
+    p.add_argument("--repair", action="store_true",
+                   help="let pymeshfix close holes and remove self-intersections of the input surfaces first "
+                        "(logs what it changed); without it a defective surface is refused")
+    p.add_argument("--remesh", default="auto", metavar="auto|0|EDGE",
+                   help="smooth and remesh the input surfaces first (pymeshlab): 'auto' does it, to wall-size / 2, "
+                        "for a dense surface (median edge < wall-size / 4, e.g. a marching-cubes isosurface); 0: "
+                        "never; EDGE: to that edge length (um) [auto]")
     p.set_defaults(func=run)

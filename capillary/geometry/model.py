@@ -240,15 +240,39 @@ def set_mesh_size(size: float, wall_size: float, wall_distance: float, wall_surf
     gmsh.option.setNumber("Mesh.MeshSizeMin", 0.0)
 
 
-def generate(order: int = 1, algorithm3d: int = 1) -> int:
-    """Mesh the current model (dim 3); returns the number of tetrahedra."""
+def _count(dim: int) -> int:
+    types, elems, _ = gmsh.model.mesh.getElements(dim)
+    return int(sum(len(e) for e in elems))
+
+
+def generate(order: int = 1, algorithm3d: int = 1, steps=None) -> int:
+    """Mesh the current model (dim 3); returns the number of tetrahedra.
+
+    ``steps`` (a :class:`capillary.log.Steps`): mesh the surfaces, the
+    volumes and optimise the tetrahedra as three logged steps (Gmsh's
+    ``Mesh.Optimize`` pass run explicitly after the 3D mesh)."""
     gmsh.option.setNumber("Mesh.Algorithm3D", algorithm3d)
     gmsh.option.setNumber("General.NumThreads", 0)
-    gmsh.model.mesh.generate(3)
+    if steps is None:
+        gmsh.model.mesh.generate(3)
+    else:
+        with steps("mesh 2D (surfaces)") as d:
+            gmsh.model.mesh.generate(2)
+            d.append(f"{_count(2)} triangles")
+        optimize = gmsh.option.getNumber("Mesh.Optimize")
+        gmsh.option.setNumber("Mesh.Optimize", 0)
+        try:
+            with steps("mesh 3D (volumes)") as d:
+                gmsh.model.mesh.generate(3)
+                d.append(f"{_count(3)} tetrahedra")
+        finally:
+            gmsh.option.setNumber("Mesh.Optimize", optimize)
+        if optimize:
+            with steps("optimise the tetrahedra"):
+                gmsh.model.mesh.optimize("")
     if order > 1:
         gmsh.model.mesh.setOrder(order)
-    types, elems, _ = gmsh.model.mesh.getElements(3)
-    return int(sum(len(e) for e in elems))
+    return _count(3)
 
 
 def write_msh(path) -> None:

@@ -89,6 +89,9 @@ import numpy as np
 
 from capillary.geometry import model as gm
 from capillary.geometry import tags
+from capillary.log import Steps, get_logger
+
+_log = get_logger("surfaces")
 
 #: surface kinds of the non-manifold triangulation (element tag ranges)
 _VILLUS, _CAPILLARY, _CUT, _OPENING = "villus", "capillary", "cut", "opening"
@@ -163,24 +166,41 @@ class SurfaceModel:
 # ------------------------------------------------------------------ loading
 
 
-def _self_intersections(mesh, justproper: bool = False) -> int:
-    import pymeshfix
+def _check_stl_bytes(path: Path, what: str) -> None:
+    """Refuse a file that is neither ASCII nor binary STL before trimesh
+    guesses at it (a binary STL is 84 + 50 n bytes with n in its header)."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(84)
+    if head[:5].lower() == b"solid":
+        try:
+            text = (head + open(path, "rb").read(4096)).decode("ascii")
+        except UnicodeDecodeError:
+            text = ""
+        if "facet" in text or "endsolid" in text:
+            return
+    if len(head) == 84:
+        n = int.from_bytes(head[80:84], "little")
+        if n > 0 and size == 84 + 50 * n:
+            return
+    raise gm.GeometryError(f"{what} surface {path} is not an STL file: it is neither ASCII STL ('solid ... facet') "
+                           f"nor binary STL (84 + 50 n bytes for n triangles; this file has {size} bytes)")
 
-    t = pymeshfix.PyTMesh()
-    t.set_quiet(True)
-    t.load_array(np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-                 np.ascontiguousarray(mesh.faces, dtype=np.int32))
-    return int(len(t.select_intersecting_triangles(justproper=justproper)))
 
-
-def load_surface(path: str | Path, what: str = "surface"):
+def load_surface(path: str | Path, what: str = "surface", repair: bool = False, steps=None):
     """Read a closed triangulated surface and validate it.
 
     Raises FileNotFoundError or :class:`GeometryError` (not closed, not
-    consistently oriented, self-intersecting, degenerate).  Returns a
+    consistently oriented, self-intersecting, degenerate), with the count and
+    location of the defects.  The checks (:mod:`capillary.geometry.checks`)
+    are tolerance-aware, so they give the same verdict for the surface and
+    any rotated, translated copy of it.  ``repair``: let pymeshfix close holes
+    and remove self-intersections first, and log what it changed.  Returns a
     ``trimesh.Trimesh`` with outward normals.
     """
     import trimesh
+
+    from capillary.geometry import checks
 
     path = Path(path)
     if not path.is_file():
@@ -188,7 +208,11 @@ def load_surface(path: str | Path, what: str = "surface"):
     try:
         if path.suffix.lower() not in (".stl", ".ply", ".obj", ".off"):
             raise ValueError(f"not a trimesh format: {path.suffix}")  # meshio reads the others
+        if path.suffix.lower() == ".stl":
+            _check_stl_bytes(path, what)
         mesh = trimesh.load(str(path), force="mesh", process=True)
+    except gm.GeometryError:
+        raise
     except Exception as exc:  # other formats: meshio
         try:
             import meshio
@@ -206,34 +230,90 @@ def load_surface(path: str | Path, what: str = "surface"):
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) < 4:
         raise gm.GeometryError(f"{what} surface {path}: not a triangulated surface (found "
                                f"{0 if not hasattr(mesh, 'faces') else len(mesh.faces)} triangles)")
+    return check_surface(mesh, f"{what} surface {path}", repair=repair)
+
+
+def check_surface(mesh, name: str, repair: bool = False):
+    """Validate (and with ``repair``, first repair) a triangulated surface
+    ``mesh`` (``trimesh.Trimesh``); ``name`` names it in messages.  Returns
+    the surface with outward normals; see :func:`load_surface`."""
+    import trimesh
+
+    from capillary.geometry import checks
+
     mesh.remove_unreferenced_vertices()
     if not np.all(np.isfinite(mesh.vertices)):
-        raise gm.GeometryError(f"{what} surface {path}: non-finite vertex coordinates")
+        raise gm.GeometryError(f"{name}: non-finite vertex coordinates")
+    if repair:
+        v, f, rep = checks.repair(mesh.vertices, mesh.faces)
+        _log.info("repaired %s (pymeshfix): %s", name, ", ".join(f"{k} {x}" for k, x in rep.items()))
+        mesh = trimesh.Trimesh(v, f, process=True)
     extent = mesh.extents
     if not np.all(extent > 1e-6 * max(float(extent.max()), 1e-300)) or float(extent.max()) <= 0:
-        raise gm.GeometryError(f"{what} surface {path}: degenerate size, its extents are "
+        raise gm.GeometryError(f"{name}: degenerate size, its extents are "
                                f"{', '.join(f'{e:.3g}' for e in extent)} um (a flat or empty surface)")
     if not mesh.is_watertight:
         edges = mesh.edges_sorted
-        _, counts = np.unique(edges, axis=0, return_counts=True)
-        raise gm.GeometryError(f"{what} surface {path} is not closed (not watertight): {int((counts == 1).sum())} "
-                               f"boundary edge(s), {int((counts > 2).sum())} non-manifold edge(s); close or "
-                               "repair it first (e.g. pymeshfix or MeshLab)")
+        uniq, inv, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+        bad = uniq[counts != 2]
+        where = ", ".join("(" + ", ".join(f"{c:.4g}" for c in mesh.vertices[e].mean(axis=0)) + ")" for e in bad[:3])
+        raise gm.GeometryError(f"{name} is not closed (not watertight): {int((counts == 1).sum())} "
+                               f"boundary edge(s), {int((counts > 2).sum())} non-manifold edge(s), e.g. near "
+                               f"{where} um; close or repair it first (--repair uses pymeshfix; or MeshLab)")
     if not mesh.is_winding_consistent:
-        raise gm.GeometryError(f"{what} surface {path}: triangles are not consistently oriented")
-    n_si = _self_intersections(mesh)
-    if n_si:
-        raise gm.GeometryError(f"{what} surface {path} is self-intersecting: {n_si} triangle(s) intersect "
-                               "other triangles; repair it first (e.g. pymeshfix or MeshLab)")
+        raise gm.GeometryError(f"{name}: triangles are not consistently oriented")
+    d = checks.self_intersections(mesh.vertices, mesh.faces)
+    if d:
+        raise gm.GeometryError(f"{name} is self-intersecting: {d.describe()}; repair it first (--repair uses "
+                               "pymeshfix; or MeshLab)")
     if mesh.volume < 0:
         mesh.invert()
     scale = float(extent.max())
     if not mesh.volume > 1e-9 * scale**3:
-        raise gm.GeometryError(f"{what} surface {path}: degenerate size, enclosed volume {mesh.volume:.3g} um^3")
+        raise gm.GeometryError(f"{name}: degenerate size, enclosed volume {mesh.volume:.3g} um^3")
     if mesh.body_count != 1:
-        raise gm.GeometryError(f"{what} surface {path} has {mesh.body_count} disconnected pieces; "
-                               "give one closed surface")
+        raise gm.GeometryError(f"{name} has {mesh.body_count} disconnected pieces; give one closed surface")
     return mesh
+
+
+def remesh_surface(mesh, edge: float, smooth: int = 10):
+    """Taubin smoothing and isotropic remeshing of a closed surface to edge
+    length ``edge`` um (pymeshlab, i.e. MeshLab's own filters).
+
+    Taubin's lambda-mu smoothing (lambda 0.5, mu -0.53, ``smooth`` steps before
+    and half as many after) removes the staircase of a voxel-derived surface
+    without the shrinkage of plain Laplacian smoothing; the isotropic explicit
+    remeshing (6 iterations, surface distance held within edge / 4) makes
+    uniform, well-shaped triangles, so that Gmsh's reparametrisation and its
+    curvature sizing see the anatomy and not voxel noise.  Returns a closed,
+    outward-oriented ``trimesh.Trimesh``."""
+    import pymeshlab
+    import trimesh
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int32)))
+    if smooth:
+        ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=smooth)
+    ms.meshing_isotropic_explicit_remeshing(targetlen=pymeshlab.PureValue(edge), iterations=6,
+                                            featuredeg=180.0, checksurfdist=True,
+                                            maxsurfdist=pymeshlab.PureValue(0.25 * edge))
+    if smooth:
+        ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=max(1, smooth // 2))
+    cm = ms.current_mesh()
+    out = trimesh.Trimesh(cm.vertex_matrix(), cm.face_matrix(), process=True)
+    out.remove_unreferenced_vertices()
+    if out.volume < 0:
+        out.invert()
+    return out
+
+
+def auto_remesh_edge(mesh, wall_size: float) -> float | None:
+    """The edge length the ``remesh = "auto"`` rule remeshes ``mesh`` to:
+    wall_size / 2 when its median edge is shorter than wall_size / 4 (a dense,
+    voxel-derived surface, finer than any element of the mesh), else None
+    (the surface is used as it is)."""
+    med = float(np.median(mesh.edges_unique_length))
+    return 0.5 * wall_size if med < 0.25 * wall_size else None
 
 
 # ------------------------------------------------------------ normalising
@@ -280,6 +360,12 @@ def normalising_transform(planes: list[Plane] | tuple[Plane, ...],
 
 def transform_point(T: np.ndarray, p) -> np.ndarray:
     return (np.asarray(T) @ np.r_[np.asarray(p, float), 1.0])[:3]
+
+
+def transform_point_array(T: np.ndarray, p) -> np.ndarray:
+    """(n, 3) points through the 4x4 affine map ``T``."""
+    p = np.atleast_2d(np.asarray(p, float))
+    return p @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
 
 
 # ------------------------------------------------------------------ cutting
@@ -532,17 +618,35 @@ def branching_angles(lumen_mesh, centres: np.ndarray, pitch: float, reach: float
     return junction, dirs, scores
 
 
+def inlet_limit(openings: list[Opening]) -> float:
+    """Largest accepted distance (um) from a given inlet point to the centre
+    of the opening it names: 3 x the largest equivalent opening radius
+    sqrt(area / pi) + 5 um, i.e. a point on or near the opening."""
+    return 3.0 * max(math.sqrt(o.area / math.pi) for o in openings) + 5.0
+
+
 def choose_inlet(openings: list[Opening], inlet_point=None, lumen_mesh=None,
-                 pitch: float | None = None) -> tuple[int, str, list[float] | None]:
+                 pitch: float | None = None, to_input=None) -> tuple[int, str, list[float] | None]:
     """Index of the inlet opening, the rule used, and the branching angles.
 
     See the module docstring for the rules ("point", "branching-angle",
-    "deterministic").  ``inlet_point`` is in the model frame.
+    "deterministic").  ``inlet_point`` is in the model frame; it must lie
+    within :func:`inlet_limit` of an opening's centre.  ``to_input`` (model ->
+    input frame, for messages) names the openings in the user's frame.
     """
     centres = np.array([o.centre for o in openings])
     if inlet_point is not None:
         d = np.linalg.norm(centres - np.asarray(inlet_point, float), axis=1)
-        return int(np.argmin(d)), "point", None
+        k = int(np.argmin(d))
+        limit = inlet_limit(openings)
+        if d[k] > limit:
+            raise gm.GeometryError(
+                f"the inlet point is {d[k]:.4g} um from the nearest lumen opening, more than {limit:.3g} um "
+                f"(3 x the largest opening radius + 5 um): is it in the surfaces' frame and in um? The openings "
+                f"are at " + "; ".join(
+                    f"{i + 1}: ({', '.join(f'{c:.4g}' for c in np.round((to_input or (lambda x: x))(np.asarray(o.centre)), 6) + 0.0)}), "
+                    f"r = {math.sqrt(o.area / math.pi):.3g} um" for i, o in enumerate(openings)))
+        return k, "point", None
     if len(openings) == 2:
         key = [tuple(np.round(c[[2, 0, 1]], 9)) for c in centres]
         return int(min(range(2), key=lambda k: key[k])), "deterministic", None
@@ -557,19 +661,45 @@ def choose_inlet(openings: list[Opening], inlet_point=None, lumen_mesh=None,
 # ------------------------------------------------------------- the model
 
 
-def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40.0) -> SurfaceModel:
+def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40.0, repair: bool = False,
+                        steps: Steps | None = None, remesh: float | str | None = None,
+                        wall_size: float = 1.0) -> SurfaceModel:
     """Validate, normalise, cut, cap and tag user surfaces in a new Gmsh model.
 
     ``villus``, ``capillary``: paths or ``trimesh.Trimesh`` (input frame);
     ``planes``: one or two :class:`Plane`; ``inlet``: a point (input frame)
     nearest to the inlet opening, or None for the rule of :func:`choose_inlet`.
-    ``angle`` (deg): feature angle of ``classifySurfaces``.  Must run inside a
-    Gmsh session on one rank; leaves the tagged, unmeshed model current.
+    ``angle`` (deg): feature angle of ``classifySurfaces``; ``repair``: let
+    pymeshfix repair the input files first; ``steps``: progress log;
+    ``remesh``: None (use the surfaces as they are), an edge length (um) or
+    ``"auto"`` (:func:`auto_remesh_edge` with ``wall_size``): smooth and
+    remesh the inputs first (:func:`remesh_surface`).  Must run
+    inside a Gmsh session on one rank; leaves the tagged, unmeshed model
+    current.
     """
     import trimesh
 
-    vil = villus if isinstance(villus, trimesh.Trimesh) else load_surface(villus, "villus")
-    cap = capillary if isinstance(capillary, trimesh.Trimesh) else load_surface(capillary, "capillary")
+    steps = steps or Steps(_log)
+    with steps("load and check the surfaces (closed, oriented, no self-intersection)") as d:
+        vil = villus if isinstance(villus, trimesh.Trimesh) else load_surface(villus, "villus", repair)
+        cap = capillary if isinstance(capillary, trimesh.Trimesh) else load_surface(capillary, "capillary", repair)
+        d.append(f"villus {len(vil.faces)} triangles, capillary {len(cap.faces)}")
+    if remesh:
+        done = []
+        for what in ("villus", "capillary"):
+            m = vil if what == "villus" else cap
+            edge = auto_remesh_edge(m, wall_size) if remesh == "auto" else float(remesh)
+            if edge is None:
+                continue
+            with steps(f"{what}: Taubin smoothing and isotropic remeshing to {edge:g} um (pymeshlab)") as d:
+                r = check_surface(remesh_surface(m, edge), f"the remeshed {what} surface")
+                d.append(f"{len(m.faces)} -> {len(r.faces)} triangles, volume {100 * (r.volume / m.volume - 1):+.3f} %, "
+                         f"area {100 * (r.area / m.area - 1):+.3f} %")
+            done.append(what)
+            if what == "villus":
+                vil = r
+            else:
+                cap = r
     planes = [p if isinstance(p, Plane) else Plane(*p) for p in planes]
     scale = float(max(vil.extents.max(), cap.extents.max()))
     tol = 1e-7 * scale
@@ -595,8 +725,11 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
     if len(z_planes) == 1 and not vil.bounds[1, 2] > tol:
         raise gm.GeometryError("no villus on the side of the plane its normal points to")
 
-    vcut = _cut(vil, z_planes)
-    ccut = _cut(cap, z_planes)
+    with steps("cut both surfaces with the plane(s)") as d:
+        vcut = _cut(vil, z_planes)
+        ccut = _cut(cap, z_planes)
+        if vcut is not None and ccut is not None:
+            d.append(f"villus {len(vcut.faces)} triangles, capillary {len(ccut.faces)} kept")
     if vcut is None or ccut is None:
         raise gm.GeometryError("the cut planes leave nothing of the villus or the capillary between them")
     if vcut.body_count != 1:
@@ -607,14 +740,21 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
 
     # the capillary must lie inside the villus (on the kept side): the cut
     # surfaces do not cross, and one capillary point is inside the villus
-    both = trimesh.util.concatenate([vcut, ccut])
-    crossing = _self_intersections(both, justproper=True)
-    away = np.all([np.abs(ccut.vertices[:, 2] - zp) > 1e3 * tol for zp in z_planes], axis=0)
-    probe = ccut.vertices[np.flatnonzero(away)[:1]] if away.any() else ccut.vertices[:1]
-    if crossing or not _winding_numbers(vil, probe)[0] > 0.5:
-        why = (f"the two surfaces cross ({crossing} intersecting triangles)" if crossing
-               else "the capillary surface lies outside the villus surface")
-        raise gm.GeometryError(f"the capillary is not inside the villus between the cut plane(s): {why}")
+    from capillary.geometry import checks
+
+    with steps("check that the capillary lies inside the villus") as d:
+        crossing = checks.crossings(vcut.vertices, vcut.faces, ccut.vertices, ccut.faces)
+        away = np.all([np.abs(ccut.vertices[:, 2] - zp) > 1e3 * tol for zp in z_planes], axis=0)
+        probe = ccut.vertices[np.flatnonzero(away)[:1]] if away.any() else ccut.vertices[:1]
+        if crossing or not _winding_numbers(vil, probe)[0] > 0.5:
+            if crossing:
+                pts = transform_point_array(np.linalg.inv(T), crossing.points)
+                why = (f"the two surfaces cross ({crossing.count} intersecting triangle pairs, e.g. near "
+                       + ", ".join("(" + ", ".join(f"{c:.4g}" for c in q) + ")" for q in pts[:3]) + " um)")
+            else:
+                why = "the capillary surface lies outside the villus surface"
+            raise gm.GeometryError(f"the capillary is not inside the villus between the cut plane(s): {why}")
+        d.append("no crossing")
 
     # assign capillary loops (openings) to villus loops (sections) per plane
     openings: list[Opening] = []
@@ -669,7 +809,11 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
         lumen_mesh = trimesh.Trimesh(allnodes, np.vstack(lumen_faces), process=False)
         lumen_mesh.remove_unreferenced_vertices()
     inlet_model = None if inlet is None else transform_point(T, inlet)
-    inlet_index, rule, scores = choose_inlet(openings, inlet_model, lumen_mesh)
+    with steps("choose the inlet") as d:
+        Tinv = np.linalg.inv(T)
+        inlet_index, rule, scores = choose_inlet(openings, inlet_model, lumen_mesh,
+                                                 to_input=lambda x: transform_point(Tinv, x))
+        d.append(f"rule {rule}: opening {inlet_index + 1} of {len(openings)}")
 
     # Gmsh discrete model: one discrete surface per piece, element tags by piece
     gmsh.model.add("villus-surfaces")
@@ -683,9 +827,11 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
         gmsh.model.mesh.addElementsByType(s, 2, etags, (tri + 1).ravel().tolist())
         owner.append((next_tag, kind, index))
         next_tag += len(tri)
-    gmsh.model.mesh.removeDuplicateNodes()
-    gmsh.model.mesh.classifySurfaces(math.radians(angle), True, True, math.pi)
-    gmsh.model.mesh.createGeometry()
+    with steps("classify and reparametrise the surfaces (Gmsh classifySurfaces, createGeometry)") as d:
+        gmsh.model.mesh.removeDuplicateNodes()
+        gmsh.model.mesh.classifySurfaces(math.radians(angle), True, True, math.pi)
+        gmsh.model.mesh.createGeometry()
+        d.append(f"{len(gmsh.model.getEntities(2))} surface patches")
     # every new surface inherited the elements of exactly one piece (Gmsh may
     # split a piece into several patches for reparametrisation)
     starts = np.array([o[0] for o in owner])
@@ -753,9 +899,19 @@ def _tag_pieces(lumen, tissue, patches, openings, inlet_index, of) -> tuple[dict
 
 
 def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, size: float = 4.0,
-                    wall_size: float = 1.0, wall_distance: float = 6.0, order: int = 1, curvature: int = 30) -> dict:
+                    wall_size: float = 1.0, wall_distance: float = 6.0, order: int = 1, curvature: int = 30,
+                    repair: bool = False, steps: Steps | None = None, remesh: float | str | None = "auto") -> dict:
     """Build, mesh and write ``out_dir/villus.msh`` and ``out_dir/surfaces.json``.
 
+    Every step (loading and checks, cut, caps, inlet, classification, mesh
+    2D, mesh 3D, optimisation) is logged with its elapsed time (``steps``).
+    Curvature sizing is bounded below by half the wall size
+    (``Mesh.MeshSizeMin``), so that the small radii of curvature of a noisy
+    (voxel-derived) surface cannot make the elements ever smaller.
+    ``repair``: pymeshfix the input files first (see :func:`load_surface`);
+    ``remesh``: ``"auto"`` (default) smooths and remeshes a dense input surface
+    (median edge < wall_size / 4, e.g. a marching-cubes isosurface) to
+    wall_size / 2 first; a number: to that edge length; None or 0: never.
     The JSON record holds the transform (input -> model frame and back), the
     planes, the inlet rule and choice, every opening's tag and centre (both
     frames) and the physical groups.  Nothing is written unless everything
@@ -775,17 +931,21 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
     msh, tmp = out_dir / "villus.msh", out_dir / "villus.msh.part.msh"
     js, jtmp = out_dir / "surfaces.json", out_dir / "surfaces.json.part"
     try:
+        steps = steps or Steps(_log)
         with gmsh_session():
-            sm = build_surface_model(villus, capillary, planes, inlet)
+            sm = build_surface_model(villus, capillary, planes, inlet, repair=repair, steps=steps,
+                                     remesh=remesh or None, wall_size=wall_size)
             r_min = min(math.sqrt(o.area / math.pi) for o in sm.openings)
             if not wall_size < r_min:
                 raise gm.GeometryError(f"degenerate mesh size: wall_size {wall_size:g} um is not smaller than the "
                                        f"radius of the smallest lumen opening ({r_min:.3g} um); the lumen would be "
                                        "about one element across")
             gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"], curvature=curvature)
-            n_tets = gm.generate(order=order)
-            out_dir.mkdir(parents=True, exist_ok=True)
-            gm.write_msh(tmp)
+            gmsh.option.setNumber("Mesh.MeshSizeMin", min_size(wall_size))
+            n_tets = gm.generate(order=order, steps=steps)
+            with steps("write the mesh"):
+                out_dir.mkdir(parents=True, exist_ok=True)
+                gm.write_msh(tmp)
         record = _record(sm, planes, inlet, villus, capillary, n_tets,
                          dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order,
                               curvature=curvature))
@@ -821,6 +981,11 @@ def pipeline_geometry(surfaces_cfg, mesh_cfg, out_dir: str | Path) -> dict:
     return {"kind": "surfaces", "n_tets": rec["mesh"]["tetrahedra"], "z_planes": rec["z_planes_model"],
             "inlet_point": rec["openings"][0]["centre_model"], "inlet_rule": rec["inlet_rule"],
             "transform": rec["geometry_transform"], "sources_sha256": sha, "record": "surfaces.json"}
+
+
+def min_size(wall_size: float) -> float:
+    """The smallest element size of the surface path (um): half the wall size."""
+    return 0.5 * wall_size
 
 
 def check_mesh_sizes(size, wall_size, wall_distance, order=1, curvature=30) -> None:

@@ -1,0 +1,285 @@
+"""Image input benchmark: image-derived meshes against the generators' own.
+
+Studies, each printing a table (run from the worktree root)::
+
+    mpirun -n 2 python benchmarks/bench_image.py accuracy --kinds straight,loop,dilated-loop,branched \\
+        --spacings 1,1,1:0.5,0.5,1:0.5,0.5,0.5
+    mpirun -n 2 python benchmarks/bench_image.py rotations --kind branched --spacing 0.5,0.5,1 --n 10
+    python benchmarks/bench_image.py timing --spacings 0.5,0.5,1:0.25,0.25,0.25
+
+``accuracy``: for every generator, its own mesh (``villi.generate_msh``) and,
+for every voxel spacing, the mesh made from its synthetic label stack
+(``phantom.voxelise`` -> TIFF -> ``image.image_to_msh``, cut by the
+generator's planes, inlet point given) at the same mesh sizes; on both: the
+volumes and areas of the tags, the total capillary length (skeleton,
+``morphometry.measure``) and R = dP / Q (``flow.solve_stokes``); the table
+gives the image mesh's relative difference from the generator's mesh (and
+both against the exact CAD values).
+
+``rotations``: the stack's surfaces (from ``image_to_surfaces``) moved by
+``--n`` random rigid motions (rotation + translation, seeded), each meshed
+through the surface path with the moved planes and inlet: every one must mesh;
+R, volumes and areas across them (spread = (max - min) / mean).
+
+``timing``: image -> mesh wall time and peak memory (this process, Gmsh
+included) for the branched villus at each spacing (the isosurface triangle
+count grows as 1 / spacing^2), on one rank.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+COMM = MPI.COMM_WORLD
+
+
+def _spacings(text: str) -> list[tuple[float, float, float]]:
+    return [tuple(float(x) for x in s.split(",")) for s in text.split(":")]
+
+
+def peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def measure(path: Path, skeleton: bool = True) -> dict:
+    """Volumes, areas, capillary length and R of a tagged mesh (collective)."""
+    from capillary import flow, mesh as cm
+    from capillary.geometry import morphometry
+
+    vm = cm.load_msh(path, COMM)
+    t = morphometry.tag_measures(vm)
+    out = {"lumen": t["LUMEN"], "villus": t["LUMEN"] + t["TISSUE"], "wall": t["WALL"], "villus_area": t["VILLUS"],
+           "cells": cm.num_cells(vm.mesh)}
+    if skeleton:
+        m = morphometry.measure(vm)
+        out["length"] = m.capillary_length
+        out["longest"] = m.longest_path
+    lumen = cm.extract(vm)
+    sol = flow.solve_stokes(lumen, 1.0, 1e-3)
+    out["R"] = flow.resistance(sol)
+    out["its"] = sol.iterations if hasattr(sol, "iterations") else None
+    return out
+
+
+def on_root(fn):
+    """Run ``fn`` on rank 0; broadcast its result or its error."""
+    res, err = None, None
+    if COMM.rank == 0:
+        try:
+            res = fn()
+        except Exception as exc:  # noqa: BLE001 - reported, then raised everywhere
+            err = f"{type(exc).__name__}: {exc}"
+    err = COMM.bcast(err, root=0)
+    if err:
+        raise RuntimeError(err)
+    return COMM.bcast(res, root=0)
+
+
+def generator_mesh(kind: str, work: Path, sizes: dict) -> tuple[Path, dict]:
+    from capillary.geometry import villi
+
+    path = work / f"gen_{kind}.msh"
+
+    def make():
+        built, n = villi.generate_msh(kind, path, **sizes)
+        return {"z_planes": list(built.z_planes), "inlet": list(built.inlet_point), "exact": built.exact,
+                "tets": n}
+
+    return path, on_root(make)
+
+
+def image_mesh(kind: str, spacing, work: Path, sizes: dict, gen: dict, blur: float = 0.0,
+               noise: float = 0.0) -> tuple[Path, dict]:
+    from capillary.geometry import image, imageio, phantom
+
+    tag = f"{kind}_{'x'.join(f'{s:g}' for s in spacing)}"
+    out = work / f"img_{tag}"
+
+    def make():
+        t0 = time.perf_counter()
+        st = phantom.voxelise(kind, spacing=spacing, blur=blur, noise=noise)
+        tif = imageio.write_label_tiff(work / f"{tag}.tif", st.labels, st.spacing, st.origin)
+        t_vox = time.perf_counter() - t0
+        planes = []
+        zs = gen["z_planes"]
+        for k, z in enumerate(zs):
+            planes.append([0.0, 0.0, z, 0.0, 0.0, 1.0 if k == 0 else -1.0])
+        t0 = time.perf_counter()
+        rec = image.image_to_msh(image.ImageSource(str(tif)), out, planes=planes, inlet=gen["inlet"], **sizes)
+        return {"stack": list(st.labels.shape), "voxelise_s": t_vox, "image_s": time.perf_counter() - t0,
+                "tets": rec["mesh"]["tetrahedra"], "surface_triangles": {k: v["triangles"]
+                                                                          for k, v in rec["surfaces"].items()},
+                "iso_triangles": {k: v["isosurface_triangles"] for k, v in rec["surfaces"].items()},
+                "offset": {k: v["offset_um"] for k, v in rec["surfaces"].items()},
+                "tiff_bytes": Path(tif).stat().st_size}
+
+    return out / "villus.msh", on_root(make)
+
+
+KEYS = ("lumen", "villus", "wall", "villus_area", "length", "R")
+
+
+def accuracy(args) -> None:
+    work = Path(args.work)
+    if COMM.rank == 0:
+        work.mkdir(parents=True, exist_ok=True)
+    COMM.barrier()
+    sizes = dict(size=args.size, wall_size=args.wall_size, wall_distance=args.wall_distance, curvature=args.curvature)
+    rows = []
+    for kind in args.kinds.split(","):
+        gpath, gen = generator_mesh(kind, work, sizes)
+        g = measure(gpath)
+        ex = gen["exact"]
+        exact = {"lumen": ex["lumen_volume"], "villus": ex["villus_volume"], "wall": ex["wall_area"],
+                 "villus_area": ex["villus_area"], "length": ex["capillary_length"]}
+        rows.append((kind, "generator", g, {k: g[k] / exact[k] - 1 for k in exact}, gen))
+        for sp in _spacings(args.spacings):
+            ipath, info = image_mesh(kind, sp, work, sizes, gen, args.blur, args.noise)
+            m = measure(ipath)
+            rows.append((kind, "x".join(f"{s:g}" for s in sp), m, {k: m[k] / g[k] - 1 for k in KEYS}, info))
+            if COMM.rank == 0:
+                print(json.dumps({"kind": kind, "spacing": sp, "measures": m, "generator": g, "info": info},
+                                 default=float), flush=True)
+    if COMM.rank == 0:
+        print(f"\nimage-derived meshes against the generator's own (mesh sizes {sizes}); generator rows: "
+              "against the exact CAD values; relative differences in %")
+        hdr = f"{'villus':<13}{'voxels (um)':<14}{'tets':>8}" + "".join(f"{k:>12}" for k in KEYS) + f"{'R (Pa s/um3)':>14}"
+        print(hdr)
+        for kind, what, m, rel, info in rows:
+            cells = "".join(f"{100 * rel[k]:>+12.2f}" if k in rel else f"{'':>12}" for k in KEYS)
+            print(f"{kind:<13}{what:<14}{m['cells']:>8}{cells}{m['R']:>14.4g}")
+        print("\nper stack: shape (z, y, x), isosurface -> remeshed triangles, offsets (um), times (s), TIFF size")
+        for kind, what, m, rel, info in rows:
+            if what != "generator":
+                print(f"{kind:<13}{what:<14}{info['stack']} iso {info['iso_triangles']} -> {info['surface_triangles']}"
+                      f" offset {', '.join(f'{k} {v:+.3f}' for k, v in info['offset'].items())}"
+                      f" voxelise {info['voxelise_s']:.1f} s, image->mesh {info['image_s']:.1f} s,"
+                      f" {info['tiff_bytes'] / 1e6:.2f} MB")
+
+
+def rotations(args) -> None:
+    from scipy.spatial.transform import Rotation
+
+    from capillary.geometry import image, phantom, surfaces as su
+
+    work = Path(args.work)
+    sizes = dict(size=args.size, wall_size=args.wall_size, wall_distance=args.wall_distance, curvature=args.curvature)
+    sp = _spacings(args.spacing)[0]
+    gpath, gen = generator_mesh(args.kind, work, sizes)
+
+    def surfaces():
+        st = phantom.voxelise(args.kind, spacing=sp)
+        g = image.Grid(st.labels.shape, st.spacing, st.origin)
+        planes = [[0.0, 0.0, z, 0.0, 0.0, 1.0 if k == 0 else -1.0] for k, z in enumerate(gen["z_planes"])]
+        v, c, planes, rec = image.image_to_surfaces(st.labels > 0, st.labels == 2, g, planes=planes,
+                                                    wall_size=args.wall_size)
+        v.export(str(work / "rot_villus.stl"))
+        c.export(str(work / "rot_capillary.stl"))
+        return planes
+
+    planes = on_root(surfaces)
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    for k in range(args.n + 1):
+        if k == 0:
+            A, b = np.eye(3), np.zeros(3)
+        else:
+            A = Rotation.random(random_state=rng).as_matrix()
+            b = rng.uniform(-500, 500, 3)
+        out = work / f"rot_{k}"
+
+        def make():
+            import trimesh
+
+            t0 = time.perf_counter()
+            paths = []
+            for what in ("villus", "capillary"):
+                m = trimesh.load(str(work / f"rot_{what}.stl"))
+                m.vertices = m.vertices @ A.T + b
+                p = work / f"rot_{k}_{what}.stl"
+                m.export(str(p))
+                paths.append(p)
+            pl = [su.Plane(tuple(A @ np.asarray(p[:3]) + b), tuple(A @ np.asarray(p[3:]))) for p in planes]
+            inlet = tuple(A @ np.asarray(gen["inlet"]) + b)
+            rec = su.surfaces_to_msh(paths[0], paths[1], pl, out, inlet=inlet, **sizes)
+            return {"tets": rec["mesh"]["tetrahedra"], "s": time.perf_counter() - t0}
+
+        info = on_root(make)
+        m = measure(out / "villus.msh", skeleton=False)
+        rows.append((k, m, info))
+        if COMM.rank == 0:
+            print(json.dumps({"rotation": k, "measures": m, "info": info}, default=float), flush=True)
+    if COMM.rank == 0:
+        print(f"\n{args.kind} at {sp} um voxels: the image's surfaces in {args.n} random rigid motions (0: as made)")
+        print(f"{'motion':<8}{'tets':>8}{'R (Pa s/um3)':>16}{'lumen um3':>12}{'villus um3':>12}{'wall um2':>12}{'s':>8}")
+        for k, m, info in rows:
+            print(f"{k:<8}{info['tets']:>8}{m['R']:>16.6g}{m['lumen']:>12.2f}{m['villus']:>12.1f}{m['wall']:>12.2f}"
+                  f"{info['s']:>8.1f}")
+        for key in ("R", "lumen", "villus", "wall"):
+            v = np.array([m[key] for _, m, _ in rows])
+            print(f"{key}: spread (max - min) / mean = {100 * np.ptp(v) / v.mean():.3f} %")
+
+
+def timing(args) -> None:
+    from capillary.geometry import image, imageio, phantom
+
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    sizes = dict(size=args.size, wall_size=args.wall_size, wall_distance=args.wall_distance, curvature=args.curvature)
+    print(f"{'voxels (um)':<16}{'stack':<18}{'iso triangles':>22}{'tets':>10}{'image->mesh s':>15}{'peak MB':>10}")
+    for sp in _spacings(args.spacings):
+        st = phantom.voxelise(args.kind, spacing=sp)
+        tif = imageio.write_label_tiff(work / "t.tif", st.labels, st.spacing, st.origin)
+        del st
+        t0 = time.perf_counter()
+        rec = image.image_to_msh(image.ImageSource(str(tif)), work / "t", **sizes)
+        dt = time.perf_counter() - t0
+        iso = sum(v["isosurface_triangles"] for v in rec["surfaces"].values())
+        print(f"{'x'.join(f'{s:g}' for s in sp):<16}{str(tuple(rec['input_shape'])):<18}{iso:>22}"
+              f"{rec['mesh']['tetrahedra']:>10}{dt:>15.1f}{peak_mb():>10.0f}", flush=True)
+        print("   steps: " + ", ".join(f"{k} {v:.1f}" for k, v in rec["times"].items()))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="study", required=True)
+    for name in ("accuracy", "rotations", "timing"):
+        q = sub.add_parser(name)
+        q.add_argument("--work", default=tempfile.gettempdir() + f"/bench_image_{name}")
+        q.add_argument("--size", type=float, default=3.0)
+        q.add_argument("--wall-size", type=float, default=0.8)
+        q.add_argument("--wall-distance", type=float, default=4.0)
+        q.add_argument("--curvature", type=int, default=30)
+    sub.choices["accuracy"].add_argument("--kinds", default="straight,loop,dilated-loop,branched")
+    sub.choices["accuracy"].add_argument("--spacings", default="1,1,1:0.5,0.5,1:0.5,0.5,0.5")
+    sub.choices["accuracy"].add_argument("--blur", type=float, default=0.0)
+    sub.choices["accuracy"].add_argument("--noise", type=float, default=0.0)
+    sub.choices["rotations"].add_argument("--kind", default="branched")
+    sub.choices["rotations"].add_argument("--spacing", default="0.5,0.5,1")
+    sub.choices["rotations"].add_argument("--n", type=int, default=10)
+    sub.choices["rotations"].add_argument("--seed", type=int, default=2026)
+    sub.choices["timing"].add_argument("--kind", default="branched")
+    sub.choices["timing"].add_argument("--spacings", default="0.5,0.5,1:0.25,0.25,0.25")
+    args = p.parse_args()
+    from capillary.log import setup_logging
+
+    setup_logging(-1)
+    {"accuracy": accuracy, "rotations": rotations, "timing": timing}[args.study](args)
+
+
+if __name__ == "__main__":
+    main()

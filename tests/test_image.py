@@ -1,0 +1,210 @@
+"""Image input (capillary.geometry.image, ``capillary image``): each step
+against an exact answer, the whole path against the exact straight villus,
+and every bad input (exit 2, one message, nothing written).
+
+The exact answers: voxel counts of boxes and balls built on the grid (a box
+whose faces lie on voxel faces keeps its volume exactly under resampling; a
+filled cavity, a dropped component and a clipped layer have known counts);
+the straight villus (tube of radius R0 inside a cylinder of radius R0 + d)
+has exact volumes pi R0^2 L and pi (R0 + d)^2 L between its cut planes.
+Model building runs on rank 0, as in the CLI; the tests are rank-agnostic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from capillary.cli import EXIT_USER_ERROR, main
+from capillary.geometry import image as im
+from capillary.geometry import imageio
+from capillary.geometry.model import GeometryError
+
+
+def _cylinders(spacing=(0.5, 0.5, 1.0), R0=4.0, Rv=10.0, z=(-3.0, 43.0), pad=2.0, ellipse=1.0):
+    """Label image of a straight villus along z (lumen 2 inside tissue 1):
+    (labels (z, y, x), Grid)."""
+    dx, dy, dz = spacing
+    # off-lattice axis (0.1234, 0.0567 um): no voxel centre lies exactly on a circle
+    x = np.arange(-Rv - pad, Rv + pad + 1e-9, dx) + 0.1234
+    y = np.arange(-Rv - pad, Rv + pad + 1e-9, dy) + 0.0567
+    zz = np.arange(z[0], z[1] + 1e-9, dz)
+    Z, Y, X = np.meshgrid(zz, y, x, indexing="ij")
+    lab = np.zeros(Z.shape, np.uint8)
+    lab[np.hypot(X, Y) < Rv] = 1
+    lab[np.hypot(X / ellipse, Y) < R0] = 2
+    return lab, im.Grid(lab.shape, spacing, (float(x[0]), float(y[0]), float(zz[0])))
+
+
+# ------------------------------------------------------------------ steps
+
+
+def test_resample_keeps_a_voxel_aligned_box_exactly():
+    """A box whose faces lie on voxel faces: its volume is the same on the
+    anisotropic input grid and the isotropic resampled grid (exact)."""
+    g = im.Grid((10, 12, 14), (0.5, 0.5, 1.0), (0.25, 0.25, 0.5))
+    m = np.zeros(g.shape, bool)
+    m[2:8, 3:9, 4:10] = True   # 6 slices x 6 rows x 6 columns
+    out, g2 = im.resample(m, g, 0.5)
+    assert g2.spacing == (0.5, 0.5, 0.5) and g2.shape == (20, 12, 14)
+    assert out.sum() * 0.5**3 == m.sum() * 0.5 * 0.5 * 1.0
+    # the box's physical extent is unchanged: first/last z of the box
+    zs = np.flatnonzero(out.any(axis=(1, 2)))
+    assert g2.centres(0)[zs[0]] - 0.25 == pytest.approx(g.centres(0)[2] - 0.5)
+    assert g2.centres(0)[zs[-1]] + 0.25 == pytest.approx(g.centres(0)[7] + 0.5)
+
+
+def test_clean_fills_holes_drops_components_and_clips_exactly():
+    vil = np.zeros((24, 24, 24), bool)
+    vil[2:22, 2:22, 2:22] = True
+    vil[10:12, 10:12, 10:12] = False            # an 8-voxel cavity
+    vil[0, 0, 0] = True                           # a 1-voxel speck (separate component)
+    cap = np.zeros_like(vil)
+    cap[2:22, 8:16, 8:16] = True                  # touches the villus faces z = 2 and z = 21
+    cap[5, 4, 4] = True                           # a detached capillary speck
+    v, c, rep = im.clean(vil, cap, voxel=0.5, max_clip=0.2)   # 10 % of it is clipped
+    assert rep["villus"]["holes_filled_voxels"] == 8
+    assert rep["villus"]["components_dropped"] == 1 and rep["villus"]["dropped_voxels"] == 1
+    assert rep["capillary"]["components_dropped"] == 1 and rep["capillary"]["dropped_voxels"] == 1
+    # one-voxel layer of tissue: the capillary's z = 2 and z = 21 slices go
+    assert rep["containment"]["clipped_voxels"] == 2 * 8 * 8
+    assert c.sum() == 18 * 8 * 8 and not (c & ~v).any()
+
+
+def test_clean_refuses_a_capillary_leaving_the_villus():
+    vil = np.zeros((20, 20, 20), bool)
+    vil[2:18, 2:18, 2:18] = True
+    cap = np.zeros_like(vil)
+    cap[8:12, 8:12, 0:20] = True                  # x = 0, 1, 18, 19 outside, x = 2, 17 on the maternal side
+    with pytest.raises(GeometryError, match=r"the capillary leaves the villus: 96 of its 320 voxels \(30.0 %.*"
+                                            r"\(64 outside the villus mask"):
+        im.clean(vil, cap, voxel=1.0)
+
+
+def test_border_rule_open_capillary_only_through_a_plane():
+    lab, g = _cylinders(spacing=(1.0, 1.0, 1.0), z=(0.0, 20.0))
+    vil, cap = lab > 0, lab == 2
+    planes = im.section_planes(g)
+    assert planes == [[g.origin[0], g.origin[1], 0.0, 0, 0, 1], [g.origin[0], g.origin[1], 20.0, 0, 0, -1]]
+    warnings, touching = im.check_border(vil, cap, g, planes)
+    assert not warnings and set(touching) == {"z_min", "z_max"}
+    with pytest.raises(GeometryError, match=r"cut open by the image border at the z_max face .* where no cut plane"):
+        im.check_border(vil, cap, g, planes[:1])
+
+
+@pytest.mark.parametrize("r", [6.0, 3.0])
+def test_surface_of_a_ball_against_its_exact_volume_and_area(r):
+    """A voxelised ball (0.5 um voxels) through the surface steps (Gaussian
+    filter sigma = 1 voxel, marching cubes, Taubin + remeshing to 0.5 um,
+    offset to the voxels' volume): volume and area against 4/3 pi r^3 and
+    4 pi r^2.  The raw filtered isosurface is biased (the 1/2 level moves in
+    by sigma^2 kappa / 2): measured -2.5 % (r = 6) and -10.1 % (r = 3) in
+    volume.  After the offset, measured: r = 6 volume -0.086 %, area
+    +0.134 %; r = 3 volume -0.418 %, area +0.008 % (the volume error left is
+    the voxel count's own sampling error, -0.09 % and -0.42 %)."""
+    v = 0.5
+    n = int(2 * r / v) + 12
+    c = (np.arange(n) - (n - 1) / 2) * v + 0.123   # off-centre: not a symmetric voxel pattern
+    Z, Y, X = np.meshgrid(c, c, c, indexing="ij")
+    ball = X**2 + Y**2 + Z**2 < r**2
+    g = im.Grid(ball.shape, (v, v, v), (c[0], c[0], c[0]))
+    m, raw, delta, _ = im.mask_surface(ball, g, sigma=v, edge=0.5, planes=[[0, 0, -100.0, 0, 0, 1]])
+    assert m.is_watertight and m.volume > 0
+    ev = m.volume / (4 / 3 * math.pi * r**3) - 1
+    ea = m.area / (4 * math.pi * r**2) - 1
+    e_raw = raw.volume / (4 / 3 * math.pi * r**3) - 1
+    print(f"ball r = {r}: raw isosurface volume {100 * e_raw:+.2f} %; final volume {100 * ev:+.3f} %, "
+          f"area {100 * ea:+.3f} %, offset {delta:+.4f} um")
+    assert e_raw < -0.01                          # the bias the offset removes is real
+    assert abs(ev) < {6.0: 0.0026, 3.0: 0.0126}[r]     # measured 0.086 %, 0.418 %
+    assert abs(ea) < {6.0: 0.004, 3.0: 0.0003}[r]      # measured 0.134 %, 0.008 %
+    np.testing.assert_allclose(m.centroid, 0.0, atol=0.01)
+
+
+def test_settings_and_source_refuse_bad_values():
+    with pytest.raises(GeometryError, match=r"image sigma must be a finite number > 0 \(um\), got -1"):
+        im.ImageSettings(sigma=-1)
+    with pytest.raises(GeometryError, match=r"image max_clip must be a fraction in \[0, 1\)"):
+        im.ImageSettings(max_clip=1.5)
+    with pytest.raises(GeometryError, match="give either a label image, or a villus mask and a capillary mask"):
+        im.ImageSource()
+
+
+# ------------------------------------------------ whole path, exact villus
+
+R0, RV, LEN = 4.0, 10.0, 40.0
+SIZES = dict(size=3.0, wall_size=1.0, wall_distance=4.0, curvature=20)
+
+
+@pytest.fixture(scope="module")
+def straight_stack(tmp_path_factory):
+    """The straight villus as a TIFF label stack at 0.5 x 0.5 x 1 um, cut by
+    the stack's faces at z = 0 and z = LEN (its first and last slices)."""
+    lab, g = _cylinders(spacing=(0.5, 0.5, 1.0), R0=R0, Rv=RV, z=(0.0, LEN))
+    path = tmp_path_factory.mktemp("stack") / "straight.tif"
+    imageio.write_label_tiff(path, lab, g.spacing, g.origin)
+    return path
+
+
+def test_image_to_mesh_against_the_exact_straight_villus(straight_stack, shared_tmp, comm):
+    """``capillary image`` on the stack: the mesh's volumes between the
+    section faces against pi R0^2 L and pi Rv^2 L.  Measured (this mesh):
+    lumen -0.9 %, villus -0.3 %; R is checked in the benchmark."""
+    from capillary import mesh as cm
+    from capillary.geometry import tags
+
+    out = shared_tmp / "straight-image"
+    argv = ["image", str(straight_stack), "--out", str(out)] + sum(
+        ([f"--{k.replace('_', '-')}", str(v)] for k, v in SIZES.items()), [])
+    assert main(argv) == 0
+    vm = cm.load_msh(out / "villus.msh", comm)
+    lumen = cm.volume(vm.mesh, vm.cell_tags, tags.LUMEN)
+    villus = lumen + cm.volume(vm.mesh, vm.cell_tags, tags.TISSUE)
+    e_l = lumen / (math.pi * R0**2 * LEN) - 1
+    e_v = villus / (math.pi * RV**2 * LEN) - 1
+    print(f"straight from image: lumen {100 * e_l:+.2f} %, villus {100 * e_v:+.2f} %")
+    assert abs(e_l) < 0.02 and abs(e_v) < 0.01
+    for f in ("villus.stl", "capillary.stl", "image.json", "villus.msh", "surfaces.json"):
+        assert (out / f).is_file()
+
+
+# --------------------------------------------------------------- bad input
+
+
+def _bad(tmp_path, argv, match, capsys):
+    out = tmp_path / "out"
+    rc = main(["image"] + [str(a) for a in argv] + ["--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == EXIT_USER_ERROR, err
+    assert match in err, err
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
+
+
+def _write(tmp_path, name, lab, spacing=(0.5, 0.5, 1.0)):
+    p = tmp_path / name
+    if name.endswith(".npy"):
+        np.save(p, lab)
+    else:
+        imageio.write_label_tiff(p, lab, spacing)
+    return p
+
+
+def test_bad_image_input(tmp_path, capsys):
+    lab, g = _cylinders(spacing=(1.0, 1.0, 1.0), z=(0.0, 12.0))
+    _bad(tmp_path, [_write(tmp_path, "empty.tif", np.zeros_like(lab))], "empty", capsys)
+    _bad(tmp_path, [_write(tmp_path, "l.tif", lab), "--capillary-label", "7"], "label 7", capsys)
+    leaving = lab.copy()
+    leaving[:, lab.shape[1] // 2, :] = 2          # a sheet of lumen through the tissue, out of the villus
+    _bad(tmp_path, [_write(tmp_path, "leave.tif", leaving)], "the capillary leaves the villus", capsys)
+    _bad(tmp_path, [_write(tmp_path, "l2.tif", lab), "--plane", "0,0,0,0,0,1"],
+         "cut open by the image border at the z_max face", capsys)
+    _bad(tmp_path, [_write(tmp_path, "l.npy", lab)], "voxel size", capsys)
+    _bad(tmp_path, [_write(tmp_path, "l3.tif", lab), "--voxel-size", "0.5,0,1"], "voxel", capsys)
+    junk = tmp_path / "junk.tif"
+    junk.write_bytes(np.random.default_rng(1).bytes(4096))
+    _bad(tmp_path, [junk], "junk.tif", capsys)
+    flat = tmp_path / "flat.npy"
+    np.save(flat, lab[0])
+    _bad(tmp_path, [flat, "--voxel-size", "1,1,1"], "2D", capsys)
