@@ -14,6 +14,9 @@ ENV PIP_BREAK_SYSTEM_PACKAGES=1 \
     PIP_NO_CACHE_DIR=1 \
     PYTHONUNBUFFERED=1
 
+# pymeshlab (surface smoothing and remeshing of image surfaces) needs libGL
+RUN apt-get update && apt-get install -y --no-install-recommends libgl1 && rm -rf /var/lib/apt/lists/*
+
 WORKDIR /opt/capillary
 COPY pyproject.toml README.md ./
 COPY capillary ./capillary
@@ -22,5 +25,6 @@ RUN python3 -m pip install --no-deps adios4dolfinx==0.11.0 \
  && python3 -c "import adios2, adios4dolfinx, dolfinx, capillary; assert adios2.is_built_with_mpi"
 
 COPY tests ./tests
+COPY examples ./examples
 WORKDIR /work
 CMD ["capillary", "info"]

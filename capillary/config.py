@@ -67,6 +67,19 @@ def _numbers(key: str, value, n: int) -> tuple[float, ...]:
     return tuple(float(x) for x in value)
 
 
+def _check_planes_inlet(key: str, planes: list, inlet: list) -> None:
+    """One or two cut planes [PX, PY, PZ, NX, NY, NZ] with a nonzero normal,
+    and an optional inlet point [X, Y, Z]; messages name ``key``."""
+    if not 0 <= len(planes) <= 2:
+        raise ConfigError(f"{key}.planes: give one or two planes, got {len(planes)}")
+    for i, p in enumerate(planes):
+        v = _numbers(f"{key}.planes[{i}]", p, 6)
+        if math.hypot(*v[3:]) == 0:
+            raise ConfigError(f"{key}.planes[{i}]: the normal (last 3 numbers) is zero")
+    if inlet:
+        _numbers(f"{key}.inlet", inlet, 3)
+
+
 @dataclass(frozen=True)
 class SurfacesConfig:
     """User surfaces (kind = 'surfaces'): a closed villous surface and a closed
@@ -79,14 +92,7 @@ class SurfacesConfig:
     inlet: list = _f([], "a point [X, Y, Z] nearest to the inlet opening (um); empty: the branching-angle rule")
 
     def __post_init__(self):
-        if not 0 <= len(self.planes) <= 2:
-            raise ConfigError(f"geometry.surfaces.planes: give one or two planes, got {len(self.planes)}")
-        for i, p in enumerate(self.planes):
-            v = _numbers(f"geometry.surfaces.planes[{i}]", p, 6)
-            if math.hypot(*v[3:]) == 0:
-                raise ConfigError(f"geometry.surfaces.planes[{i}]: the normal (last 3 numbers) is zero")
-        if self.inlet:
-            _numbers("geometry.surfaces.inlet", self.inlet, 3)
+        _check_planes_inlet("geometry.surfaces", self.planes, self.inlet)
 
     def plane_tuples(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
         """[(point, normal), ...]"""
@@ -108,7 +114,7 @@ class ImageConfig:
     voxel: float = _f(0.0, "isotropic voxel size after resampling (0: the finest input spacing)", "um",
                       "nonnegative")
     sigma: float = _f(0.0, "standard deviation of the Gaussian filter (0: one resampled voxel)", "um", "nonnegative")
-    edge: float = _f(0.0, "target edge length of the surface triangles (0: one voxel, at most mesh.wall_size / 2)", "um",
+    edge: float = _f(0.0, "target edge length of the surface triangles (0: mesh.wall_size / 2)", "um",
                      "nonnegative")
     smooth: int = _f(10, "Taubin smoothing steps of the isosurface", check="nonnegative_int")
     max_clip: float = _f(0.05, "largest fraction of the capillary outside the villus that is clipped, not refused",
@@ -132,14 +138,7 @@ class ImageConfig:
             v = _numbers("geometry.image.voxel_size", self.voxel_size, 3)
             if min(v) <= 0:
                 raise ConfigError(f"geometry.image.voxel_size: every size must be > 0 (um), got {list(v)}")
-        if not 0 <= len(self.planes) <= 2:
-            raise ConfigError(f"geometry.image.planes: give one or two planes, got {len(self.planes)}")
-        for i, p in enumerate(self.planes):
-            v = _numbers(f"geometry.image.planes[{i}]", p, 6)
-            if math.hypot(*v[3:]) == 0:
-                raise ConfigError(f"geometry.image.planes[{i}]: the normal (last 3 numbers) is zero")
-        if self.inlet:
-            _numbers("geometry.image.inlet", self.inlet, 3)
+        _check_planes_inlet("geometry.image", self.planes, self.inlet)
         if self.max_clip >= 1:
             raise ConfigError(f"geometry.image.max_clip: expected a fraction < 1, got {self.max_clip!r}")
 

@@ -120,13 +120,24 @@ else
     echo "$inputs_hash" > "$stamp"
 fi
 
+# ------------------------------------------------------------ pymeshlab ---
+# pymeshlab (MeshLab's filters: surface smoothing and remeshing of image
+# surfaces) loads the system's libGL.so.1 (Debian/Ubuntu package libgl1).
+if ! "$PY" -c "import pymeshlab" >/dev/null 2>&1; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+        log "pymeshlab needs libGL.so.1: installing the system package libgl1"
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libgl1 >/dev/null
+    fi
+    "$PY" -c "import pymeshlab" || die "pymeshlab cannot be imported (it needs libGL.so.1: install the system package libgl1, e.g. 'apt-get install libgl1')"
+fi
+
 # --------------------------------------------------------------- verify ---
 log "verifying the stack under mpirun -n 2"
 verify=$(mktemp --suffix=.py "${TMPDIR:-/tmp}/capillary-verify.XXXXXX")
 trap 'rm -f "$verify"' EXIT
 cat > "$verify" <<'EOF'
 from mpi4py import MPI
-import dolfinx, petsc4py, adios2, adios4dolfinx, gmsh  # noqa: F401
+import dolfinx, petsc4py, adios2, adios4dolfinx, gmsh, pymeshlab  # noqa: F401
 from petsc4py import PETSc
 comm = MPI.COMM_WORLD
 assert comm.size == 2, f"expected 2 ranks, got {comm.size}"

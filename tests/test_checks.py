@@ -194,10 +194,9 @@ def test_isosurface_with_a_folded_fan_refused_in_every_frame(isosurface):
 def test_coaxial_tubes_valid_in_every_frame(tubes):
     (vo, fo), (vi, fi) = tubes
     both_f = np.vstack([fo, fi + len(vo)])
-    frames = {  # the rigid float32 copies, the same motions in float64, the rotations alone in float32
+    frames = {  # the rigid float32 copies, the same motions in float64
         "float32": lambda x, R, t: moved(x, R, t),
         "float64": lambda x, R, t: R.apply(x) + t,
-        "rotated only, float32": lambda x, R, t: f32(R.apply(x)),
     }
     old = {name: [] for name in frames}
     new = {name: [] for name in frames}

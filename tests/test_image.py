@@ -208,3 +208,49 @@ def test_bad_image_input(tmp_path, capsys):
     flat = tmp_path / "flat.npy"
     np.save(flat, lab[0])
     _bad(tmp_path, [flat, "--voxel-size", "1,1,1"], "2D", capsys)
+
+
+# ------------------------------------------------------------ configuration
+
+
+def test_image_config_is_validated():
+    from capillary.config import ConfigError, GeometryConfig, ImageConfig
+
+    with pytest.raises(ConfigError, match="geometry.image.file: a label image .* is required"):
+        GeometryConfig(kind="image")
+    with pytest.raises(ConfigError, match="give either `file` .* not both"):
+        ImageConfig(file="a.tif", villus_mask="v.tif", capillary_mask="c.tif")
+    with pytest.raises(ConfigError, match="`villus_mask` and `capillary_mask` go together"):
+        ImageConfig(villus_mask="v.tif")
+    with pytest.raises(ConfigError, match="villus_label and capillary_label share a value"):
+        ImageConfig(file="a.tif", villus_label=[1, 2], capillary_label=[2])
+    with pytest.raises(ConfigError, match=r"geometry.image.voxel_size: every size must be > 0 \(um\), got \[0.5, 0.0"):
+        ImageConfig(file="a.tif", voxel_size=[0.5, 0.0, 1.0])
+    with pytest.raises(ConfigError, match=r"geometry.image.planes\[0\]: the normal .* is zero"):
+        ImageConfig(file="a.tif", planes=[[0, 0, 0, 0, 0, 0]])
+    assert ImageConfig(file="a.tif").files() == {"file": "a.tif"}
+
+
+def test_run_geometry_and_mesh_stages_from_an_image(straight_stack, shared_tmp, comm):
+    """``capillary run`` with ``geometry.kind = 'image'``: the geometry stage
+    writes the image record, the surfaces and the mesh; the mesh stage loads
+    it (collective).  The stack's path is relative to the TOML file."""
+    import json
+    import shutil
+
+    d = shared_tmp / f"image-run-{comm.size}"
+    if comm.rank == 0:
+        d.mkdir(parents=True, exist_ok=True)
+        shutil.copy(straight_stack, d / "stack.tif")
+        (d / "run.toml").write_text(
+            '[geometry]\nkind = "image"\n[geometry.image]\nfile = "stack.tif"\ninlet = [0.12, 0.06, 0.0]\n'
+            '[mesh]\nsize = 4.0\nwall_size = 1.0\ncurvature = 0\n')
+    comm.barrier()
+    assert main(["-q", "run", str(d / "run.toml"), "--out", str(d / "run"), "--until", "mesh"]) == 0
+    geo = json.loads((d / "run" / "geometry" / "geometry.json").read_text())
+    assert geo["kind"] == "image" and geo["record"] == "image.json" and geo["inlet_rule"] == "point"
+    assert set(geo["sources_sha256"]) == {str(d / "stack.tif")}
+    rec = json.loads((d / "run" / "geometry" / "image.json").read_text())
+    assert rec["plane_source"].startswith("section faces") and len(rec["planes"]) == 2
+    for f in ("villus.stl", "capillary.stl", "villus.msh", "surfaces.json"):
+        assert (d / "run" / "geometry" / f).is_file()

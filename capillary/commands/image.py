@@ -35,7 +35,7 @@ def _labels(text: str) -> tuple[int, ...]:
 def run(args) -> int:
     from mpi4py import MPI
 
-    from capillary.commands.surfaces import _point
+    from capillary.commands.surfaces import _point, root_or_raise
     from capillary.geometry import image, imageio
     from capillary.geometry.model import GeometryError
     from capillary.geometry.surfaces import Plane
@@ -43,27 +43,23 @@ def run(args) -> int:
 
     comm = MPI.COMM_WORLD
     log = get_logger("image")
-    result, error = None, None
-    if comm.rank == 0:
-        try:
-            if bool(args.labels) == bool(args.villus_mask or args.capillary_mask):
-                raise GeometryError("give a label image (LABELS), or --villus-mask and --capillary-mask")
-            voxel_size = imageio.parse_voxel_size(args.voxel_size) if args.voxel_size else None
-            src = image.ImageSource(args.labels or "", _labels(args.villus_label), _labels(args.capillary_label),
-                                    args.villus_mask or "", args.capillary_mask or "", voxel_size)
-            st = image.ImageSettings(args.voxel, args.sigma, args.edge, args.smooth, args.max_clip)
-            planes = None
-            if args.plane:
-                planes = [list(p.point) + list(p.normal) for p in (Plane.parse(t) for t in args.plane)]
-            inlet = _point(args.inlet) if args.inlet else None
-            result = image.image_to_msh(src, args.out, st, planes=planes, inlet=inlet, size=args.size,
-                                        wall_size=args.wall_size, wall_distance=args.wall_distance,
-                                        order=args.order, curvature=args.curvature, mesh=not args.surfaces_only)
-        except (GeometryError, FileNotFoundError) as exc:
-            error = (type(exc).__name__, str(exc))
-    error = comm.bcast(error, root=0)
-    if error is not None:
-        raise (FileNotFoundError if error[0] == "FileNotFoundError" else GeometryError)(error[1])
+
+    def make():
+        if bool(args.labels) == bool(args.villus_mask or args.capillary_mask):
+            raise GeometryError("give a label image (LABELS), or --villus-mask and --capillary-mask")
+        voxel_size = imageio.parse_voxel_size(args.voxel_size) if args.voxel_size else None
+        src = image.ImageSource(args.labels or "", _labels(args.villus_label), _labels(args.capillary_label),
+                                args.villus_mask or "", args.capillary_mask or "", voxel_size)
+        st = image.ImageSettings(args.voxel, args.sigma, args.edge, args.smooth, args.max_clip)
+        planes = None
+        if args.plane:
+            planes = [list(p.point) + list(p.normal) for p in (Plane.parse(t) for t in args.plane)]
+        inlet = _point(args.inlet) if args.inlet else None
+        return image.image_to_msh(src, args.out, st, planes=planes, inlet=inlet, size=args.size,
+                                  wall_size=args.wall_size, wall_distance=args.wall_distance, order=args.order,
+                                  curvature=args.curvature, mesh=not args.surfaces_only)
+
+    result = root_or_raise(comm, make)
     if comm.rank == 0:
         s = result["surfaces"]
         log.info("villus: %d triangles, %.4g um^3; capillary: %d triangles, %.4g um^3 (closed surfaces, before the "
@@ -75,6 +71,8 @@ def run(args) -> int:
 
 
 def register(sub) -> None:
+    from capillary.commands.surfaces import add_mesh_arguments
+
     p = sub.add_parser("image", help="mesh a segmented image stack (label image or two masks: TIFF, NRRD, NIfTI, "
                                      ".npy)", description=__doc__.split("\n\n")[0])
     p.add_argument("labels", nargs="?", metavar="LABELS",
@@ -89,7 +87,7 @@ def register(sub) -> None:
                    help="isotropic voxel size after resampling (um) [the finest input spacing]")
     p.add_argument("--sigma", type=float, default=None, help="Gaussian filter standard deviation (um) [one voxel]")
     p.add_argument("--edge", type=float, default=None,
-                   help="target edge length of the surfaces (um) [one voxel, at most wall-size / 2]")
+                   help="target edge length of the surfaces (um) [wall-size / 2]")
     p.add_argument("--smooth", type=int, default=10, help="Taubin smoothing steps [10]")
     p.add_argument("--max-clip", type=float, default=0.05,
                    help="largest fraction of the capillary outside the villus that is clipped, not refused [0.05]")
@@ -98,11 +96,5 @@ def register(sub) -> None:
     p.add_argument("--inlet", metavar="X,Y,Z", help="a point nearest to the inlet opening (um)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--surfaces-only", action="store_true", help="write the surfaces and image.json, do not mesh")
-    p.add_argument("--size", type=float, default=4.0, help="global element size (um) [4]")
-    p.add_argument("--wall-size", type=float, default=1.0, help="element size on the capillary wall (um) [1]")
-    p.add_argument("--wall-distance", type=float, default=6.0,
-                   help="distance over which the size grows from wall-size to size (um) [6]")
-    p.add_argument("--curvature", type=int, default=30,
-                   help="elements per 2 pi on curved surfaces (0: off) [30]")
-    p.add_argument("--order", type=int, default=1, choices=(1, 2), help="geometry order [1]")
+    add_mesh_arguments(p)
     p.set_defaults(func=run)

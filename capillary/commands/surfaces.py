@@ -45,31 +45,50 @@ def run(args) -> int:
     from mpi4py import MPI
 
     from capillary.geometry import surfaces
-    from capillary.geometry.model import GeometryError
     from capillary.log import get_logger
 
     comm = MPI.COMM_WORLD
     log = get_logger("surfaces")
     planes = [surfaces.Plane.parse(p) for p in args.plane]
     inlet = _point(args.inlet) if args.inlet else None
-    result, error = None, None
-    if comm.rank == 0:
-        try:
-            result = surfaces.surfaces_to_msh(args.villus, args.capillary, planes, args.out, inlet=inlet,
-                                              size=args.size, wall_size=args.wall_size,
-                                              wall_distance=args.wall_distance, order=args.order,
-                                              curvature=args.curvature, repair=args.repair,
-                                              remesh=_remesh(args.remesh))
-        except (GeometryError, FileNotFoundError) as exc:
-            error = (type(exc).__name__, str(exc))
-    error = comm.bcast(error, root=0)
-    if error is not None:
-        raise (FileNotFoundError if error[0] == "FileNotFoundError" else GeometryError)(error[1])
+    remesh = _remesh(args.remesh)
+    result = root_or_raise(comm, lambda: surfaces.surfaces_to_msh(
+        args.villus, args.capillary, planes, args.out, inlet=inlet, size=args.size, wall_size=args.wall_size,
+        wall_distance=args.wall_distance, order=args.order, curvature=args.curvature, repair=args.repair,
+        remesh=remesh))
     if comm.rank == 0:
         ops = ", ".join(f"{o['group']} at {tuple(round(x, 3) for x in o['centre_input'])}" for o in result["openings"])
         log.info("wrote %s/villus.msh (%d tetrahedra) and surfaces.json; inlet rule: %s; %s",
                  args.out, result["mesh"]["tetrahedra"], result["inlet_rule"], ops)
     return 0
+
+
+def add_mesh_arguments(p) -> None:
+    """The mesh-size options of the commands that mesh a villus (surfaces, image)."""
+    p.add_argument("--size", type=float, default=4.0, help="global element size (um) [4]")
+    p.add_argument("--wall-size", type=float, default=1.0, help="element size on the capillary wall (um) [1]")
+    p.add_argument("--wall-distance", type=float, default=6.0,
+                   help="distance over which the size grows from wall-size to size (um) [6]")
+    p.add_argument("--curvature", type=int, default=30,
+                   help="elements per 2 pi on curved surfaces (bounds the faceting error; 0: off) [30]")
+    p.add_argument("--order", type=int, default=1, choices=(1, 2), help="geometry order [1]")
+
+
+def root_or_raise(comm, fn):
+    """Run ``fn`` on rank 0; a user error (GeometryError, FileNotFoundError)
+    is raised on every rank with its message, anything else is a bug."""
+    from capillary.geometry.model import GeometryError
+
+    result, error = None, None
+    if comm.rank == 0:
+        try:
+            result = fn()
+        except (GeometryError, FileNotFoundError) as exc:
+            error = (type(exc).__name__, str(exc))
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        raise (FileNotFoundError if error[0] == "FileNotFoundError" else GeometryError)(error[1])
+    return result
 
 
 def register(sub) -> None:
@@ -83,13 +102,7 @@ def register(sub) -> None:
     p.add_argument("--inlet", metavar="X,Y,Z",
                    help="a point nearest to the inlet opening (default: the branching-angle rule)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (villus.msh, surfaces.json)")
-    p.add_argument("--size", type=float, default=4.0, help="global element size (um) [4]")
-    p.add_argument("--wall-size", type=float, default=1.0, help="element size on the capillary wall (um) [1]")
-    p.add_argument("--wall-distance", type=float, default=6.0,
-                   help="distance over which the size grows from wall-size to size (um) [6]")
-    p.add_argument("--curvature", type=int, default=30,
-                   help="elements per 2 pi on curved surfaces (bounds the faceting error; 0: off) [30]")
-    p.add_argument("--order", type=int, default=1, choices=(1, 2), help="geometry order [1]")
+    add_mesh_arguments(p)
     p.add_argument("--repair", action="store_true",
                    help="let pymeshfix close holes and remove self-intersections of the input surfaces first "
                         "(logs what it changed); without it a defective surface is refused")

@@ -88,7 +88,9 @@ absolute coordinate (2**-14 = 6.1e-5 um for 512 <= max|x| < 1024 um).  Why:
   ``tol`` (:attr:`Defects.depths` tells).  With the default ``tol`` the count
   of shallow grazing pairs can change with the binade of max |x| (two tubes
   crossing: 414 pairs near the origin, 382 at ~1e3 um, where the tolerance is
-  25 times larger).
+  25 times larger); a larger ``tol`` can also add pairs, nearly folded ones
+  that then lie on top of each other within it (a fan folded over its
+  neighbours: 41 pairs at 1.2e-4 um, 45 at 0.0039 um).
 
 Broad phase
 -----------
@@ -102,18 +104,20 @@ a huge face) add ~N candidates each instead of widening every triangle's
 search.  The narrow phase runs over candidate pairs in chunks of 1e5, most
 pairs ending after the first plane test.
 
-Measured cost (one process on a shared 2-core machine, numpy, float32-rounded
-rigid copies of marching-cubes tori at ~1e3 um; peak RSS of the process from
+Measured cost (one process, numpy, on a 2-core machine shared with other
+work: CPU time, and wall time under that load; float32-rounded rigid copies
+of marching-cubes tori at ~1e3 um; peak RSS of the whole process from
 ``resource.getrusage``, ~0.1 GB before the call):
 
-========================================================  =======  =========
-call                                                       time     peak RSS
-========================================================  =======  =========
-``self_intersections``, 9.8e4 triangles                    0.6 s    0.24 GB
-``self_intersections``, 9.9e5 triangles                    12 s     0.84 GB
-``crossings``, 9.8e4 x 1.0e5 triangles (nested, 0 pairs)   0.37 s   0.16 GB
-``crossings``, 9.8e4 x 9.8e4 (shifted 3 um, 9825 pairs)    0.51 s   0.21 GB
-========================================================  =======  =========
+========================================================  ========  ========  ========
+call                                                       CPU       wall      peak RSS
+========================================================  ========  ========  ========
+``self_intersections``, 9.8e4 triangles                    0.6 s     0.6-1.5   0.24 GB
+``self_intersections``, 9.9e5 triangles                    11-13 s   12-19 s   0.84 GB
+``self_intersections``, 9.9e5, float64 near the origin     9 s       16 s      0.82 GB
+``crossings``, 9.8e4 x 1.0e5 triangles (nested, 0 pairs)   0.4 s     0.4-0.7   0.16 GB
+``crossings``, 9.8e4 x 9.8e4 (shifted 3 um, 9825 pairs)    0.5-0.8   0.5-1.2   0.21 GB
+========================================================  ========  ========  ========
 
 Memory grows linearly (~16 candidate pairs per triangle at the broad
 phase); ~1e7 triangles would need ~8 GB.

@@ -81,9 +81,10 @@ class ImageSettings:
     ``voxel``: isotropic voxel size after resampling (default: the finest input
     spacing); ``sigma``: standard deviation of the Gaussian filter (default:
     one resampled voxel); ``edge``: target edge length of the surface triangles
-    (default: one voxel, at most half the mesh's wall size: a chord of length
-    e on a circle of radius r loses (e / r)^2 / 6 of the area it encloses,
-    0.5 % for e = 0.5 um on r = 3 um); ``smooth``: Taubin smoothing steps;
+    (default: half the mesh's wall size, or one voxel without a mesh: a chord
+    of length e on a circle of radius r loses (e / r)^2 / 6 of the area it
+    encloses, 0.5 % for e = 0.5 um on r = 3 um, and the elements on the wall
+    are twice as long); ``smooth``: Taubin smoothing steps;
     ``max_clip``: largest fraction of the capillary's voxels that may lie
     outside the villus before the image is refused as inconsistent.
     """
@@ -479,7 +480,7 @@ def image_to_surfaces(villus_mask: np.ndarray, capillary_mask: np.ndarray, grid:
         raise GeometryError(f"internal: mask shape {villus_mask.shape} is not the grid's {grid.shape}")
     voxel = float(settings.voxel or min(grid.spacing))
     sigma = float(settings.sigma or voxel)
-    edge = float(settings.edge or (min(voxel, 0.5 * wall_size) if wall_size else voxel))
+    edge = float(settings.edge or (0.5 * wall_size if wall_size else voxel))
     rec = ImageRecord(tuple(int(x) for x in grid.shape), tuple(float(x) for x in grid.spacing), spacing_source,
                       voxel, sigma, edge, tuple(int(x) for x in grid.shape))
     capillary_mask = capillary_mask.astype(bool)

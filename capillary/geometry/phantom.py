@@ -338,15 +338,8 @@ def _grid_crossings(tri: np.ndarray, x0: float, hx: float, nxc: int, y0: float, 
         a = a0[tid] + r % na[tid]
         b = b0[tid] + r // na[tid]
         px, py = x0 + a * hx, y0 + b * hy
-        T = tri[tid]
-        Ax, Ay, Bx, By, Cx, Cy = T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1], T[:, 2, 0], T[:, 2, 1]
-        # edge functions, w(P->Q) = (P - p) x (Q - p): a shared edge gives exactly opposite values
-        wA = (Bx - px) * (Cy - py) - (By - py) * (Cx - px)
-        wB = (Cx - px) * (Ay - py) - (Cy - py) * (Ax - px)
-        wC = (Ax - px) * (By - py) - (Ay - py) * (Bx - px)
-        hit = ((wA > 0) & (wB > 0) & (wC > 0)) | ((wA < 0) & (wB < 0) & (wC < 0))
-        wA, wB, wC, T = wA[hit], wB[hit], wC[hit], T[hit]
-        zs.append((wA * T[:, 0, 2] + wB * T[:, 1, 2] + wC * T[:, 2, 2]) / (wA + wB + wC))
+        hit, z = _column_hits(tri[tid], px, py)
+        zs.append(z)
         cols.append(b[hit] * nxc + a[hit])
         t = t1
     if not cols:
@@ -358,13 +351,22 @@ def _point_crossings(tri: np.ndarray, px: float, py: float) -> np.ndarray:
     """z of the crossings of the single column (px, py) (brute force over the bounding boxes)."""
     X, Y = tri[:, :, 0], tri[:, :, 1]
     T = tri[(X.min(1) <= px) & (X.max(1) >= px) & (Y.min(1) <= py) & (Y.max(1) >= py)]
+    return _column_hits(T, px, py)[1]
+
+
+def _column_hits(T: np.ndarray, px, py) -> tuple[np.ndarray, np.ndarray]:
+    """Which triangles ``T`` (n, 3, 3) the vertical lines through (px, py)
+    (scalars or (n,) arrays) cross, and the z of each crossing: edge
+    functions w(P->Q) = (P - p) x (Q - p), all of one sign inside (a shared
+    edge gives exactly opposite values, so a line crosses one of its two
+    triangles), z by barycentric interpolation."""
     Ax, Ay, Bx, By, Cx, Cy = T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1], T[:, 2, 0], T[:, 2, 1]
     wA = (Bx - px) * (Cy - py) - (By - py) * (Cx - px)
     wB = (Cx - px) * (Ay - py) - (Cy - py) * (Ax - px)
     wC = (Ax - px) * (By - py) - (Ay - py) * (Bx - px)
     hit = ((wA > 0) & (wB > 0) & (wC > 0)) | ((wA < 0) & (wB < 0) & (wC < 0))
     wA, wB, wC, T = wA[hit], wB[hit], wC[hit], T[hit]
-    return (wA * T[:, 0, 2] + wB * T[:, 1, 2] + wC * T[:, 2, 2]) / (wA + wB + wC)
+    return hit, (wA * T[:, 0, 2] + wB * T[:, 1, 2] + wC * T[:, 2, 2]) / (wA + wB + wC)
 
 
 def _occupancy(tri: np.ndarray, shape: tuple[int, int, int], spacing, origin, ss: int,
