@@ -21,9 +21,11 @@ both against the exact CAD values).
 through the surface path with the moved planes and inlet: every one must mesh;
 R, volumes and areas across them (spread = (max - min) / mean).
 
-``timing``: image -> mesh wall time and peak memory (this process, Gmsh
-included) for the branched villus at each spacing (the isosurface triangle
-count grows as 1 / spacing^2), on one rank.
+``timing``: image -> mesh wall time and peak memory (one process per case,
+Gmsh included) for the branched villus at each spacing (the isosurface
+triangle count grows as 1 / spacing^2: ~1e5 at 0.5 x 0.5 x 1 um, ~1e6 at
+0.16 um), through ``capillary image`` and through ``capillary surfaces`` on
+the raw isosurfaces (rigidly moved, defaults: dense surfaces are remeshed).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import shutil
 import sys
@@ -234,30 +237,90 @@ def rotations(args) -> None:
             print(f"{key}: spread (max - min) / mean = {100 * np.ptp(v) / v.mean():.3f} %")
 
 
-def timing(args) -> None:
-    from capillary.geometry import image, imageio, phantom
+def timing_one(args) -> None:
+    """One timed case in this process (its peak RSS is the case's own):
+    ``image``: the stack -> mesh (``image_to_msh``); ``surfaces``: the raw
+    marching-cubes isosurfaces of the stack (no smoothing, no remeshing),
+    moved by a random rigid motion and saved as STL, -> ``surfaces_to_msh``
+    with its defaults (what a user with an isosurface pair does)."""
+    from scipy.spatial.transform import Rotation
+
+    from capillary.geometry import image, imageio, phantom, surfaces as su
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     sizes = dict(size=args.size, wall_size=args.wall_size, wall_distance=args.wall_distance, curvature=args.curvature)
-    print(f"{'voxels (um)':<16}{'stack':<18}{'iso triangles':>22}{'tets':>10}{'image->mesh s':>15}{'peak MB':>10}")
-    for sp in _spacings(args.spacings):
-        st = phantom.voxelise(args.kind, spacing=sp)
+    sp = _spacings(args.spacing)[0]
+    # the exported CAD surfaces: no finer than 0.25 um (their faceting is then ~1e-3 of a voxel)
+    st = phantom.voxelise(args.kind, spacing=sp, surface_size=max(min(sp), 0.25))
+    planes = [[0.0, 0.0, z, 0.0, 0.0, 1.0 if k == 0 else -1.0] for k, z in enumerate(st.z_planes)]
+    inlet = st.inlet_point
+    base = peak_mb()
+    row = {"mode": args.mode, "spacing": sp, "stack": list(st.labels.shape)}
+    if args.mode == "image":
         tif = imageio.write_label_tiff(work / "t.tif", st.labels, st.spacing, st.origin)
         del st
         t0 = time.perf_counter()
-        rec = image.image_to_msh(image.ImageSource(str(tif)), work / "t", **sizes)
-        dt = time.perf_counter() - t0
-        iso = sum(v["isosurface_triangles"] for v in rec["surfaces"].values())
-        print(f"{'x'.join(f'{s:g}' for s in sp):<16}{str(tuple(rec['input_shape'])):<18}{iso:>22}"
-              f"{rec['mesh']['tetrahedra']:>10}{dt:>15.1f}{peak_mb():>10.0f}", flush=True)
-        print("   steps: " + ", ".join(f"{k} {v:.1f}" for k, v in rec["times"].items()))
+        rec = image.image_to_msh(image.ImageSource(str(tif)), work / "t", planes=planes, inlet=inlet, **sizes)
+        row.update(seconds=time.perf_counter() - t0, tets=rec["mesh"]["tetrahedra"],
+                   triangles=sum(v["isosurface_triangles"] for v in rec["surfaces"].values()),
+                   steps={k: round(v, 1) for k, v in rec["times"].items()})
+    else:
+        g = image.Grid(st.labels.shape, st.spacing, st.origin)
+        vil, g2 = image.resample(st.labels > 0, g, min(sp))
+        cap, _ = image.resample(st.labels == 2, g, min(sp))
+        del st
+        A = Rotation.random(random_state=7).as_matrix()
+        b = np.array([312.5, -87.25, 640.0])
+        paths, tri = [], 0
+        for what, m, inner in (("villus", vil, False), ("capillary", cap, True)):
+            s = image.isosurface(m, g2, sigma=min(sp), inner=inner)
+            s.vertices = s.vertices @ A.T + b
+            tri += len(s.faces)
+            paths.append(work / f"{what}.stl")
+            s.export(str(paths[-1]))
+        del vil, cap
+        pl = [su.Plane(tuple(A @ np.asarray(p[:3]) + b), tuple(A @ np.asarray(p[3:]))) for p in planes]
+        t0 = time.perf_counter()
+        rec = su.surfaces_to_msh(paths[0], paths[1], pl, work / "s", inlet=tuple(A @ np.asarray(inlet) + b), **sizes)
+        row.update(seconds=time.perf_counter() - t0, tets=rec["mesh"]["tetrahedra"], triangles=tri)
+    row["peak_mb"] = peak_mb()
+    row["peak_before_mb"] = base
+    print("ROW " + json.dumps(row), flush=True)
+
+
+def timing(args) -> None:
+    import subprocess
+
+    rows = []
+    for sp in args.spacings.split(":"):
+        for mode in args.modes.split(","):
+            cmd = [sys.executable, __file__, "timing-one", "--mode", mode, "--spacing", sp, "--kind", args.kind,
+                   "--work", str(Path(args.work) / f"{mode}_{sp}"), "--size", str(args.size),
+                   "--wall-size", str(args.wall_size), "--wall-distance", str(args.wall_distance),
+                   "--curvature", str(args.curvature)]
+            out = subprocess.run(cmd, capture_output=True, text=True)
+            got = [json.loads(line[4:]) for line in out.stdout.splitlines() if line.startswith("ROW ")]
+            if out.returncode or not got:
+                print(f"{mode} {sp}: failed ({out.returncode}):\n{out.stderr[-3000:]}", flush=True)
+                continue
+            rows.append(got[0])
+            print(json.dumps(got[0]), flush=True)
+    print(f"\n{args.kind}: image -> mesh ('image': capillary image; 'surfaces': the raw isosurfaces, rigidly moved, "
+          f"through capillary surfaces with its defaults), one process each, load {os.getloadavg()[0]:.2f}")
+    print(f"{'mode':<10}{'voxels (um)':<16}{'stack (z,y,x)':<18}{'isosurface triangles':>22}{'tets':>10}"
+          f"{'wall s':>10}{'peak MB':>10}")
+    for r in rows:
+        print(f"{r['mode']:<10}{r['spacing'] if isinstance(r['spacing'], str) else 'x'.join(f'{x:g}' for x in r['spacing']):<16}"
+              f"{str(tuple(r['stack'])):<18}{r['triangles']:>22}{r['tets']:>10}{r['seconds']:>10.1f}{r['peak_mb']:>10.0f}")
+        if "steps" in r:
+            print("    steps (s): " + ", ".join(f"{k}: {v}" for k, v in r["steps"].items()))
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="study", required=True)
-    for name in ("accuracy", "rotations", "timing"):
+    for name in ("accuracy", "rotations", "timing", "timing-one"):
         q = sub.add_parser(name)
         q.add_argument("--work", default=tempfile.gettempdir() + f"/bench_image_{name}")
         q.add_argument("--size", type=float, default=3.0)
@@ -273,12 +336,16 @@ def main() -> None:
     sub.choices["rotations"].add_argument("--n", type=int, default=10)
     sub.choices["rotations"].add_argument("--seed", type=int, default=2026)
     sub.choices["timing"].add_argument("--kind", default="branched")
-    sub.choices["timing"].add_argument("--spacings", default="0.5,0.5,1:0.25,0.25,0.25")
+    sub.choices["timing"].add_argument("--spacings", default="0.5,0.5,1:0.16,0.16,0.16")
+    sub.choices["timing"].add_argument("--modes", default="image,surfaces")
+    sub.choices["timing-one"].add_argument("--kind", default="branched")
+    sub.choices["timing-one"].add_argument("--spacing", default="0.5,0.5,1")
+    sub.choices["timing-one"].add_argument("--mode", choices=("image", "surfaces"), default="image")
     args = p.parse_args()
     from capillary.log import setup_logging
 
     setup_logging(-1)
-    {"accuracy": accuracy, "rotations": rotations, "timing": timing}[args.study](args)
+    {"accuracy": accuracy, "rotations": rotations, "timing": timing, "timing-one": timing_one}[args.study](args)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 A valid surface and every rigidly moved, float32-rounded copy of it must get
 the same verdict (no defect), while genuinely defective surfaces are refused
-with the same count and location in every frame.  Plain serial numpy tests:
+in every frame, with the same triangle pairs at the same tolerance and the
+points at the defect.  The old check (pymeshfix, exact predicates) is run
+alongside and its counts printed, not asserted (run with -s to see them).  Plain serial numpy tests:
 they pass on any number of MPI ranks (every rank runs the same thing).
 
 Numeric tolerances below are set from measured values (the measurement is
@@ -322,7 +324,7 @@ def test_crossing_surfaces_detected_in_every_frame(tubes):
     def at_crossing(p):
         assert np.abs(np.hypot(p[:, 0], p[:, 1]) - 8.0).max() < 5e-3  # measured 1.6e-3 (160-gon vs circle)
         assert p[:, 0].min() > x_in - 1e-3          # measured 3.7e-4 below
-        assert np.abs(p[:, 1]).max() < y_in + 1e-3  # measured 6e-5 below
+        assert np.abs(p[:, 1]).max() < y_in + 2e-4  # measured 6e-5 below
 
     at_crossing(c0.points)
     assert len(c0.triangles) > 0 and len(c0.triangles_b) > 0
