@@ -10,10 +10,17 @@ section is two parallel planes.
 
 Pipeline (:func:`build_surface_model`, run on one rank inside a Gmsh session):
 
-1. **Load and validate** each surface (:func:`load_surface`): closed
-   (``trimesh.Trimesh.is_watertight``), consistently wound, not
-   self-intersecting (``pymeshfix.PyTMesh.select_intersecting_triangles``),
-   not degenerate (positive volume, no vanishing extent).
+Every step is logged with its elapsed time (:class:`capillary.log.Steps`).
+
+1. **Load and validate** each surface (:func:`load_surface`): an STL must
+   be ASCII or binary STL; closed (``trimesh.Trimesh.is_watertight``),
+   consistently wound, not self-intersecting
+   (:func:`capillary.geometry.checks.self_intersections`, tolerance-aware:
+   the same verdict for any rigidly moved copy), not degenerate (positive
+   volume, no vanishing extent), one piece; defects are counted and located.
+   ``repair`` (opt-in): pymeshfix first, with a report of what it changed.
+   ``remesh``: a dense surface (a marching-cubes isosurface) is smoothed and
+   remeshed first (:func:`remesh_surface`, pymeshlab).
 2. **Normalise** (:func:`normalising_transform`): a rigid motion ``T`` (4x4,
    input -> model coordinates) puts the first plane on z = 0 with its normal
    along +z, and the second plane (parallel, or an error) on z = h > 0.  The
@@ -24,7 +31,8 @@ Pipeline (:func:`build_surface_model`, run on one rank inside a Gmsh session):
    the boundary loops on the planes (``Trimesh.outline``) are the villus
    section and the lumen openings.  Checks: each plane meets both surfaces
    (a plane that misses the capillary: "no lumen opening on cut plane k"),
-   the cut surfaces do not cross (pymeshfix) and a capillary point is inside
+   the cut surfaces do not cross (:func:`capillary.geometry.checks.crossings`)
+   and a capillary point is inside
    the villus (generalised winding number), every opening lies inside a
    villus section (``matplotlib.path.Path``), at least two openings.
 4. **Cap**: every cut-plane region is triangulated by Gmsh (a plane surface
@@ -53,7 +61,8 @@ Inlet rule (paper, Methods: "branched capillaries ... were assumed to have
 one inflow and two outflow boundaries, with blood assumed to flow in the
 direction where the branching angle was smallest"), :func:`choose_inlet`:
 
-* with ``inlet`` given, the opening whose centre is nearest to it;
+* with ``inlet`` given, the opening whose centre is nearest to it, which must
+  be within :func:`inlet_limit` (3 x the largest opening radius + 5 um);
 * otherwise, with three or more openings (:func:`branching_angles`): the
   capped lumen is voxelised (voxel size r_min / 4, r_min the smallest
   equivalent opening radius sqrt(area / pi)); a minimal path weighted toward
