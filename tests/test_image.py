@@ -235,6 +235,17 @@ def test_run_geometry_and_mesh_stages_from_an_image(straight_stack, shared_tmp, 
     """``capillary run`` with ``geometry.kind = 'image'``: the geometry stage
     writes the image record, the surfaces and the mesh; the mesh stage loads
     it (collective).  The stack's path is relative to the TOML file."""
+    _run_image_stages(straight_stack, shared_tmp, comm)
+
+
+@pytest.mark.mpi
+def test_run_geometry_and_mesh_stages_from_an_image_on_two_ranks(straight_stack, shared_tmp, comm):
+    """The same on 2 ranks: the image is read and meshed on rank 0 (every
+    rank passes its own copy of the stack's path), the mesh distributed."""
+    _run_image_stages(straight_stack, shared_tmp, comm)
+
+
+def _run_image_stages(straight_stack, shared_tmp, comm):
     import json
     import shutil
 

@@ -957,7 +957,8 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
                 gm.write_msh(tmp)
         record = _record(sm, planes, inlet, villus, capillary, n_tets,
                          dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order,
-                              curvature=curvature))
+                              curvature=curvature, min_size=min_size(wall_size), remesh=remesh or None,
+                              repair=bool(repair), step_seconds=dict(steps.times)))
         jtmp.write_text(json.dumps(record, indent=2))
         tmp.replace(msh)
         jtmp.replace(js)
