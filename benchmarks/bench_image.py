@@ -4,6 +4,7 @@ Studies, each printing a table (run from the worktree root)::
 
     mpirun -n 2 python benchmarks/bench_image.py accuracy --kinds straight,loop,dilated-loop,branched \\
         --spacings 1,1,1:0.5,0.5,1:0.5,0.5,0.5
+    mpirun -n 2 python benchmarks/bench_image.py trend --kind straight --spacings 1,1,1:0.5,0.5,0.5:0.25,0.25,0.25
     mpirun -n 2 python benchmarks/bench_image.py rotations --kind branched --spacing 0.5,0.5,1 --n 10
     python benchmarks/bench_image.py timing --spacings 0.5,0.5,1:0.25,0.25,0.25
 
@@ -15,6 +16,9 @@ volumes and areas of the tags, the total capillary length (skeleton,
 ``morphometry.measure``) and R = dP / Q (``flow.solve_stokes``); the table
 gives the image mesh's relative difference from the generator's mesh (and
 both against the exact CAD values).
+
+``trend``: the same comparison for one generator at several grid positions
+per spacing (mean and rms), i.e. the error's trend as the voxel halves.
 
 ``rotations``: the stack's surfaces (from ``image_to_surfaces``) moved by
 ``--n`` random rigid motions (rotation + translation, seeded), each meshed
@@ -106,15 +110,15 @@ def generator_mesh(kind: str, work: Path, sizes: dict) -> tuple[Path, dict]:
 
 
 def image_mesh(kind: str, spacing, work: Path, sizes: dict, gen: dict, blur: float = 0.0,
-               noise: float = 0.0) -> tuple[Path, dict]:
+               noise: float = 0.0, offset=None, surface_size=None) -> tuple[Path, dict]:
     from capillary.geometry import image, imageio, phantom
 
-    tag = f"{kind}_{'x'.join(f'{s:g}' for s in spacing)}"
+    tag = f"{kind}_{'x'.join(f'{s:g}' for s in spacing)}" + ("" if offset is None else f"_o{offset[0]:.3f}")
     out = work / f"img_{tag}"
 
     def make():
         t0 = time.perf_counter()
-        st = phantom.voxelise(kind, spacing=spacing, blur=blur, noise=noise)
+        st = phantom.voxelise(kind, spacing=spacing, blur=blur, noise=noise, offset=offset, surface_size=surface_size)
         tif = imageio.write_label_tiff(work / f"{tag}.tif", st.labels, st.spacing, st.origin)
         t_vox = time.perf_counter() - t0
         planes = []
@@ -172,6 +176,44 @@ def accuracy(args) -> None:
                       f" offset {', '.join(f'{k} {v:+.3f}' for k, v in info['offset'].items())}"
                       f" voxelise {info['voxelise_s']:.1f} s, image->mesh {info['image_s']:.1f} s,"
                       f" {info['tiff_bytes'] / 1e6:.2f} MB")
+
+
+def trend(args) -> None:
+    """The error's trend as the voxel size halves: for every spacing, the
+    image mesh at ``--offsets`` grid positions (a single stack's error
+    depends on where the grid lies), mean and rms of the relative
+    differences from the generator's mesh."""
+    work = Path(args.work)
+    if COMM.rank == 0:
+        work.mkdir(parents=True, exist_ok=True)
+    COMM.barrier()
+    sizes = dict(size=args.size, wall_size=args.wall_size, wall_distance=args.wall_distance, curvature=args.curvature)
+    gpath, gen = generator_mesh(args.kind, work, sizes)
+    g = measure(gpath)
+    golden = (math.sqrt(5.0) - 1.0) / 2.0
+    table = []
+    for sp in _spacings(args.spacings):
+        rels = []
+        for k in range(args.offsets):
+            off = ((golden + k / args.offsets) % 1.0, (math.sqrt(2.0) - 1.0 + k * golden / args.offsets) % 1.0)
+            ipath, info = image_mesh(args.kind, sp, work, sizes, gen, offset=off,
+                                     surface_size=max(min(sp), 0.25))
+            m = measure(ipath)
+            rels.append({k2: m[k2] / g[k2] - 1 for k2 in KEYS})
+            if COMM.rank == 0:
+                print(json.dumps({"spacing": sp, "offset": off, "rel": rels[-1], "info": info}, default=float),
+                      flush=True)
+        table.append((sp, rels))
+    if COMM.rank == 0:
+        print(f"\n{args.kind}: image mesh vs the generator's mesh over {args.offsets} grid positions per spacing "
+              f"(mesh sizes {sizes}); mean / rms relative difference in %")
+        print(f"{'voxels (um)':<14}" + "".join(f"{k:>18}" for k in KEYS))
+        for sp, rels in table:
+            cells = ""
+            for k in KEYS:
+                v = np.array([r[k] for r in rels])
+                cells += f"{100 * v.mean():>+9.2f} /{100 * math.sqrt((v**2).mean()):>6.2f} "
+            print(f"{'x'.join(f'{x:g}' for x in sp):<14}" + cells)
 
 
 def rotations(args) -> None:
@@ -320,7 +362,7 @@ def timing(args) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="study", required=True)
-    for name in ("accuracy", "rotations", "timing", "timing-one"):
+    for name in ("accuracy", "trend", "rotations", "timing", "timing-one"):
         q = sub.add_parser(name)
         q.add_argument("--work", default=tempfile.gettempdir() + f"/bench_image_{name}")
         q.add_argument("--size", type=float, default=3.0)
@@ -331,6 +373,9 @@ def main() -> None:
     sub.choices["accuracy"].add_argument("--spacings", default="1,1,1:0.5,0.5,1:0.5,0.5,0.5")
     sub.choices["accuracy"].add_argument("--blur", type=float, default=0.0)
     sub.choices["accuracy"].add_argument("--noise", type=float, default=0.0)
+    sub.choices["trend"].add_argument("--kind", default="straight")
+    sub.choices["trend"].add_argument("--spacings", default="1,1,1:0.5,0.5,0.5:0.25,0.25,0.25")
+    sub.choices["trend"].add_argument("--offsets", type=int, default=3)
     sub.choices["rotations"].add_argument("--kind", default="branched")
     sub.choices["rotations"].add_argument("--spacing", default="0.5,0.5,1")
     sub.choices["rotations"].add_argument("--n", type=int, default=10)
@@ -345,7 +390,8 @@ def main() -> None:
     from capillary.log import setup_logging
 
     setup_logging(-1)
-    {"accuracy": accuracy, "rotations": rotations, "timing": timing, "timing-one": timing_one}[args.study](args)
+    {"accuracy": accuracy, "trend": trend, "rotations": rotations, "timing": timing,
+     "timing-one": timing_one}[args.study](args)
 
 
 if __name__ == "__main__":

@@ -170,6 +170,34 @@ def test_image_to_mesh_against_the_exact_straight_villus(straight_stack, shared_
         assert (out / f).is_file()
 
 
+def test_two_masks_and_other_formats_give_the_same_surfaces(tmp_path, comm):
+    """The same villus as a label TIFF, as two binary mask TIFFs, and as a
+    label NRRD (x, y, z on disk) and NIfTI in mm: the same voxels, hence the
+    same surfaces (``--surfaces-only``; volumes equal to round-off)."""
+    import json
+
+    if comm.size > 1:
+        pytest.skip("tmp_path differs between ranks")
+    lab, g = _cylinders(spacing=(1.0, 1.0, 1.0), R0=3.0, Rv=7.0, z=(0.0, 12.0))
+    imageio.write_label_tiff(tmp_path / "l.tif", lab, g.spacing, g.origin)
+    imageio.write_label_tiff(tmp_path / "v.tif", (lab > 0).astype(np.uint8), g.spacing, g.origin)
+    imageio.write_label_tiff(tmp_path / "c.tif", (lab == 2).astype(np.uint8), g.spacing, g.origin)
+    imageio.write_nrrd(tmp_path / "l.nrrd", lab, g.spacing, g.origin)
+    imageio.write_nifti(tmp_path / "l.nii.gz", lab, g.spacing, g.origin, unit="mm")
+    runs = {"labels": [str(tmp_path / "l.tif")],
+            "masks": ["--villus-mask", str(tmp_path / "v.tif"), "--capillary-mask", str(tmp_path / "c.tif")],
+            "nrrd": [str(tmp_path / "l.nrrd")], "nifti": [str(tmp_path / "l.nii.gz")]}
+    vols = {}
+    for name, argv in runs.items():
+        out = tmp_path / name
+        assert main(["image"] + argv + ["--out", str(out), "--surfaces-only"]) == 0, name
+        rec = json.loads((out / "image.json").read_text())
+        assert not (out / "villus.msh").exists()
+        vols[name] = [rec["surfaces"][w]["volume_um3"] for w in ("villus", "capillary")]
+    for name in runs:
+        assert vols[name] == pytest.approx(vols["labels"], rel=1e-9), (name, vols)
+
+
 # --------------------------------------------------------------- bad input
 
 
