@@ -369,23 +369,22 @@ def main() -> None:
         q.add_argument("--wall-size", type=float, default=0.8)
         q.add_argument("--wall-distance", type=float, default=4.0)
         q.add_argument("--curvature", type=int, default=30)
-    sub.choices["accuracy"].add_argument("--kinds", default="straight,loop,dilated-loop,branched")
-    sub.choices["accuracy"].add_argument("--spacings", default="1,1,1:0.5,0.5,1:0.5,0.5,0.5")
-    sub.choices["accuracy"].add_argument("--blur", type=float, default=0.0)
-    sub.choices["accuracy"].add_argument("--noise", type=float, default=0.0)
-    sub.choices["trend"].add_argument("--kind", default="straight")
-    sub.choices["trend"].add_argument("--spacings", default="1,1,1:0.5,0.5,0.5:0.25,0.25,0.25")
-    sub.choices["trend"].add_argument("--offsets", type=int, default=3)
-    sub.choices["rotations"].add_argument("--kind", default="branched")
-    sub.choices["rotations"].add_argument("--spacing", default="0.5,0.5,1")
-    sub.choices["rotations"].add_argument("--n", type=int, default=10)
-    sub.choices["rotations"].add_argument("--seed", type=int, default=2026)
-    sub.choices["timing"].add_argument("--kind", default="branched")
-    sub.choices["timing"].add_argument("--spacings", default="0.5,0.5,1:0.16,0.16,0.16")
-    sub.choices["timing"].add_argument("--modes", default="image,surfaces")
-    sub.choices["timing-one"].add_argument("--kind", default="branched")
-    sub.choices["timing-one"].add_argument("--spacing", default="0.5,0.5,1")
-    sub.choices["timing-one"].add_argument("--mode", choices=("image", "surfaces"), default="image")
+    extra = {
+        "accuracy": {"--kinds": dict(default="straight,loop,dilated-loop,branched"),
+                     "--spacings": dict(default="1,1,1:0.5,0.5,1:0.5,0.5,0.5"),
+                     "--blur": dict(type=float, default=0.0), "--noise": dict(type=float, default=0.0)},
+        "trend": {"--kind": dict(default="straight"), "--spacings": dict(default="1,1,1:0.5,0.5,0.5:0.25,0.25,0.25"),
+                  "--offsets": dict(type=int, default=3)},
+        "rotations": {"--kind": dict(default="branched"), "--spacing": dict(default="0.5,0.5,1"),
+                      "--n": dict(type=int, default=10), "--seed": dict(type=int, default=2026)},
+        "timing": {"--kind": dict(default="branched"), "--spacings": dict(default="0.5,0.5,1:0.16,0.16,0.16"),
+                   "--modes": dict(default="image,surfaces")},
+        "timing-one": {"--kind": dict(default="branched"), "--spacing": dict(default="0.5,0.5,1"),
+                       "--mode": dict(choices=("image", "surfaces"), default="image")},
+    }
+    for name, opts in extra.items():
+        for flag, kw in opts.items():
+            sub.choices[name].add_argument(flag, **kw)
     args = p.parse_args()
     from capillary.log import setup_logging
 
