@@ -44,8 +44,12 @@ elapsed time and reported in the returned record:
    marching-cubes staircase) and isotropic explicit remeshing to the target
    edge length ``edge`` (uniform, well-shaped triangles: Gmsh's
    reparametrisation and curvature sizing then see the anatomy, not voxel
-   noise), then the validity checks of :mod:`capillary.geometry.checks`
-   (closed, one piece, no self-intersection, no crossing).
+   noise); then each surface is offset along its normals so that its part
+   between the cut planes encloses the volume of its voxels there
+   (:func:`match_volume`: the filter moves a curved 1/2 level inward by
+   sigma^2 kappa / 2); then the validity checks of
+   :mod:`capillary.geometry.checks` (closed, one piece, no
+   self-intersection, no crossing).
 8. **cut planes**: given by the user, or, by default, the faces of the thick
    section (the stack's first and last slices, z = const, normals into the
    stack; only the faces that the capillary reaches), which is what the
