@@ -151,7 +151,8 @@ def straight_stack(tmp_path_factory):
 def test_image_to_mesh_against_the_exact_straight_villus(straight_stack, shared_tmp, comm):
     """``capillary image`` on the stack: the mesh's volumes between the
     section faces against pi R0^2 L and pi Rv^2 L.  Measured (this mesh):
-    lumen -0.9 %, villus -0.3 %; R is checked in the benchmark."""
+    lumen -0.60 %, villus -0.44 % (the mesh's faceting at size 3, wall 1,
+    curvature 20); R and the four villi are in benchmarks/bench_image.py."""
     from capillary import mesh as cm
     from capillary.geometry import tags
 
@@ -165,7 +166,7 @@ def test_image_to_mesh_against_the_exact_straight_villus(straight_stack, shared_
     e_l = lumen / (math.pi * R0**2 * LEN) - 1
     e_v = villus / (math.pi * RV**2 * LEN) - 1
     print(f"straight from image: lumen {100 * e_l:+.2f} %, villus {100 * e_v:+.2f} %")
-    assert abs(e_l) < 0.02 and abs(e_v) < 0.01
+    assert abs(e_l) < 0.018 and abs(e_v) < 0.012
     for f in ("villus.stl", "capillary.stl", "image.json", "villus.msh", "surfaces.json"):
         assert (out / f).is_file()
 

@@ -128,10 +128,10 @@ def _tube(a, b, z0, z1, n=160, rings=40):
 
 
 SIZES = dict(size=3.0, wall_size=0.8, wall_distance=3.0, curvature=0)
-#: measured: lumen, tissue volumes differ by 0.14 %, 0.02 % between the two
-#: orientations, and by -1.30 %, -1.59 % from the prisms
-SPREAD = np.array([0.0045, 0.0006])
-FACETING = np.array([0.039, 0.048])
+#: measured: lumen, tissue volumes differ by 0.124 %, 0.0032 % between the
+#: two orientations, and by -1.27 %, -1.58 % from the prisms
+SPREAD = np.array([0.0037, 0.0001])
+FACETING = np.array([0.038, 0.048])
 
 
 def test_coaxial_tubes_rotated_mesh_like_unrotated(shared_tmp, comm):
