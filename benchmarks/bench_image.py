@@ -78,22 +78,15 @@ def measure(path: Path, skeleton: bool = True) -> dict:
     lumen = cm.extract(vm)
     sol = flow.solve_stokes(lumen, 1.0, 1e-3)
     out["R"] = flow.resistance(sol)
-    out["its"] = sol.iterations if hasattr(sol, "iterations") else None
+    out["its"] = sol.iterations
     return out
 
 
 def on_root(fn):
-    """Run ``fn`` on rank 0; broadcast its result or its error."""
-    res, err = None, None
-    if COMM.rank == 0:
-        try:
-            res = fn()
-        except Exception as exc:  # noqa: BLE001 - reported, then raised everywhere
-            err = f"{type(exc).__name__}: {exc}"
-    err = COMM.bcast(err, root=0)
-    if err:
-        raise RuntimeError(err)
-    return COMM.bcast(res, root=0)
+    """``capillary.pipeline.on_root`` on COMM_WORLD."""
+    from capillary.pipeline import on_root as _on_root
+
+    return _on_root(COMM, fn)
 
 
 def generator_mesh(kind: str, work: Path, sizes: dict) -> tuple[Path, dict]:

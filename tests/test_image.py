@@ -119,7 +119,7 @@ def test_surface_of_a_ball_against_its_exact_volume_and_area(r):
           f"area {100 * ea:+.3f} %, offset {delta:+.4f} um")
     assert e_raw < -0.01                          # the bias the offset removes is real
     assert abs(ev) < {6.0: 0.0026, 3.0: 0.0126}[r]     # measured 0.086 %, 0.418 %
-    assert abs(ea) < {6.0: 0.004, 3.0: 0.0003}[r]      # measured 0.134 %, 0.008 %
+    assert abs(ea) < {6.0: 0.004, 3.0: 0.00024}[r]     # measured 0.134 %, 0.008 %
     np.testing.assert_allclose(m.centroid, 0.0, atol=0.01)
 
 

@@ -63,8 +63,9 @@ def _isosurface():
 
 def test_an_isosurface_is_valid_in_every_orientation(tmp_path):
     """10 rigid motions of a marching-cubes isosurface (float32 STL): every
-    copy is accepted; the pymeshfix check the path used before is printed for
-    comparison (it flags near-coplanar neighbours in some orientations)."""
+    copy is accepted.  The pymeshfix check the path used before is printed
+    for comparison; on this surface it happens to flag nothing (measured: 0 in
+    all 10), the frames where it fails are in tests/test_checks.py."""
     import pymeshfix
 
     iso = _isosurface()

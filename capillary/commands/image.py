@@ -35,11 +35,12 @@ def _labels(text: str) -> tuple[int, ...]:
 def run(args) -> int:
     from mpi4py import MPI
 
-    from capillary.commands.surfaces import _point, root_or_raise
+    from capillary.commands.surfaces import _point
     from capillary.geometry import image, imageio
     from capillary.geometry.model import GeometryError
     from capillary.geometry.surfaces import Plane
     from capillary.log import get_logger
+    from capillary.pipeline import on_root
 
     comm = MPI.COMM_WORLD
     log = get_logger("image")
@@ -59,7 +60,7 @@ def run(args) -> int:
                                   wall_size=args.wall_size, wall_distance=args.wall_distance, order=args.order,
                                   curvature=args.curvature, mesh=not args.surfaces_only)
 
-    result = root_or_raise(comm, make)
+    result = on_root(comm, make)
     if comm.rank == 0:
         s = result["surfaces"]
         log.info("villus: %d triangles, %.4g um^3; capillary: %d triangles, %.4g um^3 (closed surfaces, before the "

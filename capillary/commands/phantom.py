@@ -24,36 +24,40 @@ def run(args) -> int:
     from capillary.geometry import imageio, phantom
     from capillary.geometry.model import GeometryError
     from capillary.log import get_logger
+    from capillary.pipeline import on_root
 
     comm = MPI.COMM_WORLD
     log = get_logger("phantom")
-    error = None
-    if comm.rank == 0:
+
+    def make():
+        out = Path(args.out)
+        if out.suffix.lower() not in (".tif", ".tiff"):
+            raise GeometryError(f"--out must be a .tif file, got {args.out!r}")
+        spacing = imageio.parse_voxel_size(args.spacing)
+        params = _params(args.kind, None, args.param)
+        st = phantom.voxelise(args.kind, params, args.seed, spacing=spacing, margin=args.margin,
+                              blur=args.blur, noise=args.noise, noise_seed=args.noise_seed)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        part, jpart = out.with_name(out.name + ".part.tif"), out.with_suffix(".json.part")
+        phantom.write_tiff(st, part)
+        phantom.write_truth(st, jpart)
+        part.replace(out)
+        jpart.replace(out.with_suffix(".json"))
+        v = st.volumes()
+        log.info("wrote %s: %s voxels (z, y, x) of %s um, %.3g MB; planes z = %s; inlet near %s; voxel volumes "
+                 "between the planes: %s", out, st.labels.shape, spacing, out.stat().st_size / 1e6,
+                 ", ".join(f"{z:g}" for z in st.z_planes), tuple(round(x, 3) for x in st.inlet_point),
+                 ", ".join(f"{k} {x:.4g} um^3" for k, x in v.items()))
+
+    def user_errors():
         try:
-            out = Path(args.out)
-            if out.suffix.lower() not in (".tif", ".tiff"):
-                raise GeometryError(f"--out must be a .tif file, got {args.out!r}")
-            spacing = imageio.parse_voxel_size(args.spacing)
-            params = _params(args.kind, None, args.param)
-            st = phantom.voxelise(args.kind, params, args.seed, spacing=spacing, margin=args.margin,
-                                  blur=args.blur, noise=args.noise, noise_seed=args.noise_seed)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            part = out.with_name(out.name + ".part.tif")
-            phantom.write_tiff(st, part)
-            jpart = out.with_suffix(".json.part")
-            phantom.write_truth(st, jpart)
-            part.replace(out)
-            jpart.replace(out.with_suffix(".json"))
-            v = st.volumes()
-            log.info("wrote %s: %s voxels (z, y, x) of %s um, %.3g MB; planes z = %s; inlet near %s; voxel volumes "
-                     "between the planes: %s", out, st.labels.shape, spacing, out.stat().st_size / 1e6,
-                     ", ".join(f"{z:g}" for z in st.z_planes), tuple(round(x, 3) for x in st.inlet_point),
-                     ", ".join(f"{k} {x:.4g} um^3" for k, x in v.items()))
-        except (GeometryError, ValueError, OSError) as exc:
-            error = str(exc)
-    error = comm.bcast(error, root=0)
-    if error is not None:
-        raise GeometryError(error)
+            make()
+        except GeometryError:
+            raise
+        except (ValueError, OSError) as exc:  # a bad voxelisation parameter, an unwritable --out
+            raise GeometryError(str(exc)) from None
+
+    on_root(comm, user_errors)
     return 0
 
 

@@ -46,13 +46,14 @@ def run(args) -> int:
 
     from capillary.geometry import surfaces
     from capillary.log import get_logger
+    from capillary.pipeline import on_root
 
     comm = MPI.COMM_WORLD
     log = get_logger("surfaces")
     planes = [surfaces.Plane.parse(p) for p in args.plane]
     inlet = _point(args.inlet) if args.inlet else None
     remesh = _remesh(args.remesh)
-    result = root_or_raise(comm, lambda: surfaces.surfaces_to_msh(
+    result = on_root(comm, lambda: surfaces.surfaces_to_msh(
         args.villus, args.capillary, planes, args.out, inlet=inlet, size=args.size, wall_size=args.wall_size,
         wall_distance=args.wall_distance, order=args.order, curvature=args.curvature, repair=args.repair,
         remesh=remesh))
@@ -72,23 +73,6 @@ def add_mesh_arguments(p) -> None:
     p.add_argument("--curvature", type=int, default=30,
                    help="elements per 2 pi on curved surfaces (bounds the faceting error; 0: off) [30]")
     p.add_argument("--order", type=int, default=1, choices=(1, 2), help="geometry order [1]")
-
-
-def root_or_raise(comm, fn):
-    """Run ``fn`` on rank 0; a user error (GeometryError, FileNotFoundError)
-    is raised on every rank with its message, anything else is a bug."""
-    from capillary.geometry.model import GeometryError
-
-    result, error = None, None
-    if comm.rank == 0:
-        try:
-            result = fn()
-        except (GeometryError, FileNotFoundError) as exc:
-            error = (type(exc).__name__, str(exc))
-    error = comm.bcast(error, root=0)
-    if error is not None:
-        raise (FileNotFoundError if error[0] == "FileNotFoundError" else GeometryError)(error[1])
-    return result
 
 
 def register(sub) -> None:

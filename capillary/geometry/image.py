@@ -120,7 +120,8 @@ class Grid:
     spacing: tuple[float, float, float]
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
-    def zyx(self, v) -> np.ndarray:
+    @staticmethod
+    def zyx(v) -> np.ndarray:
         return np.asarray(v, float)[::-1]
 
     def centres(self, axis_zyx: int) -> np.ndarray:
@@ -236,10 +237,10 @@ def clean(villus: np.ndarray, capillary: np.ndarray, voxel: float, max_clip: flo
     cap = cap & inner
     cap, n_drop2, v_drop2 = _largest_component(cap)  # clipping may detach small pieces
     rep["containment"] = {"outside_villus_voxels": outside, "clipped_voxels": n_clip, "clipped_um3": n_clip * v3,
-                          "clipped_fraction": n_clip / max(int(capillary.sum()), 1),
+                          "clipped_fraction": frac,
                           "detached_by_clipping_voxels": v_drop2}
     _log.info("  capillary clipped to one voxel inside the villus: %d voxels (%.4g um^3, %.2f %% of it)",
-              n_clip, n_clip * v3, 100 * n_clip / max(rep["capillary"]["voxels"], 1))
+              n_clip, n_clip * v3, 100 * frac)
     if not cap.any():
         raise GeometryError("the capillary vanishes when clipped to one voxel inside the villus")
     return vil, cap, rep
@@ -485,15 +486,14 @@ def image_to_surfaces(villus_mask: np.ndarray, capillary_mask: np.ndarray, grid:
     voxel = float(settings.voxel or min(grid.spacing))
     sigma = float(settings.sigma or voxel)
     edge = float(settings.edge or (0.5 * wall_size if wall_size else voxel))
-    rec = ImageRecord(tuple(int(x) for x in grid.shape), tuple(float(x) for x in grid.spacing), spacing_source,
-                      voxel, sigma, edge, tuple(int(x) for x in grid.shape))
     capillary_mask = capillary_mask.astype(bool)
     villus_mask = villus_mask.astype(bool) | capillary_mask
     with steps(f"resample {grid.shape[::-1]} voxels of {grid.spacing} um to {voxel:g} um") as d:
         vil, g2 = resample(villus_mask, grid, voxel)
         cap, _ = resample(capillary_mask, grid, voxel)
-        rec.resampled_shape = tuple(int(x) for x in g2.shape)
         d.append(f"{g2.shape[::-1]} voxels (x, y, z)")
+    rec = ImageRecord(tuple(int(x) for x in grid.shape), tuple(float(x) for x in grid.spacing), spacing_source,
+                      voxel, sigma, edge, tuple(int(x) for x in g2.shape))
     with steps("fill holes, keep the largest component, clip the capillary inside the villus"):
         vil, cap, rep = clean(vil, cap, voxel, settings.max_clip)
         rec.steps.update(rep)

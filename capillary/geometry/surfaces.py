@@ -180,10 +180,11 @@ def _check_stl_bytes(path: Path, what: str) -> None:
     guesses at it (a binary STL is 84 + 50 n bytes with n in its header)."""
     size = path.stat().st_size
     with open(path, "rb") as f:
-        head = f.read(84)
+        start = f.read(4096)
+    head = start[:84]
     if head[:5].lower() == b"solid":
         try:
-            text = (head + open(path, "rb").read(4096)).decode("ascii")
+            text = start.decode("ascii")
         except UnicodeDecodeError:
             text = ""
         if "facet" in text or "endsolid" in text:
@@ -196,7 +197,7 @@ def _check_stl_bytes(path: Path, what: str) -> None:
                            f"nor binary STL (84 + 50 n bytes for n triangles; this file has {size} bytes)")
 
 
-def load_surface(path: str | Path, what: str = "surface", repair: bool = False, steps=None):
+def load_surface(path: str | Path, what: str = "surface", repair: bool = False):
     """Read a closed triangulated surface and validate it.
 
     Raises FileNotFoundError or :class:`GeometryError` (not closed, not
@@ -208,8 +209,6 @@ def load_surface(path: str | Path, what: str = "surface", repair: bool = False, 
     ``trimesh.Trimesh`` with outward normals.
     """
     import trimesh
-
-    from capillary.geometry import checks
 
     path = Path(path)
     if not path.is_file():
@@ -263,7 +262,7 @@ def check_surface(mesh, name: str, repair: bool = False):
                                f"{', '.join(f'{e:.3g}' for e in extent)} um (a flat or empty surface)")
     if not mesh.is_watertight:
         edges = mesh.edges_sorted
-        uniq, inv, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+        uniq, counts = np.unique(edges, axis=0, return_counts=True)
         bad = uniq[counts != 2]
         where = ", ".join("(" + ", ".join(f"{c:.4g}" for c in mesh.vertices[e].mean(axis=0)) + ")" for e in bad[:3])
         raise gm.GeometryError(f"{name} is not closed (not watertight): {int((counts == 1).sum())} "
@@ -325,6 +324,19 @@ def auto_remesh_edge(mesh, wall_size: float) -> float | None:
     return 0.5 * wall_size if med < 0.25 * wall_size else None
 
 
+def _remeshed(mesh, what: str, remesh, wall_size: float, steps: Steps):
+    """``mesh`` smoothed and remeshed (:func:`remesh_surface`) to ``remesh`` um,
+    or for ``"auto"`` to :func:`auto_remesh_edge` (or as it is), checked again."""
+    edge = auto_remesh_edge(mesh, wall_size) if remesh == "auto" else float(remesh)
+    if edge is None:
+        return mesh
+    with steps(f"{what}: Taubin smoothing and isotropic remeshing to {edge:g} um (pymeshlab)") as d:
+        r = check_surface(remesh_surface(mesh, edge), f"the remeshed {what} surface")
+        d.append(f"{len(mesh.faces)} -> {len(r.faces)} triangles, volume {100 * (r.volume / mesh.volume - 1):+.3f} %, "
+                 f"area {100 * (r.area / mesh.area - 1):+.3f} %")
+    return r
+
+
 # ------------------------------------------------------------ normalising
 
 
@@ -368,13 +380,9 @@ def normalising_transform(planes: list[Plane] | tuple[Plane, ...],
 
 
 def transform_point(T: np.ndarray, p) -> np.ndarray:
-    return (np.asarray(T) @ np.r_[np.asarray(p, float), 1.0])[:3]
-
-
-def transform_point_array(T: np.ndarray, p) -> np.ndarray:
-    """(n, 3) points through the 4x4 affine map ``T``."""
-    p = np.atleast_2d(np.asarray(p, float))
-    return p @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+    """A point (3,) or points (n, 3) through the 4x4 affine map ``T``."""
+    T = np.asarray(T, float)
+    return np.asarray(p, float) @ T[:3, :3].T + T[:3, 3]
 
 
 # ------------------------------------------------------------------ cutting
@@ -694,21 +702,7 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
         cap = capillary if isinstance(capillary, trimesh.Trimesh) else load_surface(capillary, "capillary", repair)
         d.append(f"villus {len(vil.faces)} triangles, capillary {len(cap.faces)}")
     if remesh:
-        done = []
-        for what in ("villus", "capillary"):
-            m = vil if what == "villus" else cap
-            edge = auto_remesh_edge(m, wall_size) if remesh == "auto" else float(remesh)
-            if edge is None:
-                continue
-            with steps(f"{what}: Taubin smoothing and isotropic remeshing to {edge:g} um (pymeshlab)") as d:
-                r = check_surface(remesh_surface(m, edge), f"the remeshed {what} surface")
-                d.append(f"{len(m.faces)} -> {len(r.faces)} triangles, volume {100 * (r.volume / m.volume - 1):+.3f} %, "
-                         f"area {100 * (r.area / m.area - 1):+.3f} %")
-            done.append(what)
-            if what == "villus":
-                vil = r
-            else:
-                cap = r
+        vil, cap = (_remeshed(m, what, remesh, wall_size, steps) for what, m in (("villus", vil), ("capillary", cap)))
     planes = [p if isinstance(p, Plane) else Plane(*p) for p in planes]
     scale = float(max(vil.extents.max(), cap.extents.max()))
     tol = 1e-7 * scale
@@ -757,7 +751,7 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
         probe = ccut.vertices[np.flatnonzero(away)[:1]] if away.any() else ccut.vertices[:1]
         if crossing or not _winding_numbers(vil, probe)[0] > 0.5:
             if crossing:
-                pts = transform_point_array(np.linalg.inv(T), crossing.points)
+                pts = transform_point(np.linalg.inv(T), crossing.points)
                 why = (f"the two surfaces cross ({crossing.count} intersecting triangle pairs, e.g. near "
                        + ", ".join("(" + ", ".join(f"{c:.4g}" for c in q) + ")" for q in pts[:3]) + " um)")
             else:
@@ -801,14 +795,14 @@ def build_surface_model(villus, capillary, planes, inlet=None, angle: float = 40
             raise gm.GeometryError("internal: a loop vertex is not a vertex of its cut surface")
         return base[j]
 
-    for o_index, o in enumerate(openings):
-        _add_cap(pieces, [o.loop], [ids(ctree, cid, o.loop)], z_planes[o.plane], _OPENING, o_index, tol)
-    cap_index = 0
-    for i, k, hole_ids in regions:
-        loops = [vloops[i][k]] + [cloops[i][c] for c in hole_ids]
-        lids = [ids(vtree, vid, vloops[i][k])] + [ids(ctree, cid, cloops[i][c]) for c in hole_ids]
-        _add_cap(pieces, loops, lids, z_planes[i], _CUT, cap_index, tol)
-        cap_index += 1
+    with steps("cap the openings and the cut tissue (Gmsh plane surfaces)") as d:
+        for o_index, o in enumerate(openings):
+            _add_cap(pieces, [o.loop], [ids(ctree, cid, o.loop)], z_planes[o.plane], _OPENING, o_index, tol)
+        for cap_index, (i, k, hole_ids) in enumerate(regions):
+            loops = [vloops[i][k]] + [cloops[i][c] for c in hole_ids]
+            lids = [ids(vtree, vid, vloops[i][k])] + [ids(ctree, cid, cloops[i][c]) for c in hole_ids]
+            _add_cap(pieces, loops, lids, z_planes[i], _CUT, cap_index, tol)
+        d.append(f"{len(openings)} openings, {len(regions)} tissue region(s)")
 
     # the capped lumen (for the branching-angle rule; orientation is irrelevant to voxelising)
     allnodes = np.vstack(pieces.nodes)
