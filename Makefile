@@ -3,12 +3,13 @@
 #   make test      serial tests, then the MPI tests under the venv's `mpirun -n 2`
 #   make demo      `mpirun -n 2 capillary run examples/demo.toml` (branched villus), prints the summary
 #   make demo-image  the same from a segmented image stack (examples/demo-image.toml)
+#   make demo-study  a 12-villus study (examples/study-synthetic.toml), 2 members at a time, and its report
 VENV    ?= .venv
 PY      := $(VENV)/bin/python
 MPIRUN  := $(VENV)/bin/mpirun
 PYTEST  := $(PY) -m pytest -p no:cacheprovider
 
-.PHONY: install test test-serial test-mpi clean demo demo-image
+.PHONY: install test test-serial test-mpi clean demo demo-image demo-study
 
 install:
 	@bash scripts/install.sh
@@ -33,6 +34,11 @@ demo: install
 # demo-image: the same pipeline from a segmented image stack (examples/branched-stack.tif)
 demo-image: install
 	$(MPIRUN) -n 2 $(PY) -m capillary run examples/demo-image.toml
+
+# demo-study: four generators x 3 seeds, one member per rank at a time, then the report (docs/study.md)
+demo-study: install
+	$(MPIRUN) -n 2 $(PY) -m capillary study run examples/study-synthetic.toml --ranks-per-member 1
+	$(PY) -m capillary study report examples/study-synthetic.toml
 
 clean:
 	rm -rf results .pytest_cache

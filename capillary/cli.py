@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "capillary.commands.dilation",
     "capillary.commands.run",
     "capillary.commands.postprocess",
+    "capillary.commands.study",
 )
 
 #: exit code for user errors (bad input, non-convergence)
@@ -55,7 +56,8 @@ def user_errors() -> tuple[type[BaseException], ...]:
 
     errs: list[type[BaseException]] = [ConfigError, GeometryError, FileNotFoundError]
     for mod, name in (("capillary.mesh", "MeshError"), ("capillary.solvers", "SolverError"),
-                      ("capillary.pipeline", "PipelineError"), ("capillary.report", "SummaryError")):
+                      ("capillary.pipeline", "PipelineError"), ("capillary.report", "SummaryError"),
+                      ("capillary.study.report", "StudyReportError")):
         try:
             errs.append(getattr(importlib.import_module(mod), name))
         except ImportError:  # pragma: no cover - stack not installed

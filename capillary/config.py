@@ -162,6 +162,8 @@ class GeometryConfig:
     branched: villi.BranchedParams = _f(villi.BranchedParams(), "shape of the 'branched' villus (Images 1, 3)")
     surfaces: SurfacesConfig = _f(SurfacesConfig(), "user surfaces (kind = 'surfaces')")
     image: ImageConfig = _f(ImageConfig(), "a segmented image stack (kind = 'image')")
+    scale: float = _f(1.0, "uniform expansion k of all lengths, applied to the mesh (a similar mesh: the "
+                      "sensitivity of section 3.3, Q x k^3)", check="positive")
 
     def generator_params(self) -> villi.GeneratorParams:
         """The parameters of the chosen generator (``kind`` must be a generator)."""
@@ -274,6 +276,8 @@ class SweepSettings:
 class OutputSettings:
     directory: str = _f("results/run", "run directory (checkpoints, VTX fields, summary.json)")
     vtx: bool = _f(True, "write VTX (.bp) fields for ParaView")
+    figures: bool = _f(True, "draw the run's pictures in postprocess/figures/ (N against dP, wall shear stress, "
+                       "O2 flux density, concentration sections; docs/figures.md)")
 
 
 @dataclass(frozen=True)

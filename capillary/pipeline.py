@@ -579,9 +579,19 @@ def _attempt(st: Stage, ctx: StageContext, dest: Path, record: dict, w, root, t0
         raise
     wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     outputs = root(lambda: _commit_dir(tmp, dest))
-    record.update({"status": "complete", "finished": _now(), "wall_time": wall, "outputs": outputs, "result": result})
+    record.update({"status": "complete", "finished": _now(), "wall_time": wall, "peak_rss_mb": peak_rss_mb(comm),
+                   "outputs": outputs, "result": result})
     root(w.save)  # the marker, last
     return wall
+
+
+def peak_rss_mb(comm: MPI.Comm) -> list[float]:
+    """Peak resident memory of each rank's process so far (MB; collective):
+    recorded at the end of every stage, so a stage's figure is the peak up
+    to its end (the largest of a run is the last stage's)."""
+    import resource
+
+    return comm.allgather(round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1))
 
 
 def _call_stage(st: Stage, ctx: StageContext, comm: MPI.Comm) -> dict:
@@ -737,7 +747,8 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
                 _log.info("  %s %s: %.2f s", st.name, pid, wall)
             computed_points[st.name] = done
             entry.update({"status": "complete", "finished": _now(),
-                          "wall_time": comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)})
+                          "wall_time": comm.allreduce(time.perf_counter() - t0, op=MPI.MAX),
+                          "peak_rss_mb": peak_rss_mb(comm)})
             root(w.save)
         else:
             root(w.save)

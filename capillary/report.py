@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 class SummaryError(ValueError):
@@ -44,6 +44,9 @@ SUMMARY_FIELDS: tuple[Field, ...] = (
     Field("run.postprocess_ranks", "int", "", "MPI ranks of the post-processing"),
     Field("run.created", "str", "", "run directory created (UTC, ISO 8601)"),
     Field("run.capillary", "str", "", "capillary version"),
+    Field("physics.mu", "number", "Pa s", "Blood viscosity mu (Table 2)"),
+    Field("physics.D", "number", "um^2/s", "O2 diffusivity D (Table 2)"),
+    Field("physics.B", "number", "1", "Haemoglobin binding factor B (Table 2)"),
     Field("geometry.villous_volume", "number", "um^3", "Villous volume"),
     Field("geometry.villous_surface_area", "number", "um^2", "Villous surface area"),
     Field("geometry.capillary_volume", "number", "um^3", "Capillary volume"),
@@ -98,6 +101,8 @@ SWEEP_FIELDS: tuple[Field, ...] = (
     Field("inlet_inflow_flow", "number", "ug/s", "N_flow problem: inflow INLET"),
     Field("balance_error", "number", "1", "balance error (N)"),
     Field("balance_error_flow", "number", "1", "balance error (N_flow)"),
+    Field("enhancement", "number", "1", "lumen-averaged advection enhancement dq/dc (Eq 4; Fig 3D)",
+          nullable=True),
 )
 
 #: the sweep columns of the printed table

@@ -15,7 +15,9 @@ committed atomically) directory::
     transport/dP_<v>/    c.bp  c_full (P2: N) and c_flow (DG2, lumen cells:
                                N_flow) on the mesh of flow/velocity.bp, no mesh
                          vtx/c_full.bp, vtx/c_flow.bp
-    postprocess/ summary.json (docs/summary-schema.md)
+    postprocess/ summary.json (docs/summary-schema.md), figures/*.png
+                 (capillary.figures: N against dP, wall shear stress, O2
+                 flux density, c on three sections; output.figures)
 
 Every checkpoint but the sweep points' ``c.bp`` holds its own mesh
 (adios4dolfinx: one mesh per file, the mesh before the functions), so it is
@@ -337,7 +339,8 @@ def read_mesh_checkpoint(path: Path, comm: MPI.Comm = MPI.COMM_WORLD):
 
 
 def mesh_stage(ctx: StageContext) -> dict:
-    """Distribute the mesh (:func:`capillary.mesh.load_msh`), check its tags
+    """Distribute the mesh (:func:`capillary.mesh.load_msh`), expand it by
+    ``geometry.scale``, check its tags
     (:func:`mesh_measures`), measure it (:func:`capillary.geometry.morphometry.measure`:
     capillary length, longest path, radius, villous distance) and write
     ``mesh/mesh.bp``, ``mesh/mesh.json`` and ``mesh/morphometry.json``."""
@@ -345,6 +348,11 @@ def mesh_stage(ctx: StageContext) -> dict:
     from capillary.mesh import MeshError, load_msh
 
     vm = load_msh(ctx.input("geometry") / VILLUS_MSH, ctx.comm)
+    k = ctx.config.geometry.scale
+    if k != 1.0:
+        # uniform expansion of all lengths (geometry.scale): a similar mesh, so
+        # that a sensitivity study sees the expansion and not a new meshing
+        vm.mesh.geometry.x[:] *= k
     res = mesh_measures(vm)
     try:
         md = _jsonable(morphometry.measure(vm).to_dict())
@@ -610,6 +618,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
                 "villus_inflow": rf.inflow.get("VILLUS", 0.0), "inlet_inflow": rf.inflow.get("INLET", 0.0),
                 "wall_inflow_flow": rl.inflow.get("WALL", 0.0), "inlet_inflow_flow": rl.inflow.get("INLET", 0.0),
                 "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error,
+                "enhancement": rf.enhancement,
             })
     finally:
         for prob in (pf, pl):
@@ -622,6 +631,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
         "run": {"config_sha256": m["config_sha256"], "run_ranks": int(m["stages"]["transport"].get("ranks", 0)),
                 "postprocess_ranks": comm.size, "created": m.get("created", ""),
                 "capillary": capillary.__version__},
+        "physics": {"mu": phys.mu, "D": phys.D, "B": phys.B},
         "geometry": {
             "villous_volume": V_vil, "villous_surface_area": A_vil, "capillary_volume": V_lum,
             "capillary_surface_area": A_wall, "capillary_volume_fraction": V_lum / V_vil,
@@ -643,7 +653,13 @@ def postprocess_stage(ctx: StageContext) -> dict:
     summary = json.loads(json.dumps(_jsonable(summary)))
     if comm.rank == 0:
         write_summary(ctx.out / SUMMARY, summary)
-    return {"R": R, "N_max": N_max, "points": len(rows)}
+    res = {"R": R, "N_max": N_max, "points": len(rows)}
+    if cfg.output.figures:
+        from capillary.figures import write_run_figures
+
+        figs = write_run_figures(ctx.run_dir, comm, out=ctx.out / "figures", summary=summary)
+        res["figures"] = {k: str(v) for k, v in figs.items()}
+    return res
 
 
 def default_stages() -> list[Stage]:
@@ -656,7 +672,8 @@ def default_stages() -> list[Stage]:
         Stage("transport", transport_stage, depends=("physics", "transport", "output.vtx"),
               inputs=lambda config: {"point_format": POINT_FORMAT},
               points=transport_points, help="O2 c: N_max, and for each dP N, N_flow"),
-        Stage("postprocess", postprocess_stage, help="summary.json from the checkpoints"),
+        Stage("postprocess", postprocess_stage, depends=("output.figures",),
+              help="summary.json and the run's pictures from the checkpoints"),
     ]
 
 

@@ -19,11 +19,14 @@
 
 set -euo pipefail
 
-# Software: either an environment module, or the official DOLFINx container
-# (the same stack: DOLFINx 0.11, PETSc, ADIOS2 with MPI), or this project's
-# venv (make install).  Uncomment the line that fits the cluster:
-#   module load dolfinx/0.11.0
-#   CAPILLARY_CONTAINER=ghcr.io/fenics/dolfinx/dolfinx:v0.11.0   (with apptainer)
+# Software: this project's Apptainer image (README: `apptainer build
+# capillary.sif docker-daemon://capillary:latest`, the Docker image of the
+# Dockerfile: DOLFINx 0.11, ADIOS2 with MPI, adios4dolfinx and every other
+# dependency), or an environment module with the same stack, or this
+# project's venv (make install, the default).  Set one of:
+#   CAPILLARY_IMAGE=/path/to/capillary.sif      (run with apptainer)
+#   CAPILLARY_MODULE=dolfinx/0.11.0             (module load, then the venv)
+#   CAPILLARY_VENV=/path/to/.venv               (default: ./.venv)
 if command -v module >/dev/null 2>&1 && [ -n "${CAPILLARY_MODULE:-}" ]; then
     module load "${CAPILLARY_MODULE}"
 fi
@@ -33,9 +36,9 @@ CONFIG="${1:-examples/demo.toml}"
 shift || true
 VENV="${CAPILLARY_VENV:-$PWD/.venv}"
 
-if [ -n "${CAPILLARY_CONTAINER:-}" ]; then
-    # the project directory is bind-mounted; capillary runs from it
-    RUN=(apptainer exec --bind "$PWD" "docker://${CAPILLARY_CONTAINER}" env PYTHONPATH="$PWD" python3 -m capillary)
+if [ -n "${CAPILLARY_IMAGE:-}" ]; then
+    # the image holds capillary itself; the submit directory is bind-mounted for the inputs and results
+    RUN=(apptainer exec --bind "$PWD" "${CAPILLARY_IMAGE}" capillary)
 else
     RUN=("$VENV/bin/python" -m capillary)
 fi

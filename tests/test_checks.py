@@ -7,8 +7,11 @@ points at the defect.  The old check (pymeshfix, exact predicates) is run
 alongside and its counts printed, not asserted (run with -s to see them).  Plain serial numpy tests:
 they pass on any number of MPI ranks (every rank runs the same thing).
 
-Numeric tolerances below are set from measured values (the measurement is
-in the comment next to each, the bound is at most ~3x it).
+Every numeric tolerance is declared with ``evidence.bound`` next to the
+figure measured (the worst over the frames the test covers); the figures are
+in the table of docs/surfaces.md.  These are plain numpy computations on
+fixed inputs: the figures depend on the machine only through float64
+rounding.
 """
 
 import numpy as np
@@ -19,8 +22,18 @@ from scipy.spatial.transform import Rotation
 from skimage.measure import marching_cubes
 
 from capillary.geometry import checks
+from evidence import bound
 
 N_COPIES = 10
+
+#: deepest pair of a valid surface at tol = 0 (float64 noise on centred coordinates): measured 7.1e-15 um
+#: on the isosurface and on its float32 STL copy (round-off level)
+VALID_DEPTH = bound("checks.valid.depth", 1e-12, measured=7.11e-15)
+#: half a float32 step of the coordinates moves a vertex by <= sqrt(3)/2 ulp32 = 5.3e-5 um at 512..1024 um
+#: (the copies of rigid_copies): the MTD (2-Lipschitz) moves by <= 1.06e-4 um, a midpoint by <= 5.3e-5 um
+SPHERES_DEPTH = bound("checks.spheres.depth_frame", 1.06e-4, measured=6.21e-5)
+SPHERES_POINT = bound("checks.spheres.point_frame", 3e-4, measured=1.13e-4)
+FOLD_POINT = bound("checks.fold.point", 5.3e-5, measured=1.98e-5)
 
 
 # ------------------------------------------------------------------ helpers
@@ -138,9 +151,9 @@ def test_isosurface_valid_in_every_frame(isosurface, tmp_path):
     d0 = checks.self_intersections(v, f)
     old = [old_pymeshfix_count(v, f)]
     assert d0.count == 0, d0.describe()
-    # margin: even at 1/100 of the default tolerance nothing is found (measured:
-    # the deepest pair of any copy is ~1e-14 um, float64 noise)
-    assert checks.self_intersections(v, f, tol=d0.tolerance / 100).count == 0
+    # margin: at tol = 0 the pairs that touch (shared vertices and edges) measure float64 noise only,
+    # far below the default tolerance (1.2e-4 here, 0.0039 for the copies)
+    assert checks.self_intersections(v, f, tol=0.0).depths.max() < VALID_DEPTH
     new = [d0.count]
     tols, old64 = [], []
     for k, (R, t) in enumerate(rigid_copies()):
@@ -153,6 +166,7 @@ def test_isosurface_valid_in_every_frame(isosurface, tmp_path):
             # the unmerged triangle soup gives the same verdict (no connectivity is used)
             soup = trimesh.load(path, process=False)
             assert checks.self_intersections(soup.vertices, soup.faces).count == 0
+            assert checks.self_intersections(w, g, tol=0.0).depths.max() < VALID_DEPTH
         else:
             w, g = moved(v, R, t), f
         d = checks.self_intersections(w, g)
@@ -166,7 +180,7 @@ def test_isosurface_valid_in_every_frame(isosurface, tmp_path):
         assert checks.self_intersections(w64, f).count == 0
         old64.append(old_pymeshfix_count(w64, f))
     # all copies are in one float32 binade: one tolerance, 64 float32 steps at 512..1024 um
-    assert len(set(tols)) == 1 and tols[0] == pytest.approx(64 * 2.0 ** -14)
+    assert len(set(tols)) == 1 and tols[0] == 64 * 2.0 ** -14
     print(f"\nisosurface, {len(f)} triangles, self-intersecting triangles by the old pymeshfix check: "
           f"original then {N_COPIES} rigid float32 copies {old}, the same motions in float64 {old64}; "
           f"intersecting pairs by the new check: {new} (and 0 for the float64 copies)")
@@ -181,12 +195,15 @@ def test_isosurface_with_a_folded_fan_refused_in_every_frame(isosurface):
     w[k] += 1.5 * side / np.linalg.norm(side)  # ~3 edges sideways: its fan folds over its neighbours
     d0 = checks.self_intersections(w, f)
     assert d0.count > 0                  # measured 41
-    assert np.linalg.norm(d0.points - v[k], axis=1).max() < 2.0  # measured 1.24
+    # every defect point within the folded fan: measured at most 1.24 um from the vertex's old place
+    # (2.1 edges), here and in the 3 copies
+    near = bound("checks.fan.location", 2.0, measured=1.24)
+    assert np.linalg.norm(d0.points - v[k], axis=1).max() < near
     counts = []
     for R, t in list(rigid_copies(seed=29))[:3]:
         d = checks.self_intersections(moved(w, R, t), f)
         assert pair_set(d) == pair_set(checks.self_intersections(w, f, tol=d.tolerance))
-        assert np.linalg.norm(back(d.points, R, t) - v[k], axis=1).max() < 2.0  # measured 1.24
+        assert np.linalg.norm(back(d.points, R, t) - v[k], axis=1).max() < near
         counts.append(d.count)
     # one tolerance (0.0039) for the copies: one count (45: at this larger
     # tolerance 4 more nearly-folded pairs lie on top of each other within it)
@@ -231,7 +248,10 @@ def test_overlapping_spheres_detected_in_every_frame():
     assert d0.count > 0
     # every pair joins one triangle of each sphere, at the intersection circle
     assert np.all((d0.pairs[:, 0] < len(f)) & (d0.pairs[:, 1] >= len(f)))
-    assert circle_distance(d0.points).max() < 0.15  # measured 0.053 (1.5 um edges)
+    # the points lie on both faceted spheres (1.5 um edges): off the exact circle by measured 0.0526 um
+    # here, 0.0527 in the copies
+    on_circle = bound("checks.spheres.circle", 0.15, measured=0.0527)
+    assert circle_distance(d0.points).max() < on_circle
     assert "intersecting triangle pairs" in d0.describe() and "near (" in d0.describe()
     counts = []
     for R, t in rigid_copies(seed=3):
@@ -240,15 +260,16 @@ def test_overlapping_spheres_detected_in_every_frame():
         # the same tolerance on the original gives exactly the same pairs
         ref = checks.self_intersections(V, F, tol=d.tolerance)
         assert pair_set(d) == pair_set(ref)
-        assert np.abs(d.depths - ref.depths).max() < 2e-4       # measured 6.2e-5 (float32 at ~1e3 um)
-        assert np.abs(back(d.points, R, t) - ref.points).max() < 3e-4  # measured 1.1e-4
-        assert circle_distance(back(d.points, R, t)).max() < 0.15  # measured 0.053
+        assert np.abs(d.depths - ref.depths).max() < SPHERES_DEPTH
+        assert np.abs(back(d.points, R, t) - ref.points).max() < SPHERES_POINT
+        assert circle_distance(back(d.points, R, t)).max() < on_circle
         counts.append(d.count)
     # one tolerance for all copies (one float32 binade): one count; the
     # shallowest pair is far deeper than the tolerance, so the original at its
     # own (smaller) default tolerance finds the same number
     assert len(set(counts)) == 1 and counts[0] == d0.count, (counts, d0.count)
-    assert d0.depths.min() > 3 * ref.tolerance  # measured 0.0142 vs 0.0039
+    # the shallowest pair (0.0142 um) over the copies' tolerance (0.0039 um): measured 3.62
+    assert d0.depths.min() / ref.tolerance > bound("checks.spheres.depth_margin", 3.0, measured=3.62, kind="floor")
 
 
 def test_vertex_pushed_through_detected_in_every_frame():
@@ -261,11 +282,13 @@ def test_vertex_pushed_through_detected_in_every_frame():
     # every pair has a triangle of the pushed vertex's fan, near the south pole
     fan = set(np.flatnonzero(np.any(f == k, axis=1)).tolist())
     assert all(a in fan or b in fan for a, b in d0.pairs.tolist())
-    assert np.linalg.norm(d0.points - [0, 0, -10], axis=1).max() < 0.2  # measured 0.064
+    # measured 0.0645 um from the south pole, here and in the copies
+    at_pole = bound("checks.pushed.location", 0.15, measured=0.0645)
+    assert np.linalg.norm(d0.points - [0, 0, -10], axis=1).max() < at_pole
     for R, t in rigid_copies(seed=5):
         d = checks.self_intersections(moved(v, R, t), f)
         assert pair_set(d) == pair_set(d0), (d.describe(), d0.describe())
-        assert np.linalg.norm(back(d.points, R, t) - [0, 0, -10], axis=1).max() < 0.2  # measured 0.064
+        assert np.linalg.norm(back(d.points, R, t) - [0, 0, -10], axis=1).max() < at_pole
 
 
 def test_folded_pair_sharing_an_edge():
@@ -279,7 +302,7 @@ def test_folded_pair_sharing_an_edge():
         assert d.count == 1 and d.triangles.tolist() == [0, 1]
         # a flat pair is located at the midpoint of the two centroids (0.4833, 0.3, 0)
         expected = 0.5 * (folded[[0, 1, 2]].mean(axis=0) + folded[[1, 0, 3]].mean(axis=0))
-        assert np.linalg.norm(back(d.points, R, t) - expected, axis=1).max() < 6e-5  # measured 2.0e-5
+        assert np.linalg.norm(back(d.points, R, t) - expected, axis=1).max() < FOLD_POINT
         assert checks.self_intersections(moved(flat, R, t), f).count == 0
         assert checks.self_intersections(moved(crease, R, t), f).count == 0
     # a duplicated face overlaps completely
@@ -321,10 +344,20 @@ def test_crossing_surfaces_detected_in_every_frame(tubes):
     # the tube and across the inner tube's caps
     x_in, y_in = 6 + 3 * 0.614262, 2 * np.sqrt(1 - 0.614262 ** 2)
 
+    # the points lie on the outer 160-gon: 8 cos(pi / 160) <= r <= 8 exactly (a band of the sagitta,
+    # 1.54e-3 um), up to the float32 rounding of the copies (measured 2.32e-5 outside it, at most
+    # sqrt(3)/2 ulp32 = 5.3e-5 um); they reach the ends of the band of the circle and ellipse to within
+    # measured 3.75e-4 um in x (the 160-gons' corners; 3.19e-4 unmoved) and 9.43e-5 um in y
+    sagitta = 8.0 * (1 - np.cos(np.pi / 160))
+    on_wall = bound("checks.crossing.on_wall", 5.3e-5, measured=2.32e-5)
+    x_end = bound("checks.crossing.x_end", 1e-3, measured=3.75e-4)
+    y_end = bound("checks.crossing.y_end", 2.5e-4, measured=9.43e-5)
+
     def at_crossing(p):
-        assert np.abs(np.hypot(p[:, 0], p[:, 1]) - 8.0).max() < 5e-3  # measured 1.6e-3 (160-gon vs circle)
-        assert p[:, 0].min() > x_in - 1e-3          # measured 3.7e-4 below
-        assert np.abs(p[:, 1]).max() < y_in + 2e-4  # measured 6e-5 below
+        inside = 8.0 - np.hypot(p[:, 0], p[:, 1])
+        assert inside.min() > -on_wall and inside.max() < sagitta + on_wall, (inside.min(), inside.max())
+        assert abs(p[:, 0].min() - x_in) < x_end
+        assert abs(np.abs(p[:, 1]).max() - y_in) < y_end
 
     at_crossing(c0.points)
     assert len(c0.triangles) > 0 and len(c0.triangles_b) > 0
@@ -365,15 +398,15 @@ def test_tolerance_default_and_validation():
     v1, _, f = two_spheres()
     tol = checks.default_tolerance((v1, f))
     lengths = np.linalg.norm(v1[f] - v1[f][:, [1, 2, 0]], axis=2)
-    assert tol == pytest.approx(max(1e-4 * np.median(lengths), 64 * checks.ulp32(np.abs(v1).max())))
+    assert tol == max(1e-4 * np.median(lengths), 64 * checks.ulp32(np.abs(v1).max()))  # the documented rule
     assert checks.self_intersections(v1, f).tolerance == tol
     assert checks.ulp32(1000.0) == 2.0 ** -14
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"vertices must be an \(n, 3\) array, got shape \(\d+, 2\)"):
         checks.self_intersections(v1[:, :2], f)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"face indices out of range \[0, \d+\)"):
         checks.self_intersections(v1, f + len(v1))
-    with pytest.raises(ValueError):
-        checks.self_intersections(v1, f, tol=-1.0)
+    with pytest.raises(ValueError, match=r"tol must be a finite length >= 0, got -1\.0"):
+        checks.self_intersections(v1, f, tol=-1.0)  # not a tolerance: an invalid input
     empty = checks.self_intersections(v1, np.zeros((0, 3), int))
     assert empty.count == 0 and "no intersecting" in empty.describe()
 
@@ -391,4 +424,6 @@ def test_repair_closes_a_hole():
     assert report["changed"]
     m = trimesh.Trimesh(v2, f2, process=False)
     assert m.is_watertight
-    assert abs(m.volume - s.volume) / s.volume < 1e-4  # measured 3.5e-5 (the refilled cap is flatter)
+    # the refilled cap is flatter than the sphere's: one-sided, measured 3.48e-5 less volume
+    lost = 1 - m.volume / s.volume
+    assert 0 < lost < bound("checks.repair.volume", 1e-4, measured=3.48e-5), lost

@@ -23,7 +23,7 @@ def run(*args, mpi=0, **kw):
 
 
 def test_version(capsys):
-    with pytest.raises(SystemExit) as e:
+    with pytest.raises(SystemExit, match="^0$") as e:
         main(["--version"])
     assert e.value.code == 0
     assert capsys.readouterr().out.strip() == f"capillary {capillary.__version__}"

@@ -1,20 +1,31 @@
+import dataclasses
 import math
+import re
 
 import pytest
+from evidence import bound
 
 from capillary.config import ConfigError, RunConfig, example_toml, load_config, parse_config
 from capillary.params import PhysicalParams, mol_per_m3_to_ug_per_um3
+
+#: unit conversions and log spacing against their exact values: round-off (measured 2.2e-16)
+ROUNDOFF = bound("config.roundoff", 1e-12, measured=2.2e-16)
+
+
+def rel(x, ref):
+    """|x / ref - 1| (pytest.approx would add an absolute 1e-12, as large as c_mat in ug/um^3)."""
+    return abs(x / ref - 1)
 
 
 def test_defaults_are_table_2():
     p = RunConfig().physics
     assert (p.D, p.c_mat, p.mu, p.B) == (1.7e3, 0.07, 1e-3, 141.0)
     # 0.07 mol/m^3 * 32 g/mol = 2.24 g/m^3 = 2.24e-12 ug/um^3 (verification.md)
-    assert p.c_mat_ug_um3 == pytest.approx(2.24e-12, rel=1e-12)
+    assert rel(p.c_mat_ug_um3, 2.24e-12) <= ROUNDOFF
 
 
 def test_unit_conversion():
-    assert mol_per_m3_to_ug_per_um3(1.0) == pytest.approx(32e-12, rel=1e-14)
+    assert rel(mol_per_m3_to_ug_per_um3(1.0), 32e-12) <= ROUNDOFF
 
 
 def test_example_parses_and_is_complete():
@@ -27,7 +38,7 @@ def test_example_parses_and_is_complete():
 
 def test_config_is_frozen():
     cfg = RunConfig()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError, match="cannot assign to field 'D'"):
         cfg.physics.D = 1.0  # type: ignore[misc]
 
 
@@ -51,11 +62,8 @@ def test_config_is_frozen():
     ],
 )
 def test_rejected_with_key_named(text, key, allowed):
-    with pytest.raises(ConfigError) as err:
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)}(?s:.*){re.escape(allowed)}"):
         parse_config(text)
-    msg = str(err.value)
-    assert msg.startswith(key), msg
-    assert allowed in msg, msg
 
 
 def test_load_config_file_errors(tmp_path):
@@ -75,13 +83,13 @@ def test_load_config_file_errors(tmp_path):
 def test_sweep_is_log_spaced():
     s = RunConfig().sweep
     p = s.pressures()
-    assert len(p) == s.n_points and p[0] == pytest.approx(0.5) and p[-1] == pytest.approx(20.0)
+    assert len(p) == s.n_points and rel(p[0], 0.5) <= ROUNDOFF and rel(p[-1], 20.0) <= ROUNDOFF
     ratios = [b / a for a, b in zip(p, p[1:])]
-    assert max(ratios) == pytest.approx(min(ratios), rel=1e-12)
+    assert rel(max(ratios), min(ratios)) <= ROUNDOFF
 
 
 def test_physical_params_direct_validation():
-    with pytest.raises(ValueError, match="physics.D"):
+    with pytest.raises(ValueError, match=r"^physics\.D must be a finite number > 0, got -1\.0$"):
         PhysicalParams(D=-1.0)
-    assert PhysicalParams().peclet_eff(u0=100.0, R0=5.0) == pytest.approx(141 * 100 * 5 / 1700)
+    assert rel(PhysicalParams().peclet_eff(u0=100.0, R0=5.0), 141 * 100 * 5 / 1700) <= ROUNDOFF
     assert math.isfinite(PhysicalParams().c_mat_ug_um3)

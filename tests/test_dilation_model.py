@@ -1,4 +1,4 @@
-"""Axisymmetric model (Eq 8): Poiseuille, Graetz, mesh map, O2 balance."""
+"""Axisymmetric model (Eq 8): Poiseuille, Graetz, mesh map, O2 balance and linearity."""
 
 import math
 
@@ -8,12 +8,41 @@ from mpi4py import MPI  # noqa: F401  (before dolfinx)
 
 from capillary.dilation.model import AxisymmetricModel, MeshResolution
 from capillary.dilation.shape import RADIUS_DEFINITIONS, ShapeFamily, radius
-from capillary.scaling import graetz_n_flow, graetz_nusselt_mean as mean_nusselt, graetz_theta_m as theta_m
+from capillary.scaling import graetz_n_flow
 from capillary.params import PhysicalParams
+from evidence import bound
 
 RAV = RADIUS_DEFINITIONS["rav"]
 RMIN = RADIUS_DEFINITIONS["rmin"]
 COARSE = MeshResolution(nr=6, hz_d=1.6, hz_edge=0.3, hz_u=6.0)
+
+# Measured figures (docs/dilation.md, "Measured figures (tests)"); default mesh unless "coarse".
+# Straight tube, R_av: Q against pi R0^2 u_c / 2 and dP/Q against Eq (11), relative
+POISEUILLE_Q = bound("dilation.poiseuille.Q.rav", 1e-12, measured=2.44e-15)
+# u_z against u_c (1 - r^2/R0^2) and u_r against 0 at every velocity dof (relative to u_c),
+# p against dP (1 - z/L) at every pressure dof (relative to dP)
+POISEUILLE_FIELDS = bound("dilation.poiseuille.fields.rav", 1e-12, measured=1.67e-14)
+# N / N_Graetz - 1: the model keeps axial diffusion, which the Graetz series drops; the excess
+# (+0.75 % R_av, +0.71 % at twice the resolution) must stay between the floor and the 1 % claim
+GRAETZ_RAV = bound("dilation.graetz.excess.rav", 1e-2, measured=7.45e-3)
+GRAETZ_RAV_FLOOR = bound("dilation.graetz.excess_floor.rav", 5e-3, measured=7.45e-3, kind="floor")
+GRAETZ_RMIN = bound("dilation.graetz.excess.rmin_coarse", 1e-2, measured=7.05e-3)
+GRAETZ_RMIN_FLOOR = bound("dilation.graetz.excess_floor.rmin_coarse", 5e-3, measured=7.05e-3, kind="floor")
+INLET_LOSS = bound("dilation.inlet_loss.straight.rav", 1e-12, measured=3.7e-21)  # |N_inlet| / N
+BALANCE_STRAIGHT = bound("dilation.balance.straight.rav", 1e-12, measured=3.4e-15)
+BALANCE_DILATED = bound("dilation.balance.dilated.rav", 1e-5, measured=4.58e-6)  # eq8 and s3, p = (1, 0)
+BALANCE_MIRROR = bound("dilation.balance.mirror.coarse", 4e-4, measured=1.67e-4)
+BALANCE_ROBIN = bound("dilation.balance.s3_robin.coarse", 1.5e-4, measured=6.52e-5)  # worst of d = 0..51
+WALL_ON_R = bound("dilation.map.wall.rav", 1e-12, measured=0.0)  # |r - R(z)| of the wall vertices, um
+VOLUME_FRUSTUMS = bound("dilation.map.volume_frustums.rav", 1e-12, measured=1.78e-15)
+CHORD_VOLUME = bound("dilation.map.chord_volume.rav", 1e-3, measured=3.80e-4)  # 1 - vol / pi int R^2 dz
+SAME_FLOW_S3 = bound("dilation.s3.same_flow.rav", 1e-12, measured=0.0)  # Q(s3) / Q(eq8) - 1
+# N and c of a solve with the boundary values themselves against the superposition of c_hat
+SUPERPOSITION = bound("dilation.o2.superposition", 1e-12, measured=1.51e-14)
+MIRROR_Q = bound("dilation.mirror.Q.coarse", 2e-5, measured=6.99e-6)  # the mesh is not mirror-symmetric
+ROBIN_LIMIT = bound("dilation.s3.robin_limit.coarse", 5e-4, measured=2.06e-4)  # N(d = 1e-6) / N(d = 0) - 1
+MMS_L2 = bound("dilation.mms.L2_n8", 5e-5, measured=2.02e-5)
+MMS_RATE = bound("dilation.mms.rate", 2.7, measured=3.06, kind="floor")
 
 
 @pytest.fixture(scope="module")
@@ -21,27 +50,23 @@ def model():
     return AxisymmetricModel(RAV, ShapeFamily(2, True))
 
 
-def test_graetz_series_reference_table():
-    # verification.md section 2 (converged series, 5 digits)
-    table = [(0.001, 0.94032, 15.384), (0.005, 0.83622, 8.943), (0.01, 0.75111, 7.155),
-             (0.02, 0.62803, 5.815), (0.05, 0.39530, 4.641), (0.1, 0.18971, 4.156), (0.2, 0.04393, 3.906)]
-    for x, th, nu in table:
-        assert abs(theta_m(x) - th) < 2e-5
-        assert abs(mean_nusselt(x) - nu) < 2e-3
-
-
-def test_dP_gives_centreline_speed(model):
-    ph = PhysicalParams()
-    assert math.isclose(model.dP * RAV.R0**2 / (4 * ph.mu * RAV.L), 300.0, rel_tol=1e-14)
-
-
 def test_straight_tube_poiseuille(model):
-    """Taylor-Hood P2 holds the parabola exactly: Q = pi dP R0^4 / (8 mu L) to round-off."""
+    """Taylor-Hood P2 holds the parabola exactly: with dP = 4 mu L u_c / R0^2 the straight tube
+    carries Q = pi R0^2 u_c / 2 (mean speed u_c / 2), has the resistance of Eq (11),
+    R = 8 mu L / (pi R0^4), and its fields are u_z = u_c (1 - r^2/R0^2), u_r = 0,
+    p = dP (1 - z/L), all to round-off."""
+    ph, uc = PhysicalParams(), model.u_centre
     r = model.solve([0.0, 0.0])
-    Q = math.pi * model.dP * RAV.R0**4 / (8 * 1e-3 * RAV.L)
-    assert abs(r.Q / Q - 1) < 1e-10
+    assert abs(r.Q / (math.pi * RAV.R0**2 * uc / 2) - 1) < POISEUILLE_Q
+    assert abs(r.resistance / (8 * ph.mu * RAV.L / (math.pi * RAV.R0**4)) - 1) < POISEUILLE_Q
     u = model.uh.x.array.reshape(-1, 2)
-    assert abs(np.max(u[:, 1]) / 300.0 - 1) < 1e-10
+    xu = model.V.tabulate_dof_coordinates()
+    assert np.max(np.abs(u[:, 1] - uc * (1 - (xu[:, 0] / RAV.R0) ** 2))) < POISEUILLE_FIELDS * uc
+    assert np.max(np.abs(u[:, 0])) < POISEUILLE_FIELDS * uc
+    P, pmap = model.W.sub(1).collapse()
+    xp = P.tabulate_dof_coordinates()
+    p = model.w.x.array[pmap]
+    assert np.max(np.abs(p - model.dP * (1 - xp[:, 1] / RAV.L))) < POISEUILLE_FIELDS * model.dP
 
 
 def test_straight_tube_graetz_uptake(model):
@@ -51,10 +76,10 @@ def test_straight_tube_graetz_uptake(model):
     assert model.pe_eff()["u0_dP_R0^2/(mu_L)"] > 100
     r = model.solve([0.0, 0.0])
     Ng = graetz_n_flow(ph.D, RAV.lam, ph.B, r.Q, ph.c_mat_ug_um3)
-    assert abs(r.N / Ng - 1) < 0.01
+    assert GRAETZ_RAV_FLOOR < r.N / Ng - 1 < GRAETZ_RAV
     # c = 0 far upstream: the inlet loss is negligible, and the balance is exact for a straight tube
-    assert abs(r.N_inlet) < 1e-8 * r.N
-    assert abs(r.balance) < 1e-10
+    assert abs(r.N_inlet) < INLET_LOSS * r.N
+    assert abs(r.balance) < BALANCE_STRAIGHT
 
 
 def test_mesh_map_preserves_wall_and_axis(model):
@@ -62,9 +87,10 @@ def test_mesh_map_preserves_wall_and_axis(model):
     model.set_shape(p)
     wp = model.wall_points()
     assert len(wp) > 50
-    assert np.allclose(wp[:, 1], radius(wp[:, 0], RAV, model.family, p), rtol=0, atol=1e-12)
+    assert np.max(np.abs(wp[:, 1] - radius(wp[:, 0], RAV, model.family, p))) <= WALL_ON_R
     x = model.mesh.geometry.x
-    assert np.allclose(x[np.isclose(model.rhat, 0.0), 0], 0.0)
+    on_axis = model.rhat == 0.0
+    assert on_axis.any() and np.all(x[on_axis, 0] == 0.0)
     # the mapped mesh's volume 2 pi int r dA equals the exact volume of the revolved polygonal
     # wall (a sum of conical frustums through the wall vertices), and both are within the
     # O(h^2) chord error of pi int R(z)^2 dz
@@ -74,29 +100,46 @@ def test_mesh_map_preserves_wall_and_axis(model):
     vol = fem.assemble_scalar(fem.form(2 * math.pi * X[0] * ufl.dx(domain=model.mesh)))
     zw, rw = wp[np.argsort(wp[:, 0])].T
     frustums = math.pi / 3 * np.sum(np.diff(zw) * (rw[:-1] ** 2 + rw[:-1] * rw[1:] + rw[1:] ** 2))
-    assert abs(vol / frustums - 1) < 1e-12
+    assert abs(vol / frustums - 1) < VOLUME_FRUSTUMS
     z = np.linspace(0, RAV.L, 20001)
     smooth = math.pi * np.trapezoid(radius(z, RAV, model.family, p) ** 2, z)
-    assert 0 < 1 - vol / smooth < 1e-3  # chords lie inside a convex-ish bulge
+    assert 0 < 1 - vol / smooth < CHORD_VOLUME  # chords lie inside a convex-ish bulge
 
 
 def test_dilated_shape_balance_and_variants(model):
     r = model.solve([1.0, 0.0])
     base = model.solve([0.0, 0.0])
     assert r.Q > base.Q                        # a dilation lowers the resistance
-    assert abs(r.balance) < 1e-4               # residual flux in = advective flux out
+    assert abs(r.balance) < BALANCE_DILATED    # residual flux in = advective flux out
     s3 = AxisymmetricModel(RAV, ShapeFamily(2, True), variant="s3")
     r3 = s3.solve([1.0, 0.0])
+    assert abs(r3.balance) < BALANCE_DILATED
     assert r3.N > r.N                          # more wall at c_mat -> more uptake (maximum principle)
-    assert abs(r3.Q / r.Q - 1) < 1e-12         # same flow
+    assert abs(r3.Q / r.Q - 1) < SAME_FLOW_S3  # same flow
     assert r3.N_inlet < 0                      # c = c_mat next to the inlet: a diffusive loss there
 
 
-def test_uptake_scales_with_c_mat():
-    m1 = AxisymmetricModel(RAV, res=MeshResolution(nr=6, hz_d=2.0, hz_edge=0.5, hz_u=6.0))
-    m2 = AxisymmetricModel(RAV, physics=PhysicalParams(c_mat=0.14),
-                           res=MeshResolution(nr=6, hz_d=2.0, hz_edge=0.5, hz_u=6.0))
-    assert math.isclose(m2.solve([0.5]).N, 2 * m1.solve([0.5]).N, rel_tol=1e-12)
+def test_transport_is_linear_in_its_boundary_values():
+    """Eqs (6, 8) are linear in c and a constant solves them (zero flux elsewhere), so with
+    c = a on gamma_in and c = b on gamma_d the solution is a + (b - a) c_hat, and
+    N = B Q a + (b - a) N_hat.  The model solves once for c_hat (a = 0, b = 1) and multiplies
+    its rates by c_mat; here each (a, b), in ug/um^3, is a second real solve with the
+    boundary values set in the model's own Dirichlet conditions, nothing divided out."""
+    import dolfinx.fem as fem
+
+    m = AxisymmetricModel(RAV, res=MeshResolution(nr=6, hz_d=2.0, hz_edge=0.5, hz_u=6.0))
+    r = m.solve([0.5])
+    cm, B = m.phys.c_mat_ug_um3, m.phys.B
+    chat = m.ch.x.array.copy()
+    inlet, wall = m.bcs_c
+    assert float(inlet.g.value) == 0.0 and float(wall.g.value) == 1.0  # c_hat: c/c_mat
+    for a, b in ((0.0, cm), (0.0, 2 * cm), (0.3 * cm, 1.7 * cm), (0.8 * cm, 0.2 * cm)):
+        inlet.g.value[...] = a
+        wall.g.value[...] = b
+        m.solve_transport()
+        N = fem.assemble_scalar(m.N_form)   # the advective outflow of c itself (no c_mat factor)
+        assert abs(N / (B * r.Q * a + (b - a) * r.N / cm) - 1) < SUPERPOSITION
+        assert np.max(np.abs(m.ch.x.array - (a + (b - a) * chat))) < SUPERPOSITION * max(a, b)
 
 
 def test_straight_tube_graetz_rmin():
@@ -105,33 +148,36 @@ def test_straight_tube_graetz_rmin():
     m = AxisymmetricModel(RMIN, res=COARSE)
     r = m.solve([0.0])
     Ng = graetz_n_flow(ph.D, RMIN.lam, ph.B, r.Q, ph.c_mat_ug_um3)
-    assert abs(r.N / Ng - 1) < 0.01
+    assert GRAETZ_RMIN_FLOOR < r.N / Ng - 1 < GRAETZ_RMIN
 
 
 def test_mirror_image_has_same_flow_rate():
     """Stokes reversibility: the mirror image z -> L - z of an asymmetric dilation (antisymmetric
-    mode C3 flipped) has the same resistance."""
+    mode C3 flipped) has the same resistance (to the discretisation error: the mapped mesh
+    is not mirror-symmetric)."""
     m = AxisymmetricModel(RAV, ShapeFamily(4, False), res=COARSE)
     assert m.family.modes == ("C2", "C3", "S3", "C4")
     p = np.array([1.0, 0.3, -0.2, 0.1])
     mirror = p * np.array([1.0, -1.0, 1.0, 1.0])
     r1, r2 = m.solve(p), m.solve(mirror)
-    assert abs(r1.Q / r2.Q - 1) < 1e-4
-    assert abs(r1.balance) < 1e-3 and abs(r2.balance) < 1e-3
+    assert abs(r1.Q / r2.Q - 1) < MIRROR_Q
+    assert abs(r1.balance) < BALANCE_MIRROR and abs(r2.balance) < BALANCE_MIRROR
 
 
 def test_s3_robin_limits():
     """S3 variant: the Robin conductance h = D/(R0 ln(1 + d/R0)) on gamma_u; d -> 0 tends to
-    c = c_mat on the whole wall, and N falls monotonically with d towards the Eq 8 value."""
+    c = c_mat on the whole wall, and N falls monotonically with d towards the Eq 8 value.
+    (At d = 1e-6 the Robin solve differs from the Dirichlet one by the discretisation at the
+    inlet corner, not by d: +2.1e-4 on this mesh, +2.7e-6 on the default, -3.1e-5 at scale 2.)"""
     p = [1.0]
     n = {}
     for d in (0.0, 1e-6, 10.0, 51.0):
         n[d] = AxisymmetricModel(RAV, variant="s3", villous_thickness=d, res=COARSE).solve(p)
     n8 = AxisymmetricModel(RAV, res=COARSE).solve(p)
-    assert abs(n[1e-6].N / n[0.0].N - 1) < 1e-3
+    assert abs(n[1e-6].N / n[0.0].N - 1) < ROBIN_LIMIT
     assert n[0.0].N > n[10.0].N > n[51.0].N > n8.N
-    r = n[51.0]
-    assert r.N_undilated > 0 and abs(r.balance) < 1e-3
+    assert n[51.0].N_undilated > 0
+    assert all(abs(r.balance) < BALANCE_ROBIN for r in n.values())
 
 
 def _mms_error(n):
@@ -186,5 +232,5 @@ def test_axisymmetric_stokes_manufactured_solution():
     """The model's weak form (hoop term, cylindrical divergence, r weight) converges at the
     Taylor-Hood rate h^3 to a flow with u_r != 0; dropping the hoop term would not converge."""
     e1, e2 = _mms_error(4), _mms_error(8)
-    assert e2 < 1e-4
-    assert math.log2(e1 / e2) > 2.7
+    assert e2 < MMS_L2
+    assert math.log2(e1 / e2) > MMS_RATE

@@ -12,8 +12,20 @@ from capillary.dilation.model import AxisymmetricModel, MeshResolution
 from capillary.dilation.shape import RADIUS_DEFINITIONS, Dilation, ShapeFamily
 from capillary.dilation.study import optimum_sensitivity, sensitivity_case
 from capillary.params import PhysicalParams
+from evidence import bound
 
 COARSE = dict(nr=6, hz_d=1.6, hz_edge=0.3, hz_u=6.0)
+
+# Measured figures (docs/dilation.md, "Measured figures (tests)"); the similarity figures are
+# the worst over more cases than the test runs (k = 2, R_min): the solves over k = 0.5, 2, 4
+# and two shapes, the optima over k = 0.5, 2, 4, 8 for R_min and R_av.
+SIMILAR_SOLVE = bound("dilation.similarity.solve", 1e-12, measured=4.65e-14)  # N/(k N) - 1, Q, R_max
+SIMILAR_RATIO = bound("dilation.similarity.optimum_ratio", 1e-12, measured=1.62e-14)
+# the two Brent refinements see the same curve to round-off and stop at the same point
+SIMILAR_RMAX = bound("dilation.similarity.optimum_rmax", 1.5e-8, measured=5.29e-9)
+SIMILAR_PE = bound("dilation.similarity.pe_eff", 1e-12, measured=0.0)
+ELASTICITY = bound("dilation.sensitivity.elasticity", 1e-12, measured=0.0)
+ROW_DP = bound("dilation.sensitivity.dP", 1e-12, measured=0.0)
 
 
 def test_dynamic_similarity_is_exact():
@@ -30,20 +42,20 @@ def test_dynamic_similarity_is_exact():
     m2 = AxisymmetricModel(g2, ShapeFamily(2, True), res=res2, u_centre=300.0 / k)
     p = [0.9, -0.2]
     a, b = m1.solve(p), m2.solve(p)
-    assert abs(b.N / a.N / k - 1) < 1e-10          # N ~ B c u (area): k^-1 k^2
-    assert abs(b.Q / a.Q / k - 1) < 1e-10
-    assert abs(b.R_max / a.R_max / k - 1) < 1e-12
+    assert abs(b.N / a.N / k - 1) < SIMILAR_SOLVE          # N ~ B c u (area): k^-1 k^2
+    assert abs(b.Q / a.Q / k - 1) < SIMILAR_SOLVE
+    assert abs(b.R_max / a.R_max / k - 1) < SIMILAR_SOLVE
     phys = PhysicalParams()
     s1 = optimum_sensitivity(g, phys, "lam", [g.lam], dofs=(1,), n_shapes=6, res=res)
     s2 = optimum_sensitivity(g2, phys, "lam", [g2.lam], dofs=(1,), n_shapes=6, res=res2, u_centre=300.0 / k)
     o1, o2 = s1["rows"][0]["optima"][0], s2["rows"][0]["optima"][0]
     assert o1["interior"] and o2["interior"]
-    assert abs(o2["ratio"] - o1["ratio"]) < 1e-9
-    # Brent stops within xatol = 1e-5 in p = R_max/R0 - 1 (~1.9): 2 xatol / (1 + p) < 1e-5 in R_max
-    assert abs(o2["R_max"] / o1["R_max"] / k - 1) < 1e-5
+    assert abs(o2["ratio"] - o1["ratio"]) < SIMILAR_RATIO
+    # Brent (xatol = 1e-5 in p) follows the same path on both curves, equal to round-off
+    assert abs(o2["R_max"] / o1["R_max"] / k - 1) < SIMILAR_RMAX
     pe1, pe2 = s1["rows"][0]["pe_eff"], s2["rows"][0]["pe_eff"]
     for key in ("u0_centreline", "u0_dP_R0^2/(mu_L)"):
-        assert pe2[key] == pytest.approx(pe1[key], rel=1e-12)
+        assert pe2[key] == pytest.approx(pe1[key], rel=SIMILAR_PE)
 
 
 def test_sensitivity_rows_and_elasticity():
@@ -56,8 +68,9 @@ def test_sensitivity_rows_and_elasticity():
     assert [r["u_centre"] for r in s["rows"]] == [150.0, 300.0]
     assert all(r["geometry"] == g.__dict__ for r in s["rows"])
     r1, r2 = (r["optima"][0]["R_max"] for r in s["rows"])
-    assert s["elasticity"] == {"1": [pytest.approx(np.log(r2 / r1) / np.log(2.0), rel=1e-12)]}
-    assert s["rows"][0]["dP"] == pytest.approx(4 * 1e-3 * g.L * 150.0 / g.R0**2, rel=1e-12)  # Poiseuille
+    assert s["elasticity"] == {"1": [pytest.approx(np.log(r2 / r1) / np.log(2.0), rel=ELASTICITY)]}
+    mu = PhysicalParams().mu
+    assert s["rows"][0]["dP"] == pytest.approx(4 * mu * g.L * 150.0 / g.R0**2, rel=ROW_DP)  # Poiseuille, u_c = 150
     # the row equals the stand-alone 1-DOF sweep of the same inputs
     from capillary.dilation.study import run_sweep
 
@@ -91,7 +104,7 @@ def test_cli_sensitivity_and_own_geometry(tmp_path):
     assert main(["-q", "dilation", "sensitivity", "--definition", "rmin", "--parameter", "lam",
                  "--values", "20,23", "--dofs", "1", *common, "--out", str(out)]) == 0
     sens = json.loads((out / "sensitivity.json").read_text())
-    assert (out / "sensitivity_lam.png").stat().st_size > 1000
+    _assert_figure(out / "sensitivity_lam.png", (494, 1170))  # 9 x 3.8 in at 130 dpi
     assert [r["geometry"]["lam"] for r in sens["rows"]] == [20.0, 23.0]
     sw = tmp_path / "sweep"
     assert main(["-q", "dilation", "sweep", "--definition", "rmin", "--rmax-max", "4", *common,
@@ -105,6 +118,18 @@ def test_cli_sensitivity_and_own_geometry(tmp_path):
     assert mine["geometry"] == {"L": 76.0, "R0": 2.8, "lam": 23.0}
     assert mine["ratio"] == rmin["ratio"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["own", "sens", "sweep"]
+
+
+def _assert_figure(path, shape):
+    """The PNG opens, has the expected size in pixels and is not blank (measured: 1842
+    distinct colours; a blank canvas has 1)."""
+    import matplotlib.pyplot as plt
+
+    img = plt.imread(path)
+    assert img.shape[:2] == shape
+    rgb = np.round(img[..., :3] * 255).astype(np.uint32)
+    colours = np.unique((rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2])
+    assert img[..., :3].std() > 0 and len(colours) > 100
 
 
 def test_measured_rmax_marks():

@@ -5,12 +5,19 @@ agreement, converged-reason checks).
 
 The mesh is coarse (wall size 1.5 um capped at 2 pi R0 / 30 ~ 1.05 um by the
 curvature sizing, R0 = 5 um) and short (L = 30 um: the exact Poiseuille
-solution does not depend on L): the polygonal cross-section of N ~ 30 facets
-has a relative area deficit of about (2 pi / N)^2 / 6 ~ 0.7 %, i.e. R
-(~ A^-2) about 1.5 % too high, u_max (~ R0^2) and the WSS (~ R0) about 0.7 %
-and 0.4 % low.  The tolerances below are those a priori bounds rounded up
-(3 %, 2 %, 2 %); the refinement study down to < 0.5 % is
-``benchmarks/bench_flow.py poiseuille``.
+solution does not depend on L).  Its polygonal cross-section (N ~ 30 facets,
+vertices on the circle) is smaller than the circle, so against the exact
+values of the circular tube the errors have a known sign: R is too high
+(+1.2 %), u_max, the lumen volume and the wall area too low (-0.60 %,
+-0.54 %, -0.13 %); the bounds are one-sided where the sign is certain.  Every
+bound is declared with the worst figure measured over 9-14 meshes of the
+same sizes (Gmsh random seeds, L = 28..32 um, bulk size 3.5..4.4 um) on 1 and
+2 ranks, see docs/flow.md (*Measured figures (tests)*); the refinement study
+down to < 0.5 % is ``benchmarks/bench_flow.py poiseuille``.
+
+Measured: the flux Q = b.x / dP (b the right-hand side) is far less
+sensitive to the error of an iterative solve than the velocity: R from MINRES
+(rtol 1e-8) agrees with MUMPS to ~1e-13 where u_max agrees to ~1e-8.
 """
 
 import math
@@ -24,11 +31,38 @@ from capillary import mesh as cmesh
 from capillary.config import ConfigError, FlowSettings, parse_config
 from capillary.geometry import tags, villi
 from capillary.solvers import SolverError
+from evidence import bound
 
 MU = 1.0e-3      # Pa s
 DP = 1.0         # Pa
 R0, L = 5.0, 30.0
 SIZE = dict(size=4.0, wall_size=1.5, wall_distance=6.0)
+
+# Worst figure over 9-14 meshes (Gmsh seeds, L = 28..32, bulk size 3.5..4.4) on 1 and 2 ranks.
+# Straight tube against the exact circular tube (faceting: one-sided where the sign is certain)
+R_TOL = bound("flow.R.tube", 1.6e-2, measured=1.205e-2)              # R / R_exact - 1 > 0
+UMAX_TOL = bound("flow.u_max.tube", 9e-3, measured=6.05e-3)          # 1 - u_max / exact > 0
+WSS_MEAN_TOL = bound("flow.wss.mean", 4e-3, measured=2.1e-3)
+WSS_P50_TOL = bound("flow.wss.p50", 4e-3, measured=1.63e-3)
+WSS_CELL_TOL = bound("flow.wss.cells", 1.2e-1, measured=6.02e-2)    # worst wall cell
+AREA_TOL = bound("flow.wall_area.tube", 2e-3, measured=1.343e-3)     # 1 - A / (2 pi R0 L) > 0
+VOL_TOL = bound("flow.volume.tube", 8e-3, measured=5.39e-3)         # 1 - V / (pi R0^2 L) > 0
+RCAP_TOL = bound("flow.R_cap.tube", 2.5e-2, measured=1.752e-2)       # R_cap / exact - 1 > 0
+# exact properties of the discrete problem: round-off
+BALANCE_TOL = bound("flow.balance.direct", 1e-12, measured=3.3e-15)  # sum of outward fluxes / Q, MUMPS
+LINEAR_TOL = bound("flow.linearity", 1e-12, measured=1.54e-14)
+SWAP_TOL = bound("flow.swap", 1e-12, measured=3.28e-14)
+K3_TOL = bound("flow.k3", 1e-12, measured=6.9e-15)
+RANKS_TOL = bound("flow.R.ranks", 1e-12, measured=3.1e-15)
+# solvers against each other: R from MINRES to ~1e-13, the velocity and the R of FGMRES
+# (non-symmetric) to the solver tolerance (module docstring); they scatter over a decade
+# between meshes and runs
+FS_R_TOL = bound("flow.R.fieldsplit_vs_mumps", 1e-12, measured=1.04e-13)
+FS_UMAX_TOL = bound("flow.u_max.fieldsplit_vs_mumps", 3.3e-8, measured=1.12e-8)
+SWEEPS_R_TOL = bound("flow.R.sweeps", 1e-12, measured=1.2e-14)
+TRI_RES_TOL = bound("flow.triangular.true_residual", 1.5e-8, measured=9.87e-9)
+TRI_R_TOL = bound("flow.R.triangular_vs_mumps", 1.4e-9, measured=4.81e-10)
+RATIO_TOL = bound("flow.branched.daughters", 1.5e-2, measured=5.17e-3)
 
 
 def _msh(comm, path, kind="straight", **kw):
@@ -39,6 +73,16 @@ def _msh(comm, path, kind="straight", **kw):
     return path
 
 
+def _rel_l2(a, b) -> float:
+    """|a - b| / |a| over the owned dofs (Euclidean norm of the dof vectors)."""
+    imap = a.function_space.dofmap.index_map
+    n = imap.size_local * a.function_space.dofmap.index_map_bs
+    comm = a.function_space.mesh.comm
+    diff = comm.allreduce(float(np.sum((a.x.array[:n] - b.x.array[:n]) ** 2)), op=MPI.SUM)
+    ref = comm.allreduce(float(np.sum(a.x.array[:n] ** 2)), op=MPI.SUM)
+    return math.sqrt(diff / ref)
+
+
 @pytest.fixture(scope="module")
 def lumen(comm, shared_tmp):
     vm = cmesh.load_msh(_msh(comm, shared_tmp / "flow_straight.msh"), comm)
@@ -47,63 +91,80 @@ def lumen(comm, shared_tmp):
 
 @pytest.fixture(scope="module")
 def sol(lumen):
+    """The default solver (MINRES + fieldsplit, rtol 1e-8)."""
     return flow.solve_stokes(lumen, DP, MU, FlowSettings())
 
 
+@pytest.fixture(scope="module")
+def direct(lumen):
+    """The same problem by LU (MUMPS): the discrete solution to round-off."""
+    return flow.solve_stokes(lumen, DP, MU, FlowSettings(solver="mumps"))
+
+
 def test_poiseuille_resistance(sol):
-    R = flow.resistance(sol)
-    R_exact = flow.poiseuille_resistance(MU, L, R0)
-    assert R == pytest.approx(R_exact, rel=0.03)
-    assert R > R_exact  # the faceted tube is narrower than the circle
+    err = flow.resistance(sol) / flow.poiseuille_resistance(MU, L, R0) - 1
+    assert 0 < err < R_TOL  # the faceted tube is narrower than the circle
 
 
 def test_poiseuille_u_max(sol):
-    assert flow.u_max(sol) == pytest.approx(flow.poiseuille_u_max(DP, MU, L, R0), rel=0.02)
+    assert 0 < 1 - flow.u_max(sol) / flow.poiseuille_u_max(DP, MU, L, R0) < UMAX_TOL
 
 
 def test_wall_shear_stress_poiseuille(sol):
     # exact: tau_w = dP R0 / (2 L) uniformly on the wall
     field, stats = flow.wall_shear_stress(sol)
     exact = DP * R0 / (2 * L)
-    assert stats["mean"] == pytest.approx(exact, rel=0.02)
-    assert stats["p5"] <= stats["p50"] <= stats["p95"]
-    assert stats["p50"] == pytest.approx(exact, rel=0.02)
-    assert stats["area"] == pytest.approx(2 * math.pi * R0 * L, rel=0.02)
-    n = field.function_space.dofmap.index_map.size_local
-    assert field.x.array[:n].min() >= 0.0
+    assert abs(stats["mean"] / exact - 1) < WSS_MEAN_TOL
+    assert abs(stats["p50"] / exact - 1) < WSS_P50_TOL
+    assert stats["min"] <= stats["p5"] <= stats["p50"] <= stats["p95"] <= stats["max"]
+    assert 0 < 1 - stats["area"] / (2 * math.pi * R0 * L) < AREA_TOL
+    # the DG0 field: uniform on every cell with a wall facet, zero on every other cell
+    msh = sol.lumen.mesh
+    msh.topology.create_connectivity(2, 3)
+    f2c = msh.topology.connectivity(2, 3)
+    wall = np.unique(np.concatenate([f2c.links(f) for f in sol.lumen.facet_tags.find(tags.WALL)] or [[]]))
+    n = msh.topology.index_map(3).size_local
+    on_wall = np.zeros(n, dtype=bool)
+    on_wall[wall[wall < n].astype(np.int64)] = True
+    dofs = field.function_space.dofmap.list[:n, 0]
+    dev = np.abs(field.x.array[dofs[on_wall]] / exact - 1)
+    worst = msh.comm.allreduce(float(dev.max()) if dev.size else 0.0, op=MPI.MAX)
+    assert msh.comm.allreduce(int(on_wall.sum()), op=MPI.SUM) > 0
+    assert worst < WSS_CELL_TOL
+    assert np.all(field.x.array[dofs[~on_wall]] == 0.0)
 
 
-def test_flow_balance(sol):
-    q = flow.flow_rates(sol)
+def test_flow_balance(direct):
+    """Taylor-Hood conserves mass globally (the constant is a pressure test
+    function): the outlet flow equals the inlet flow to round-off."""
+    q = flow.flow_rates(direct)
     assert set(q) == {"INLET", "OUTLET_1"}
     assert q["INLET"] < 0
-    Q = flow.inflow(sol)
-    outlets = sum(v for k, v in q.items() if k.startswith("OUTLET"))
-    assert abs(outlets - Q) / Q < 1e-6
+    Q = flow.inflow(direct)
+    assert abs(q["OUTLET_1"] - Q) / Q < BALANCE_TOL
 
 
-def test_linearity_scaling(lumen, sol):
-    """Stokes is linear: the solve at 2.5 dP equals sol.scaled(2.5 dP)."""
-    direct = flow.solve_stokes(lumen, 2.5 * DP, MU, FlowSettings(ksp_rtol=1e-10))
-    scaled = sol.scaled(2.5 * DP)
-    n = direct.u.function_space.dofmap.index_map.size_local * 3
-    comm = lumen.mesh.comm
-    diff = comm.allreduce(float(np.sum((direct.u.x.array[:n] - scaled.u.x.array[:n]) ** 2)), op=MPI.SUM)
-    ref = comm.allreduce(float(np.sum(direct.u.x.array[:n] ** 2)), op=MPI.SUM)
-    assert math.sqrt(diff / ref) < 1e-6
-    assert flow.resistance(scaled) == pytest.approx(flow.resistance(sol), rel=1e-12)
-    assert flow.resistance(direct) == pytest.approx(flow.resistance(sol), rel=1e-6)
-    assert flow.inflow(scaled) == pytest.approx(2.5 * flow.inflow(sol), rel=1e-12)
-    with pytest.raises(ValueError, match="dP"):
-        sol.scaled(-1.0)
+def test_linearity_scaling(lumen, direct):
+    """Stokes is linear: a second solve at 2.5 dP equals direct.scaled(2.5 dP)
+    (u, p, Q, R) to round-off."""
+    other = flow.solve_stokes(lumen, 2.5 * DP, MU, FlowSettings(solver="mumps"))
+    scaled = direct.scaled(2.5 * DP)
+    assert scaled.dP == other.dP
+    assert _rel_l2(other.u, scaled.u) < LINEAR_TOL
+    assert _rel_l2(other.p, scaled.p) < LINEAR_TOL
+    assert abs(flow.inflow(other) / (2.5 * flow.inflow(direct)) - 1) < LINEAR_TOL
+    assert abs(flow.resistance(other) / flow.resistance(direct) - 1) < LINEAR_TOL
+    with pytest.raises(ValueError, match="dP must be a finite number > 0"):
+        direct.scaled(-1.0)
 
 
 def test_inlet_outlet_swap(lumen, sol):
-    """Reversibility: driving from OUTLET_1 gives the same |Q| (paper: < 0.01 %)."""
+    """Reversibility: driving from OUTLET_1 gives the same |Q| (u_swapped = -u,
+    p_swapped = dP - p exactly; paper: < 0.01 %)."""
     swapped = flow.solve_stokes(lumen, DP, MU, FlowSettings(), inlet=tags.outlet_id(1))
     q = flow.flow_rates(swapped)
     assert q["INLET"] > 0 and q["OUTLET_1"] < 0
-    assert abs(flow.inflow(swapped) / flow.inflow(sol) - 1) < 1e-4
+    assert abs(flow.inflow(swapped) / flow.inflow(sol) - 1) < SWAP_TOL
 
 
 def test_uniform_expansion_k3(comm, shared_tmp, sol):
@@ -111,7 +172,7 @@ def test_uniform_expansion_k3(comm, shared_tmp, sol):
     vm = cmesh.load_msh(_msh(comm, shared_tmp / "flow_straight.msh"), comm)
     vm.mesh.geometry.x[:] *= 1.1
     big = flow.solve_stokes(cmesh.extract(vm, tags.LUMEN), DP, MU, FlowSettings())
-    assert flow.inflow(big) / flow.inflow(sol) == pytest.approx(1.331, rel=1e-6)
+    assert abs(flow.inflow(big) / flow.inflow(sol) / 1.1**3 - 1) < K3_TOL
 
 
 @pytest.fixture(scope="module")
@@ -121,49 +182,60 @@ def branched(comm, shared_tmp):
     return cmesh.extract(vm, tags.LUMEN)
 
 
-def test_branched_balance(branched):
-    """The two outlet flows of the branched villus sum to the inlet flow to solver tolerance."""
-    sol = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_rtol=1e-10))
-    q = flow.flow_rates(sol)
+@pytest.fixture(scope="module")
+def branched_direct(branched):
+    return flow.solve_stokes(branched, DP, MU, FlowSettings(solver="mumps"))
+
+
+@pytest.fixture(scope="module")
+def branched_fs(branched):
+    """The default solver at rtol 1e-10: R to round-off."""
+    return flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_rtol=1e-10))
+
+
+def test_branched_balance(branched_direct, branched_fs):
+    """The two outlet flows of the branched villus sum to the inlet flow to round-off."""
+    q = flow.flow_rates(branched_direct)
     assert set(q) == {"INLET", "OUTLET_1", "OUTLET_2"}
-    Q = flow.inflow(sol)
+    Q = flow.inflow(branched_direct)
     assert Q > 0 and q["OUTLET_1"] > 0 and q["OUTLET_2"] > 0
-    assert abs(q["OUTLET_1"] + q["OUTLET_2"] - Q) / Q < 1e-8
+    assert abs(q["OUTLET_1"] + q["OUTLET_2"] - Q) / Q < BALANCE_TOL
     # the default villus is mirror-symmetric: equal daughters up to the (unsymmetric) mesh
-    assert q["OUTLET_1"] / q["OUTLET_2"] == pytest.approx(1.0, rel=0.02)
-    assert sol.info["unused_options"] == []  # every default PETSc option is recognised
+    assert abs(q["OUTLET_1"] / q["OUTLET_2"] - 1) < RATIO_TOL
+    assert branched_fs.info["unused_options"] == []  # every default PETSc option is recognised
 
 
-def test_triangular_preconditioner(branched):
+def test_triangular_preconditioner(branched, branched_direct):
     """Block upper-triangular (Schur) preconditioner + FGMRES gives the same R as MUMPS."""
-    direct = flow.solve_stokes(branched, DP, MU, FlowSettings(solver="mumps"))
     tri = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_type="fgmres", preconditioner="triangular"))
     assert tri.info["sub_pc"] == {"u": "gamg", "p": "ksp"}
-    assert tri.info["true_residual"] < 1e-7
-    assert flow.resistance(tri) == pytest.approx(flow.resistance(direct), rel=1e-6)
+    # FGMRES stops on the true residual (rtol 1e-8); its R error is ~0.05 of that
+    assert tri.info["true_residual"] < TRI_RES_TOL
+    assert abs(flow.resistance(tri) / flow.resistance(branched_direct) - 1) < TRI_R_TOL
     with pytest.raises(ValueError, match="MINRES"):
         FlowSettings(ksp_type="minres", preconditioner="triangular")
 
 
-def test_fieldsplit_matches_mumps(lumen, sol):
-    direct = flow.solve_stokes(lumen, DP, MU, FlowSettings(solver="mumps"))
+def test_fieldsplit_matches_mumps(lumen, sol, direct):
     assert direct.ksp_reason == "CONVERGED_ITS"
-    assert flow.resistance(direct) == pytest.approx(flow.resistance(sol), rel=1e-6)
-    assert flow.u_max(direct) == pytest.approx(flow.u_max(sol), rel=1e-5)
+    assert abs(flow.resistance(sol) / flow.resistance(direct) - 1) < FS_R_TOL
+    # the velocity is linear in the solver error: rtol 1e-8 of the preconditioned residual
+    assert abs(flow.u_max(sol) / flow.u_max(direct) - 1) < FS_UMAX_TOL
     assert sol.info["sub_pc"] == {"u": "gamg", "p": "jacobi"}
     assert direct.info["sub_pc"] == {"pc": "lu", "factor": "mumps"}
     # AMG built on the vector Laplacian instead of the strain operator: same discrete solution
     lap = flow.solve_stokes(lumen, DP, MU, FlowSettings(velocity_operator="laplacian"))
-    assert flow.resistance(lap) == pytest.approx(flow.resistance(direct), rel=1e-6)
+    assert abs(flow.resistance(lap) / flow.resistance(direct) - 1) < FS_R_TOL
 
 
-def test_velocity_sweeps_stronger_smoother(branched):
+def test_velocity_sweeps_stronger_smoother(branched, branched_fs, branched_direct):
     """Two SSOR sweeps per AMG level: a stronger velocity block (fewer MINRES
     iterations), the same discrete solution; the setting reaches PETSc."""
-    one = flow.solve_stokes(branched, DP, MU, FlowSettings())
-    two = flow.solve_stokes(branched, DP, MU, FlowSettings(velocity_sweeps=2))
-    assert two.iterations < one.iterations
-    assert flow.resistance(two) == pytest.approx(flow.resistance(one), rel=1e-6)
+    two = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_rtol=1e-10, velocity_sweeps=2))
+    assert two.iterations < branched_fs.iterations
+    R = flow.resistance(branched_direct)
+    assert abs(flow.resistance(branched_fs) / R - 1) < SWEEPS_R_TOL
+    assert abs(flow.resistance(two) / R - 1) < SWEEPS_R_TOL
     assert two.info["unused_options"] == []
     with pytest.raises(ConfigError, match="velocity_sweeps"):
         parse_config("[flow]\nvelocity_sweeps = 0\n")
@@ -186,19 +258,25 @@ def test_bad_inputs(lumen):
         flow.solve_stokes(lumen, 0.0, MU)
 
 
-def test_quantities(sol):
-    fq = flow.quantities(sol, villus_volume=math.pi * (R0 + 10) ** 2 * L, length=L)
-    assert fq.R == pytest.approx(flow.resistance(sol), rel=1e-12)
-    assert fq.R_cap == pytest.approx(fq.R / fq.lumen_volume, rel=1e-12)
-    assert fq.lumen_volume == pytest.approx(math.pi * R0**2 * L, rel=0.02)
-    assert fq.R_vil == pytest.approx(fq.R / (math.pi * 15**2 * L), rel=1e-12)
-    assert fq.L2_over_R == pytest.approx(L**2 / fq.R, rel=1e-12)
-    assert abs(fq.balance) < 1e-6
+def test_quantities(direct):
+    """Table 3's flow rows of the tube against their exact values for the
+    circular tube (R_exact = 8 mu L / (pi R0^4), V = pi R0^2 L)."""
+    V_vil = math.pi * (R0 + 10) ** 2 * L
+    fq = flow.quantities(direct, villus_volume=V_vil, length=L)
+    R_exact, V_exact = flow.poiseuille_resistance(MU, L, R0), math.pi * R0**2 * L
+    assert 0 < fq.R / R_exact - 1 < R_TOL
+    assert 0 < 1 - fq.lumen_volume / V_exact < VOL_TOL
+    assert 0 < fq.R_cap / (R_exact / V_exact) - 1 < RCAP_TOL
+    assert 0 < fq.R_vil / (R_exact / V_vil) - 1 < R_TOL
+    assert 0 < 1 - fq.L2_over_R / (L**2 / R_exact) < R_TOL  # 1 - 1/(1 + e) < e
+    assert 0 < 1 - fq.u_max / flow.poiseuille_u_max(DP, MU, L, R0) < UMAX_TOL
+    assert abs(fq.wss["mean"] / (DP * R0 / (2 * L)) - 1) < WSS_MEAN_TOL
+    assert abs(fq.balance) < BALANCE_TOL
 
 
 @pytest.mark.mpi
 def test_resistance_rank_independent(comm, shared_tmp):
-    """R on 2 ranks equals R on 1 rank (each rank solves alone too) to 1e-6."""
+    """R on 2 ranks equals R on 1 rank (each rank solves alone too) to round-off."""
     path = _msh(comm, shared_tmp / "flow_straight.msh")
     R2 = flow.resistance(flow.solve_stokes(cmesh.extract(cmesh.load_msh(path, comm), tags.LUMEN),
                                            DP, MU, FlowSettings(ksp_rtol=1e-10)))
@@ -207,4 +285,4 @@ def test_resistance_rank_independent(comm, shared_tmp):
                                            DP, MU, FlowSettings(ksp_rtol=1e-10)))
     assert comm.size == 2
     print(f"\nR on 2 ranks / R on 1 rank - 1 = {R2 / R1 - 1:+.2e}")
-    assert abs(R2 / R1 - 1) < 1e-6
+    assert abs(R2 / R1 - 1) < RANKS_TOL

@@ -1,8 +1,9 @@
 """capillary.fluxes: the consistent residual fluxes are exact for a field the
 elements represent exactly, Dirichlet dof groups are disjoint, and the O2
-balance (outflow = villous inflow - inlet loss) closes on the branched villus."""
-
-import math
+balance (outflow = villous inflow - inlet loss) closes on the branched villus
+to round-off when the linear system is solved exactly (MUMPS; with the
+default GMRES it closes to the solver tolerance: test_transport.py).  The
+figures are in docs/flow.md, *Measured figures (tests)*."""
 
 import numpy as np
 import pytest
@@ -21,18 +22,32 @@ from capillary.flow import solve_stokes
 from capillary.geometry import tags
 from capillary.params import PhysicalParams
 
+from evidence import bound
 from o2_meshes import load
+
+#: residual fluxes, their total and a boundary integral on the unit cube: exact up to round-off
+CUBE_TOL = bound("fluxes.cube", 1e-12, measured=1.0e-14)
+#: O2 balance error of the full problem on the branched villus, solved by LU
+BALANCE_TOL = bound("fluxes.o2_balance.direct", 1e-12, measured=5.7e-15)
+#: the per-outlet advective fluxes against N (one form over both outlets)
+OUTLETS_TOL = bound("fluxes.outlets_sum", 1e-12, measured=3.6e-15)
 
 #: the Stokes solve is not under test here: MUMPS is the fastest on these small meshes
 STOKES = FlowSettings(solver="mumps")
+#: ... nor is the transport solver (test_transport.py): LU makes the balance exact to round-off
+TRANSPORT = TransportSettings(solver="mumps")
 
 
 def test_balance_error():
-    assert flx.balance_error({"VILLUS": 1.0, "INLET": -0.1}, 0.9) == pytest.approx(0.0, abs=1e-15)
-    assert flx.balance_error({"VILLUS": 1.0, "INLET": -0.1}, 0.8) == pytest.approx(0.1)
+    # dyadic values: every result is exact in binary floating point
+    assert flx.balance_error({"VILLUS": 1.0, "INLET": -0.125}, 0.875) == 0.0
+    assert flx.balance_error({"VILLUS": 1.0, "INLET": -0.125}, 0.75) == 0.125
+    # the scale is the outflow when it is the largest
+    assert flx.balance_error({"VILLUS": 1.0, "INLET": -0.5}, 2.0) == 0.75
     # N_max: no outflow, the scale is the largest inflow
-    assert flx.balance_error({"VILLUS": 2.0, "WALL": -1.9}, 0.0) == pytest.approx(0.05)
+    assert flx.balance_error({"VILLUS": 2.0, "WALL": -1.5}, 0.0) == 0.25
     assert flx.O2Balance({}, 0.0).error == 0.0
+    assert flx.O2Balance({"VILLUS": 1.0, "INLET": -0.125}, 0.75).error == 0.125
 
 
 @pytest.fixture(scope="module")
@@ -72,9 +87,9 @@ def test_residual_flux_exact(box, degree):
     r = K.createVecRight()
     K.mult(ch.x.petsc_vec, r)
     f = flx.residual_fluxes(r, groups, comm)
-    assert f[2] == pytest.approx(D, rel=1e-12)       # inward at x = 1 (c decreases inward)
-    assert f[1] == pytest.approx(-D, rel=1e-12)      # outward at x = 0
-    assert flx.residual_total(r, comm) == pytest.approx(0.0, abs=1e-12)
+    assert abs(f[2] / D - 1) < CUBE_TOL      # inward at x = 1 (c decreases inward)
+    assert abs(f[1] / -D - 1) < CUBE_TOL     # outward at x = 0
+    assert abs(flx.residual_total(r, comm)) / D < CUBE_TOL
     # groups are disjoint and owned
     n_own = V.dofmap.index_map.size_local
     assert np.intersect1d(groups[1], groups[2]).size == 0
@@ -104,27 +119,27 @@ def test_boundary_integral(box):
     msh, ft = box
     ds = ufl.Measure("ds", domain=msh, subdomain_data=ft)
     one = fem.Constant(msh, PETSc.ScalarType(2.0))
-    assert flx.boundary_integral(fem.form(one * ds((1, 2))), msh.comm) == pytest.approx(4.0, rel=1e-12)
+    # 2 x (area 1 of x = 0 + area 1 of x = 1)
+    assert abs(flx.boundary_integral(fem.form(one * ds((1, 2))), msh.comm) / 4.0 - 1) < CUBE_TOL
 
 
 def test_branched_balance(comm, shared_tmp):
     """Full problem on the branched villus (two outlets): the advective
-    outflow equals the villous inflow minus the inlet loss to <= 0.1 %
-    (in fact to the solver tolerance), at low and high dP."""
+    outflow equals the villous inflow minus the inlet loss (paper: <= 0.1 %)
+    to round-off, at low and high dP."""
     vm = load(comm, shared_tmp, "branched")
     lumen = cmesh.extract(vm, tags.LUMEN)
     params = PhysicalParams()
     sol = solve_stokes(lumen, 1.0, params.mu, STOKES)
-    prob = tr.full_problem(vm, lumen, sol.u, sol.dP, params, TransportSettings())
+    prob = tr.full_problem(vm, lumen, sol.u, sol.dP, params, TRANSPORT)
     assert len(prob.outlet_ids) == 2
     for dP in (0.5, 20.0):
         res = prob.solve(dP)
         assert set(res.inflow) == {"VILLUS", "INLET"}
         assert res.N > 0 and res.inflow["VILLUS"] > res.N  # the inlet loses a little by diffusion
         assert res.inflow["INLET"] < 0
-        assert res.balance.error < 1e-3
-        assert res.balance.error < 1e-7, res.balance.error  # what the method really gives
-    # per-outlet fluxes add up to N
-    assert set(res.outflow) == {"OUTLET_1", "OUTLET_2"}
-    assert sum(res.outflow.values()) == pytest.approx(res.N, rel=1e-12)
-    assert all(v > 0 for v in res.outflow.values())
+        assert res.balance.error < BALANCE_TOL, res.balance.error
+        # per-outlet fluxes (one form per outlet) add up to N (one form over both)
+        assert set(res.outflow) == {"OUTLET_1", "OUTLET_2"}
+        assert abs(sum(res.outflow.values()) / res.N - 1) < OUTLETS_TOL
+        assert all(v > 0 for v in res.outflow.values())

@@ -21,11 +21,16 @@ from capillary.geometry import model as gm
 from capillary.geometry import morphometry, tags, villi
 from capillary.geometry.model import GeometryError
 from capillary.pipeline import on_root
+from evidence import bound
 
 COARSE = dict(size=6.0, wall_size=2.0, wall_distance=6.0, curvature=12)
 #: number of outlets of every generator
 OUTLETS = {"straight": 1, "loop": 1, "dilated-loop": 1, "branched": 2}
 BULBS = ("loop", "dilated-loop", "branched")
+#: round-off level: a CAD value against its closed form (measured 2.2e-16), a facet's distance from its cut
+#: plane (2.5e-15 um), the same cells or facets measured on the parent mesh and on the lumen submesh (0),
+#: the same mesh on 1 and 2 ranks (tag measures 3.0e-15, morphometry 1.2e-15)
+ROUNDOFF = bound("geometry.roundoff", 1e-12, measured=3.04e-15)
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +64,10 @@ def test_defaults_resemble_table3(kind):
     frac = e["lumen_volume"] / e["villus_volume"]
     print(kind, f"V_vil {e['villus_volume']:.4g} um^3, L {e['capillary_length']:.4g} um, "
                 f"R0 {e['radius']:.3g} um, capillary volume {100 * frac:.1f} %")
-    assert 2.5e4 <= e["villus_volume"] <= 7e4
+    assert 2.5e4 <= e["villus_volume"] <= 7e4  # not a tolerance: Table 3's range
     assert 90 <= e["capillary_length"] <= 185
     assert 3 <= e["radius"] <= 7
-    assert 0.18 <= frac <= 0.34
+    assert 0.18 <= frac <= 0.34  # not a tolerance: Table 3's range
 
 
 def test_exact_values_straight_are_the_cylinders():
@@ -73,7 +78,7 @@ def test_exact_values_straight_are_the_cylinders():
     np.testing.assert_allclose([e["lumen_volume"], e["tissue_volume"], e["wall_area"], e["villus_area"],
                                 e["inlet_area"], e["cut_area"]],
                                [math.pi * R0**2 * L, math.pi * (Rv**2 - R0**2) * L, 2 * math.pi * R0 * L,
-                                2 * math.pi * Rv * L, math.pi * R0**2, 2 * math.pi * (Rv**2 - R0**2)], rtol=1e-9)
+                                2 * math.pi * Rv * L, math.pi * R0**2, 2 * math.pi * (Rv**2 - R0**2)], rtol=ROUNDOFF)
 
 
 # ------------------------------------------------------------ tags
@@ -95,19 +100,24 @@ def test_same_physical_groups(coarse, comm, kind):
 
 @pytest.mark.parametrize("kind", list(villi.GENERATORS))
 def test_cut_plane_normal_to_z(coarse, comm, kind):
-    """INLET, OUTLET_k and CUT lie on the cut plane(s) z = const; VILLUS and WALL leave them;
-    the inlet is the opening at the generator's inlet point."""
+    """INLET, OUTLET_k and CUT lie on the cut plane(s) z = const; VILLUS and WALL leave them
+    (measured: they span at least 38.5 um in z, the branched WALL); the inlet is the opening at
+    the generator's inlet point (its area-weighted centroid within 0.038 um of it, measured,
+    branched; loop 0.011, dilated-loop 0.012, straight 0)."""
     path, built = coarse[kind]
     vm = cm.load_msh(path, comm)
     planes = np.asarray(built.z_planes)
     for t in (tags.INLET, tags.CUT) + vm.outlet_ids():
         z = _all(comm, _facet_coords(vm, t))[:, 2]
-        assert np.min(np.abs(z[:, None] - planes[None, :]), axis=1).max() < 1e-9, tags.facet_name(t)
+        assert np.min(np.abs(z[:, None] - planes[None, :]), axis=1).max() < ROUNDOFF, tags.facet_name(t)
     for t in (tags.VILLUS, tags.WALL):
         z = _all(comm, _facet_coords(vm, t))[:, 2]
-        assert z.max() - z.min() > 10.0
-    inlet = _all(comm, _facet_coords(vm, tags.INLET))
-    assert np.linalg.norm(inlet.mean(axis=0) - np.asarray(built.inlet_point)) < 1.0
+        assert z.max() - z.min() > bound("geometry.tags.z_extent", 30.0, measured=38.45, kind="floor")
+    tri = _all(comm, _facet_coords(vm, tags.INLET)).reshape(-1, 3, 3)
+    a = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    centroid = (a[:, None] * tri.mean(axis=1)).sum(axis=0) / a.sum()
+    assert np.linalg.norm(centroid - np.asarray(built.inlet_point)) < bound("geometry.tags.inlet_centroid", 0.1,
+                                                                            measured=0.0382)
     assert built.transform.is_identity()
 
 
@@ -115,7 +125,10 @@ def test_cut_plane_normal_to_z(coarse, comm, kind):
 
 
 def test_refinement_toward_wall(shared_tmp, comm):
-    """Element size ~ wall_size on WALL and ~ size away from it (Distance + Threshold field)."""
+    """Element size ~ wall_size on WALL and ~ size away from it (Distance + Threshold field).
+    Measured mean edges: WALL 1.134 um (+13.4 % of wall_size 1), VILLUS 4.941 um (-1.2 % of
+    size 5); over 6 nearby settings (size 4.8-5.2, wall_size 0.95-1.05, wall_distance 3-3.2) at
+    most +14.3 % and -1.7 %."""
     path = shared_tmp / "refined.msh"
     on_root(comm, villi.generate_msh, "straight", path, size=5.0, wall_size=1.0, wall_distance=3.0, curvature=0)
     vm = cm.load_msh(path, comm)
@@ -126,8 +139,8 @@ def test_refinement_toward_wall(shared_tmp, comm):
 
     wall, villus = mean_edge(tags.WALL), mean_edge(tags.VILLUS)
     print(f"mean edge: WALL {wall:.3g} um (wall_size 1), VILLUS {villus:.3g} um (size 5)")
-    assert 0.7 <= wall <= 1.3
-    assert 3.5 <= villus <= 6.5
+    assert abs(wall / 1.0 - 1) < bound("geometry.mesh.wall_edge", 0.3, measured=0.143)
+    assert abs(villus / 5.0 - 1) < bound("geometry.mesh.villus_edge", 0.04, measured=0.0167)
 
 
 def test_msh_written_whole(tmp_path):
@@ -144,14 +157,14 @@ def test_lumen_submesh_keeps_facet_tags(coarse, comm, kind):
     and OUTLET_k facets with the parent's areas."""
     vm = cm.load_msh(coarse[kind][0], comm)
     sub = cm.extract(vm, tags.LUMEN)
-    assert math.isclose(cm.volume(sub.mesh), cm.volume(vm.mesh, vm.cell_tags, tags.LUMEN), rel_tol=1e-12)
+    assert math.isclose(cm.volume(sub.mesh), cm.volume(vm.mesh, vm.cell_tags, tags.LUMEN), rel_tol=ROUNDOFF)
     present = set().union(*comm.allgather(set(np.unique(sub.facet_tags.values).tolist())))
     assert present == {tags.INLET, tags.WALL} | set(vm.outlet_ids())
     assert math.isclose(cm.area(sub.mesh, sub.facet_tags, tags.WALL),
-                        cm.area(vm.mesh, vm.facet_tags, tags.WALL, interior=True), rel_tol=1e-12)
+                        cm.area(vm.mesh, vm.facet_tags, tags.WALL, interior=True), rel_tol=ROUNDOFF)
     for t in (tags.INLET,) + vm.outlet_ids():
         assert math.isclose(cm.area(sub.mesh, sub.facet_tags, t), cm.area(vm.mesh, vm.facet_tags, t),
-                            rel_tol=1e-12)
+                            rel_tol=ROUNDOFF)
 
 
 def test_shared_facet_ghosting(coarse, comm):
@@ -174,10 +187,10 @@ def test_one_and_two_ranks_identical(shared_tmp, comm):
     assert set(m1) == set(m2) == {"LUMEN", "TISSUE", "INLET", "WALL", "VILLUS", "CUT", "OUTLET_1", "OUTLET_2"}
     rel = {k: abs(m2[k] - m1[k]) / m1[k] for k in m1}
     print("1 vs 2 ranks, relative differences:", {k: f"{v:.1e}" for k, v in rel.items()})
-    assert max(rel.values()) < 1e-12
+    assert max(rel.values()) < ROUNDOFF
     g2, g1 = morphometry.measure(two), morphometry.measure(one)
     for f in ("capillary_length", "longest_path", "radius_mean", "villous_distance_mean", "villous_distance_sd"):
-        assert math.isclose(getattr(g2, f), getattr(g1, f), rel_tol=1e-9), f
+        assert math.isclose(getattr(g2, f), getattr(g1, f), rel_tol=ROUNDOFF), f
 
 
 # ------------------------------------------------------------ random families
@@ -211,6 +224,23 @@ def test_random_look_alike_is_valid(kind):
     e = villi.exact_values(kind, seed=2)
     assert e["min_thickness"] >= villi.GENERATORS[kind][0]().margin
     assert e["lumen_volume"] != villi.exact_values(kind)["lumen_volume"]
+
+
+def test_straight_look_alikes_are_exact_tubes_of_their_drawn_sizes():
+    """Seed > 0 of the straight villus: R0, d and L drawn like the bulbs'
+    lengths (so that a study's population of straight villi is not three
+    copies of one); the exact values are those of the drawn tube, and seeds
+    are reproducible and differ."""
+    import math
+
+    draws = [villi.exact_values("straight", seed=s) for s in (1, 2, 1)]
+    assert draws[0] == draws[2] and draws[0]["lumen_volume"] != draws[1]["lumen_volume"]
+    for e in draws:
+        R0, d, L = e["radius"], e["villous_distance_mean"], e["capillary_length"]
+        assert (R0, d, L) != (5.0, 10.0, 100.0)
+        # the CAD volumes (OCC) of the drawn tube against the cylinder formulas
+        assert abs(e["lumen_volume"] / (math.pi * R0**2 * L) - 1) < ROUNDOFF
+        assert abs(e["villus_volume"] / (math.pi * (R0 + d) ** 2 * L) - 1) < ROUNDOFF
 
 
 # ------------------------------------------------------------ bad input

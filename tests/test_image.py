@@ -21,6 +21,10 @@ from capillary.cli import EXIT_USER_ERROR, main
 from capillary.geometry import image as im
 from capillary.geometry import imageio
 from capillary.geometry.model import GeometryError
+from evidence import bound
+
+#: round-off level: the same arithmetic on both sides (box faces, voxel-identical inputs: measured 0)
+ROUNDOFF = bound("image.roundoff", 1e-12, measured=0.0)
 
 
 def _cylinders(spacing=(0.5, 0.5, 1.0), R0=4.0, Rv=10.0, z=(-3.0, 43.0), pad=2.0, ellipse=1.0):
@@ -52,8 +56,8 @@ def test_resample_keeps_a_voxel_aligned_box_exactly():
     assert out.sum() * 0.5**3 == m.sum() * 0.5 * 0.5 * 1.0
     # the box's physical extent is unchanged: first/last z of the box
     zs = np.flatnonzero(out.any(axis=(1, 2)))
-    assert g2.centres(0)[zs[0]] - 0.25 == pytest.approx(g.centres(0)[2] - 0.5)
-    assert g2.centres(0)[zs[-1]] + 0.25 == pytest.approx(g.centres(0)[7] + 0.5)
+    assert abs((g2.centres(0)[zs[0]] - 0.25) - (g.centres(0)[2] - 0.5)) < ROUNDOFF
+    assert abs((g2.centres(0)[zs[-1]] + 0.25) - (g.centres(0)[7] + 0.5)) < ROUNDOFF
 
 
 def test_clean_fills_holes_drops_components_and_clips_exactly():
@@ -100,10 +104,14 @@ def test_surface_of_a_ball_against_its_exact_volume_and_area(r):
     filter sigma = 1 voxel, marching cubes, Taubin + remeshing to 0.5 um,
     offset to the voxels' volume): volume and area against 4/3 pi r^3 and
     4 pi r^2.  The raw filtered isosurface is biased (the 1/2 level moves in
-    by sigma^2 kappa / 2): measured -2.5 % (r = 6) and -10.1 % (r = 3) in
+    by sigma^2 kappa / 2): measured -2.52 % (r = 6) and -10.1 % (r = 3) in
     volume.  After the offset, measured: r = 6 volume -0.086 %, area
-    +0.134 %; r = 3 volume -0.418 %, area +0.008 % (the volume error left is
-    the voxel count's own sampling error, -0.09 % and -0.42 %)."""
+    +0.134 %; r = 3 volume -0.418 %, area +0.008 %.  The volume error left is
+    the voxel count's own sampling error (the surface encloses the voxels'
+    volume to 1e-7); it and the area error depend on where the grid lies
+    (r = 3 over 6 grid shifts: volume -0.42 .. +0.91 %, area -0.009 ..
+    +0.91 %) but not on float noise (shifts of 1e-9 .. 1e-6 um that keep the
+    voxels give the same figures to 7 digits)."""
     v = 0.5
     n = int(2 * r / v) + 12
     c = (np.arange(n) - (n - 1) / 2) * v + 0.123   # off-centre: not a symmetric voxel pattern
@@ -117,10 +125,18 @@ def test_surface_of_a_ball_against_its_exact_volume_and_area(r):
     e_raw = raw.volume / (4 / 3 * math.pi * r**3) - 1
     print(f"ball r = {r}: raw isosurface volume {100 * e_raw:+.2f} %; final volume {100 * ev:+.3f} %, "
           f"area {100 * ea:+.3f} %, offset {delta:+.4f} um")
-    assert e_raw < -0.01                          # the bias the offset removes is real
-    assert abs(ev) < {6.0: 0.0026, 3.0: 0.0126}[r]     # measured 0.086 %, 0.418 %
-    assert abs(ea) < {6.0: 0.004, 3.0: 0.00024}[r]     # measured 0.134 %, 0.008 %
-    np.testing.assert_allclose(m.centroid, 0.0, atol=0.01)
+    bias = {6.0: bound("image.ball6.raw_bias", 0.01, measured=0.0252, kind="floor"),
+            3.0: bound("image.ball3.raw_bias", 0.05, measured=0.101, kind="floor")}
+    volume = {6.0: bound("image.ball6.volume", 2.5e-3, measured=8.61e-4),
+              3.0: bound("image.ball3.volume", 1.25e-2, measured=4.18e-3)}
+    area = {6.0: bound("image.ball6.area", 3.5e-3, measured=1.34e-3),
+            3.0: bound("image.ball3.area", 2.3e-4, measured=7.91e-5)}
+    centre = {6.0: bound("image.ball6.centroid", 4.4e-3, measured=1.49e-3),
+              3.0: bound("image.ball3.centroid", 0.02, measured=7.79e-3)}
+    assert -e_raw > bias[r]                          # the bias the offset removes is real
+    assert abs(ev) < volume[r]
+    assert abs(ea) < area[r]
+    assert np.abs(m.centroid).max() < centre[r]
 
 
 def test_settings_and_source_refuse_bad_values():
@@ -136,6 +152,15 @@ def test_settings_and_source_refuse_bad_values():
 
 R0, RV, LEN = 4.0, 10.0, 40.0
 SIZES = dict(size=3.0, wall_size=1.0, wall_distance=4.0, curvature=20)
+#: the straight villus from the image against pi R0^2 L and pi Rv^2 L: measured lumen -0.597 %, villus
+#: -0.416 % (-0.60 %, -0.44 % in an earlier session: Gmsh's meshes differ from run to run)
+LUMEN_ERR = bound("image.straight.lumen", 1.7e-2, measured=6.0e-3)
+VILLUS_ERR = bound("image.straight.villus", 1.2e-2, measured=4.4e-3)
+#: the same through ``capillary run`` at size 4, wall 1, curvature 0: measured lumen -0.865 %, villus -1.536 %
+#: (on 1 and on 2 ranks alike: the mesh is made on rank 0)
+RUN_LUMEN_ERR = bound("image.run.lumen", 2.2e-2, measured=8.66e-3)
+RUN_VILLUS_ERR = bound("image.run.villus", 3.5e-2, measured=1.537e-2)
+STL_ROUNDING = bound("image.stl.volume", 1.1e-8, measured=3.87e-9)
 
 
 @pytest.fixture(scope="module")
@@ -148,11 +173,29 @@ def straight_stack(tmp_path_factory):
     return path
 
 
+def _meshed_what_was_written(out, n_cells):
+    """The STL files are the surfaces image.json describes (their volumes, to
+    the float32 rounding of an STL: measured 3.9e-9), and surfaces.json counts
+    the tetrahedra of the mesh that was loaded."""
+    import json
+
+    import trimesh
+
+    rec = json.loads((out / "image.json").read_text())
+    for what in ("villus", "capillary"):
+        m = trimesh.load(str(out / f"{what}.stl"), force="mesh")
+        assert m.is_watertight
+        assert abs(m.volume / rec["surfaces"][what]["volume_um3"] - 1) < STL_ROUNDING, what
+    srec = json.loads((out / "surfaces.json").read_text())
+    assert srec["mesh"]["tetrahedra"] == n_cells > 0
+
+
 def test_image_to_mesh_against_the_exact_straight_villus(straight_stack, shared_tmp, comm):
     """``capillary image`` on the stack: the mesh's volumes between the
-    section faces against pi R0^2 L and pi Rv^2 L.  Measured (this mesh):
-    lumen -0.60 %, villus -0.44 % (the mesh's faceting at size 3, wall 1,
-    curvature 20); R and the four villi are in benchmarks/bench_image.py."""
+    section faces against pi R0^2 L and pi Rv^2 L (measured: lumen -0.60 %,
+    villus -0.42 .. -0.44 %: the voxels' own sampling error and the mesh's
+    faceting at size 3, wall 1, curvature 20); the written surfaces are the
+    ones meshed.  R and the four villi are in benchmarks/bench_image.py."""
     from capillary import mesh as cm
     from capillary.geometry import tags
 
@@ -165,10 +208,9 @@ def test_image_to_mesh_against_the_exact_straight_villus(straight_stack, shared_
     villus = lumen + cm.volume(vm.mesh, vm.cell_tags, tags.TISSUE)
     e_l = lumen / (math.pi * R0**2 * LEN) - 1
     e_v = villus / (math.pi * RV**2 * LEN) - 1
-    print(f"straight from image: lumen {100 * e_l:+.2f} %, villus {100 * e_v:+.2f} %")
-    assert abs(e_l) < 0.018 and abs(e_v) < 0.012
-    for f in ("villus.stl", "capillary.stl", "image.json", "villus.msh", "surfaces.json"):
-        assert (out / f).is_file()
+    print(f"straight from image: lumen {100 * e_l:+.3f} %, villus {100 * e_v:+.3f} %")
+    assert abs(e_l) < LUMEN_ERR and abs(e_v) < VILLUS_ERR
+    _meshed_what_was_written(out, cm.num_cells(vm.mesh))
 
 
 def test_two_masks_and_other_formats_give_the_same_surfaces(tmp_path, comm):
@@ -196,7 +238,7 @@ def test_two_masks_and_other_formats_give_the_same_surfaces(tmp_path, comm):
         assert not (out / "villus.msh").exists()
         vols[name] = [rec["surfaces"][w]["volume_um3"] for w in ("villus", "capillary")]
     for name in runs:
-        assert vols[name] == pytest.approx(vols["labels"], rel=1e-9), (name, vols)
+        assert vols[name] == pytest.approx(vols["labels"], rel=ROUNDOFF), (name, vols)
 
 
 # --------------------------------------------------------------- bad input
@@ -292,5 +334,11 @@ def _run_image_stages(straight_stack, shared_tmp, comm):
     assert set(geo["sources_sha256"]) == {str(d / "stack.tif")}
     rec = json.loads((d / "run" / "geometry" / "image.json").read_text())
     assert rec["plane_source"].startswith("section faces") and len(rec["planes"]) == 2
-    for f in ("villus.stl", "capillary.stl", "villus.msh", "surfaces.json"):
-        assert (d / "run" / "geometry" / f).is_file()
+    # the mesh stage measured the geometry stage's mesh: its cells, and its volumes against the exact
+    # cylinders (size 4, wall 1, curvature 0: coarser than SIZES)
+    mesh = json.loads((d / "run" / "mesh" / "mesh.json").read_text())
+    _meshed_what_was_written(d / "run" / "geometry", mesh["cells"])
+    e_l = mesh["lumen_volume"] / (math.pi * R0**2 * LEN) - 1
+    e_v = mesh["villus_volume"] / (math.pi * RV**2 * LEN) - 1
+    print(f"run from image on {comm.size} rank(s): lumen {100 * e_l:+.3f} %, villus {100 * e_v:+.3f} %")
+    assert abs(e_l) < RUN_LUMEN_ERR and abs(e_v) < RUN_VILLUS_ERR

@@ -17,6 +17,7 @@ from capillary.geometry import imageio as io
 from capillary.geometry.imageio import (Image, masks_from_labels, masks_from_pair, parse_voxel_size, read_image,
                                         write_label_tiff, write_nifti, write_nrrd)
 from capillary.geometry.model import GeometryError
+from evidence import bound
 
 tifffile = pytest.importorskip("tifffile")
 nrrd = pytest.importorskip("nrrd")
@@ -28,6 +29,12 @@ pytestmark = pytest.mark.filterwarnings("ignore:datetime.datetime.utcnow:Depreca
 SHAPE = (12, 16, 20)                 # (z, y, x)
 SPACING = (0.5, 0.4, 1.0)            # (x, y, z) um
 ORIGIN = (1.5, -2.0, 3.0)            # (x, y, z) um
+#: a voxel size or origin converted from another unit: measured 0 (the reader rounds away the
+#: binary representation error of mm, m or nm)
+ROUNDOFF = bound("imageio.roundoff", 1e-12, measured=0.0)
+#: a NIfTI header stores float32: at most half a float32 step, 2^-24 = 5.96e-8 relative (measured
+#: 4.75e-8 for the mm zooms, 1.5e-8 for the um ones)
+FLOAT32 = bound("imageio.nifti.float32_zooms", 5.97e-8, measured=4.75e-8)
 
 
 def volume() -> np.ndarray:
@@ -114,13 +121,13 @@ def test_writers_use_each_formats_own_axis_order(tmp_path):
     write_nrrd(tmp_path / "v.nrrd", vol, SPACING)
     data, header = nrrd.read(str(tmp_path / "v.nrrd"))
     assert data.shape == (20, 16, 12) and data[3, 5, 7] == vol[7, 5, 3]
-    np.testing.assert_allclose(np.diag(header["space directions"]), SPACING)
+    np.testing.assert_allclose(np.diag(header["space directions"]), SPACING, rtol=ROUNDOFF)
     assert header["space units"] == ["um"] * 3
     write_nifti(tmp_path / "v.nii", vol, SPACING, ORIGIN)
     img = nib.load(tmp_path / "v.nii")
     assert img.shape == (20, 16, 12) and np.asanyarray(img.dataobj)[3, 5, 7] == vol[7, 5, 3]
     assert img.header.get_xyzt_units()[0] == "micron"
-    np.testing.assert_allclose(img.header.get_zooms(), SPACING)
+    np.testing.assert_allclose(img.header.get_zooms(), SPACING, rtol=FLOAT32)
     write_label_tiff(tmp_path / "v.tif", labels(), SPACING, ORIGIN)
     with tifffile.TiffFile(tmp_path / "v.tif") as tif:
         ij = tif.imagej_metadata
@@ -138,7 +145,7 @@ def test_nifti_in_mm_reads_as_um(tmp_path):
     write_nifti(path, labels(), SPACING, ORIGIN, unit="mm")
     hdr = nib.load(path).header
     assert hdr.get_xyzt_units()[0] == "mm"
-    np.testing.assert_allclose(hdr.get_zooms(), [0.0005, 0.0004, 0.001], rtol=1e-6)
+    np.testing.assert_allclose(hdr.get_zooms(), [0.0005, 0.0004, 0.001], rtol=FLOAT32)
     im = read_image(path)
     assert im.spacing == SPACING and im.origin == ORIGIN
 
@@ -150,7 +157,7 @@ def test_nifti_units(tmp_path, logged, unit, scale):
     if unit:
         img.header.set_xyzt_units(unit)
     nib.save(img, tmp_path / "u.nii")
-    assert read_image(tmp_path / "u.nii").spacing == pytest.approx(SPACING, rel=1e-6)
+    assert read_image(tmp_path / "u.nii").spacing == pytest.approx(SPACING, rel=ROUNDOFF)
     if unit is None:
         assert "assuming mm" in logged()
 
@@ -177,8 +184,8 @@ def test_nrrd_space_units(tmp_path, units, scale):
               "space units": units, "space origin": np.array([o * scale for o in ORIGIN])}
     nrrd.write(str(tmp_path / "u.nrrd"), np.zeros((20, 16, 12), np.uint8), header, index_order="F")
     im = read_image(tmp_path / "u.nrrd")
-    assert im.spacing == pytest.approx(SPACING, rel=1e-12)
-    assert im.origin == pytest.approx(ORIGIN, rel=1e-12)
+    assert im.spacing == pytest.approx(SPACING, rel=ROUNDOFF)
+    assert im.origin == pytest.approx(ORIGIN, rel=ROUNDOFF)
 
 
 @pytest.mark.parametrize("encoding", ["utf-8", "latin-1"])
@@ -213,7 +220,7 @@ def test_nrrd_spacings_with_units(tmp_path):
 def test_imagej_units(tmp_path, unit, res, depth, expect):
     tifffile.imwrite(tmp_path / "u.tif", labels(), imagej=True, resolution=res,
                      metadata={"axes": "ZYX", "spacing": depth, "unit": unit})
-    assert read_image(tmp_path / "u.tif").spacing == pytest.approx(expect, rel=1e-9)
+    assert read_image(tmp_path / "u.tif").spacing == pytest.approx(expect, rel=ROUNDOFF)
 
 
 @pytest.mark.parametrize("unit, z", [("\\u00B5m", 1.0), ("nm", 0.001)])
@@ -223,7 +230,7 @@ def test_imagej_without_spacing_has_depth_one(tmp_path, logged, unit, z):
     res = (2.0, 2.5) if unit != "nm" else (0.002, 0.0025)
     tifffile.imwrite(tmp_path / "d.tif", labels(), description=description, resolution=res, metadata=None)
     im = read_image(tmp_path / "d.tif")
-    assert im.spacing == pytest.approx((0.5, 0.4, z), rel=1e-9)
+    assert im.spacing == pytest.approx((0.5, 0.4, z), rel=ROUNDOFF)
     assert "voxel depth is 1" in logged()
 
 

@@ -13,11 +13,17 @@ import pytest
 
 from capillary.geometry import phantom as ph
 from capillary.geometry import villi
+from evidence import bound
 
 P = villi.StraightParams(length=50.0)  # R0 = 5, Rv = 15 um
 #: a stratified 4 x 4 set of grid positions (x, y offsets in voxels): the digitisation error of
 #: one stack depends on where the grid lies; the rms over these is a stable measure of it
 OFFSETS = [((i + 0.5) / 4 + 0.0618, (j + 0.5) / 4 + 0.0414) for i in range(4) for j in range(4)]
+#: round-off level (exact arithmetic on both sides: measured 0)
+ROUNDOFF = bound("phantom.roundoff", 1e-12, measured=0.0)
+#: The exported surfaces are Gmsh meshes, which may differ on another machine: the figures below that
+#: depend on them are the worst over export sizes 0.97, 0.99, 1, 1.03 um (1 um voxels) and 0.49, 0.5,
+#: 0.51 um (0.5 um voxels).
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +68,9 @@ def test_occupancy_of_a_box_is_exact():
     fx = np.array([1.0, 0.5, 0.0])  # voxels x = 0, 1, 2: columns -0.25|0.25, 0.75|1.25, 1.75|2.25
     fy = np.array([0.5, 0.0, 0.0])  # y: -0.25 out, 0.25 in | 0.75 out
     fz = np.array([0.2, 1.0, 1.0, 0.1])
-    assert np.allclose(occ, fz[:, None, None] * fy[None, :, None] * fx[None, None, :], atol=1e-6)
+    # float32 occupancies: measured 1.5e-9 off the exact fractions
+    exact = fz[:, None, None] * fy[None, :, None] * fx[None, None, :]
+    assert np.abs(occ - exact).max() < bound("phantom.box.occupancy", 4e-9, measured=1.5e-9)
 
 
 def test_columns_through_an_edge_are_recast(monkeypatch):
@@ -72,7 +80,7 @@ def test_columns_through_an_edge_are_recast(monkeypatch):
     tri = _box(-1.0, 1.0, -1.0, 1.0, 0.0, 2.0)
     occ, info = ph._occupancy(tri, (2, 4, 4), (0.5, 0.5, 1.0), (-0.75, -0.75, 0.5), 1)
     assert info["recast"] > 0
-    assert np.allclose(occ, 1.0, atol=1e-6)  # columns -0.75 .. 0.75, slices 0..2: all inside
+    assert np.abs(occ - 1.0).max() < ROUNDOFF  # columns -0.75 .. 0.75, slices 0..2: all inside
 
 
 def test_occupancy_of_a_tilted_polyhedron():
@@ -83,20 +91,25 @@ def test_occupancy_of_a_tilted_polyhedron():
     tri = np.asarray(m.triangles, float)
     occ, info = ph._occupancy(tri, (20, 20, 20), (0.5, 0.5, 0.5), (-4.75, -4.75, -4.75), 6)
     assert info["recast"] == 0
-    # the sampling in x, y only: measured -0.02 %
-    assert occ.sum() * 0.125 == pytest.approx(m.volume, rel=1e-3)
-    assert occ.min() >= 0.0 and occ.max() <= 1.0
+    # the sampling in x, y only: measured -0.0132 %
+    assert abs(occ.sum() * 0.125 / m.volume - 1) < bound("phantom.tilted.volume", 3.5e-4, measured=1.33e-4)
+    assert occ.min() >= 0.0 and occ.max() <= 1.0  # not a tolerance: an occupancy is a fraction
 
 
 # --------------------------------------------------------------------- volumes vs CAD
 
 
+#: at the default grid position, measured: 1 um lumen +0.586 %, villus +0.162 %; 0.5 um (the same xy
+#: grid for both z spacings; z is integrated exactly) lumen +0.904 %, villus +0.303 %
+VOX1 = (bound("phantom.vox1.lumen", 1.6e-2, measured=5.86e-3), bound("phantom.vox1.villus", 4.5e-3, measured=1.62e-3))
+VOX05 = (bound("phantom.vox05.lumen", 2.5e-2, measured=9.05e-3),
+         bound("phantom.vox05.villus", 8.5e-3, measured=3.03e-3))
+
+
 @pytest.mark.parametrize("spacing, which, tol", [
-    # measured at the default grid position: lumen +0.59 %, villus +0.16 %
-    ((1.0, 1.0, 1.0), "surf1", (0.018, 0.005)),
-    # measured: lumen +0.90 %, villus +0.30 % (the same xy grid as below; z is integrated exactly)
-    ((0.5, 0.5, 0.5), "surf05", (0.027, 0.009)),
-    ((0.5, 0.5, 1.0), "surf05", (0.027, 0.009)),
+    ((1.0, 1.0, 1.0), "surf1", VOX1),
+    ((0.5, 0.5, 0.5), "surf05", VOX05),
+    ((0.5, 0.5, 1.0), "surf05", VOX05),
 ])
 def test_voxel_volumes_against_cad(spacing, which, tol, request):
     surf = request.getfixturevalue(which)
@@ -104,10 +117,10 @@ def test_voxel_volumes_against_cad(spacing, which, tol, request):
     el, ev = _errors(st)
     assert abs(el) < tol[0] and abs(ev) < tol[1], (el, ev)
     assert st.labels.dtype == np.uint8 and set(np.unique(st.labels)) == {0, 1, 2}
-    # faceting: the exported surfaces lie on average < 1.5 % of a voxel inside the CAD ones
-    # (measured 1.1 % lumen, 0.3 % villus at 1 um; 0.6 %, 0.2 % at 0.5 um)
+    # faceting: the exported surfaces lie inside the CAD ones (one-sided), on average by a small fraction
+    # of a voxel (measured: lumen 1.13 %, villus 0.33 % at 1 um; 0.57 %, 0.17 % at 0.5 um; at most 1.17 %)
     for f in st.facet.values():
-        assert 0.0 < f["displacement_per_voxel"] < 0.015
+        assert 0.0 < f["displacement_per_voxel"] < bound("phantom.facet.displacement", 0.015, measured=0.0118)
 
 
 def test_voxel_volume_error_shrinks_with_the_voxel_size(surf1, surf05):
@@ -116,21 +129,26 @@ def test_voxel_volume_error_shrinks_with_the_voxel_size(surf1, surf05):
         e = np.array([_errors(ph.voxelise("straight", P, spacing=spacing, surfaces=surf, offset=o))
                       for o in OFFSETS])
         rms[spacing] = np.sqrt((e ** 2).mean(axis=0))
-    # measured rms over the 16 grid positions (lumen, villus): 1 um 1.86 %, 0.25 %;
-    # 0.5 um 0.56 %, 0.11 % (also 0.5 x 0.5 x 1: z is integrated exactly)
-    assert np.all(rms[(1.0, 1.0, 1.0)] < [0.056, 0.0075])
-    assert np.all(rms[(0.5, 0.5, 0.5)] < [0.017, 0.0034])
-    assert np.all(rms[(0.5, 0.5, 1.0)] < [0.017, 0.0034])
-    # halving the voxel: measured ratios 0.30 (lumen) and 0.46 (villus)
-    assert np.all(rms[(0.5, 0.5, 0.5)] < 0.75 * rms[(1.0, 1.0, 1.0)])
+    # measured rms over the 16 grid positions (lumen, villus): 1 um 1.86 %, 0.262 %;
+    # 0.5 um 0.561 %, 0.115 % (also 0.5 x 0.5 x 1: z is integrated exactly)
+    rms1 = [bound("phantom.rms1.lumen", 0.055, measured=1.86e-2), bound("phantom.rms1.villus", 7.5e-3, measured=2.62e-3)]
+    rms05 = [bound("phantom.rms05.lumen", 1.65e-2, measured=5.62e-3),
+             bound("phantom.rms05.villus", 3.4e-3, measured=1.15e-3)]
+    assert np.all(rms[(1.0, 1.0, 1.0)] < rms1)
+    assert np.all(rms[(0.5, 0.5, 0.5)] < rms05)
+    assert np.all(rms[(0.5, 0.5, 1.0)] < rms05)
+    # halving the voxel: measured ratios 0.30 .. 0.31 (lumen) and 0.46 .. 0.467 (villus)
+    halving = bound("phantom.rms.halving", 0.75, measured=0.467)
+    assert np.all(rms[(0.5, 0.5, 0.5)] < halving * rms[(1.0, 1.0, 1.0)])
 
 
 def test_branched_volumes_and_openings():
     st = ph.voxelise("branched", spacing=(1.0, 1.0, 1.0))
     el, ev = _errors(st)
-    # measured: lumen -0.07 %, villus +0.37 % (of which +0.08 % is the CAD value's own error:
-    # OCC's volume of the ellipsoidal cap, cap_height != villus_radius, is 0.08 % low)
-    assert abs(el) < 0.01 and abs(ev) < 0.011, (el, ev)
+    # measured: lumen -0.066 .. -0.133 %, villus +0.367 .. +0.373 % (of which +0.08 % is the CAD value's
+    # own error: OCC's volume of the ellipsoidal cap, cap_height != villus_radius, is 0.08 % low)
+    assert abs(el) < bound("phantom.branched.lumen", 3.5e-3, measured=1.33e-3), el
+    assert abs(ev) < bound("phantom.branched.villus", 1.1e-2, measured=3.74e-3), ev
     from scipy import ndimage
 
     first = st.labels[0]
@@ -153,18 +171,20 @@ def test_axes_and_slices(surf1, clean1):
     assert x[0] <= -18 and x[-1] >= 18 and x[1] > -18 and x[-2] < 18
     assert y[0] <= -18 and y[-1] >= 18
     # z: the cut planes on voxel boundaries, the stack ending inside the extensions
+    # n = round(extend / 4 / dz) = 2 slices beyond each plane
     assert st.section == (0.0, 50.0)
-    assert z[0] - 0.5 < 0.0 and z[0] - 0.5 > -3.0 and z[-1] + 0.5 > 50.0 and z[-1] + 0.5 < 53.0
-    assert np.all(np.isclose(np.abs(np.round(z - 0.5) - (z - 0.5)), 0.0))
+    assert abs((z[0] - 0.5) - -2.0) < ROUNDOFF and abs((z[-1] + 0.5) - 52.0) < ROUNDOFF
+    assert np.abs(np.round(z - 0.5) - (z - 0.5)).max() < ROUNDOFF
     # the straight villus has its axis along z: the same disc in every slice, centred on x = y = 0
     for lab in (st.labels[0], st.labels[nz // 2], st.labels[-1]):
         jj, ii = np.nonzero(lab == 2)
         assert lab[jj, ii].size > 50
         cx, cy = st.physical(np.stack([np.zeros_like(jj), jj, ii], axis=1)).mean(axis=0)[:2]
-        assert abs(cx) < 0.1 and abs(cy) < 0.1
+        # the digitised disc's centroid: measured (0.0737, -0.0415) um
+        assert max(abs(cx), abs(cy)) < bound("phantom.axes.centroid", 0.1, measured=0.0738)
         assert np.any(lab == 1) and np.any(lab == 0)  # first and last slices cut villus and lumen
     # physical() and index() are inverse; (k, j, i) -> origin + (i dx, j dy, k dz)
-    assert np.allclose(st.physical((2, 3, 4)), np.asarray(st.origin) + [4.0, 3.0, 2.0])
+    assert np.abs(st.physical((2, 3, 4)) - (np.asarray(st.origin) + [4.0, 3.0, 2.0])).max() < ROUNDOFF
     assert tuple(st.index(st.physical((2, 3, 4)))) == (2, 3, 4)
     # anisotropic z: half the slices
     st2 = ph.voxelise("straight", P, spacing=(1.0, 1.0, 2.0), surfaces=surf1)
@@ -210,12 +230,15 @@ def test_noise_is_deterministic_and_near_the_surface(surf1, clean1):
         edge[tuple(lo)] |= d
         edge[tuple(hi)] |= d
     dist = ndimage.distance_transform_edt(~edge)
-    assert dist[flipped].max() <= 2.0
+    # measured: every flipped voxel is a boundary voxel (distance 0)
+    assert dist[flipped].max() <= bound("phantom.noise.distance", 2, measured=0, kind="count")
     # volumes: measured changes lumen -0.05 %, villus +0.13 % (noise 0.1, seed 7; seed 8: -0.33 %,
-    # +0.10 %); a noise s.d. of 0.2 would flip 0.6 % of ALL voxels (2.5 sigma), lumen +10 %
+    # +0.10 %; over the export sizes at most 0.33 %, 0.17 %); a noise s.d. of 0.2 would flip 0.6 % of
+    # ALL voxels (2.5 sigma), lumen +10 %
+    change = [bound("phantom.noise.lumen", 9e-3, measured=3.32e-3), bound("phantom.noise.villus", 5e-3, measured=1.73e-3)]
     for st in (a, c):
         d = np.array(_errors(st)) - np.array(_errors(clean1))
-        assert np.all(np.abs(d) < [0.01, 0.004]), d
+        assert np.all(np.abs(d) < change), d
 
 
 def test_blur(clean1):
@@ -226,10 +249,12 @@ def test_blur(clean1):
     assert (st.labels != clean1.labels).any()
     # a Gaussian PSF moves the 1/2 level of a disc of radius R inward by ~ sigma^2 / (2 R): the
     # area changes by -sigma^2 / R^2, -4 % for the lumen (R0 = 5), -0.44 % for the villus (15);
-    # measured -4.46 % and -0.42 % relative to the clean stack
+    # measured -4.46 % and -0.42 % relative to the clean stack (off the theory by -0.456 % and
+    # +0.020 %; over the export sizes the lumen's is -0.456 .. +0.206 %)
     d = np.array(_errors(st)) - np.array(_errors(clean1))
     theory = -sigma ** 2 / np.array([P.radius, P.radius + P.thickness]) ** 2
-    assert np.all(np.abs(d - theory) < [0.015, 0.0015]), (d, theory)
+    off = [bound("phantom.blur.lumen", 1.2e-2, measured=4.57e-3), bound("phantom.blur.villus", 6e-4, measured=2.01e-4)]
+    assert np.all(np.abs(d - theory) < off), (d, theory)
 
 
 # ---------------------------------------------------------------------------- output
@@ -246,19 +271,20 @@ def test_write_tiff_round_trip(surf1, tmp_path):
         page = tif.pages[0]
         xr, yr = page.tags["XResolution"].value, page.tags["YResolution"].value
     assert arr.dtype == np.uint8 and arr.shape == st.shape and np.array_equal(arr, st.labels)
-    assert md["spacing"] == pytest.approx(1.5) and md["unit"] == "um"
-    assert xr[1] / xr[0] == pytest.approx(0.5, rel=1e-6) and yr[1] / yr[0] == pytest.approx(0.75, rel=1e-6)
-    assert p.stat().st_size < max(st.labels.nbytes / 10, 2048)  # zlib: labels compress well
+    assert md["spacing"] == 1.5 and md["unit"] == "um"
+    assert xr[1] / xr[0] == 0.5 and yr[1] / yr[0] == 0.75     # the rationals 1/2 and 3/4: exact
+    # zlib: labels compress well (measured 10.78 times)
+    assert st.labels.nbytes / p.stat().st_size > bound("phantom.tiff.compression", 8.0, measured=10.7, kind="floor")
     from capillary.geometry import imageio
 
     back = imageio.read_image(p)                 # the origin comes back: voxels where the generator has them
-    assert back.spacing == pytest.approx((0.5, 0.75, 1.5)) and back.origin == pytest.approx(st.origin, abs=1e-9)
+    assert back.spacing == (0.5, 0.75, 1.5) and np.abs(np.subtract(back.origin, st.origin)).max() < ROUNDOFF
 
     q = ph.write_npy(st, tmp_path / "phantom.npy")
     assert np.array_equal(np.load(q), st.labels)
     r = ph.write_truth(st, tmp_path / "phantom.json")
     t = json.loads(r.read_text())
     assert t["spacing_xyz_um"] == [0.5, 0.75, 1.5] and t["shape_zyx"] == list(st.shape)
-    assert t["origin_xyz_um"] == pytest.approx(list(st.origin)) and t["z_planes"] == [0.0, 50.0]
-    assert t["exact"]["lumen_volume"] == pytest.approx(math.pi * 25 * 50)
+    assert t["origin_xyz_um"] == list(st.origin) and t["z_planes"] == [0.0, 50.0]
+    assert abs(t["exact"]["lumen_volume"] / (math.pi * 25 * 50) - 1) < ROUNDOFF
     assert t["params"]["length"] == 50.0 and t["labels"] == {"background": 0, "tissue": 1, "lumen": 2}

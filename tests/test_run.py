@@ -7,6 +7,7 @@ or damaged input (exit 2, run directory as it was), post-processing on 1 and
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -16,7 +17,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from evidence import bound
 from mpi4py import MPI
+from tiny import TINY
 
 from capillary import pipeline as pl
 from capillary.cli import main
@@ -25,27 +28,6 @@ from capillary.report import SUMMARY_FIELDS, SWEEP_FIELDS, validate_summary
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 MPIRUN = BIN / "mpirun"
-
-#: the tiny straight villus: R0 = 5, d = 5, L = 30 um; ~1.5k tetrahedra
-TINY = """
-[geometry]
-kind = "straight"
-[geometry.straight]
-radius = 5.0
-thickness = 5.0
-length = 30.0
-[mesh]
-size = 4.0
-wall_size = 2.5
-wall_distance = 4.0
-curvature = 12
-[transport]
-degree = 1
-[sweep]
-values = [0.5, 5.0]
-[output]
-directory = "unused"
-"""
 
 
 def clean_env():
@@ -135,6 +117,16 @@ def tiny_run(shared_tmp, tiny_config, comm):
 # ------------------------------------------------------------- the run
 
 
+def recorded_outputs(m: dict) -> dict[str, dict]:
+    """{path relative to the run: {size, sha256}} of every output file the manifest records."""
+    out = {}
+    for name, e in m["stages"].items():
+        out.update({f"{name}/{f}": rec for f, rec in e.get("outputs", {}).items()})
+        for pid, pe in e.get("points", {}).items():
+            out.update({f"{name}/{pid}/{f}": rec for f, rec in pe["outputs"].items()})
+    return out
+
+
 def _check_run(run: Path, ranks: int):
     m = json.loads((run / "manifest.json").read_text())
     assert m["ranks"] == ranks and m["config_sha256"] == pl.sha256_json(m["config"])
@@ -143,43 +135,58 @@ def _check_run(run: Path, ranks: int):
         assert e["status"] == "complete" and e["wall_time"] > 0 and e["ranks"] == ranks, name
     assert list(m["stages"]["transport"]["points"]) == ["max", "dP_0.5", "dP_5"]
     assert {"DOLFINx", "PETSc", "ADIOS2", "adios4dolfinx", "capillary"} <= set(m["versions"])
+    # every file of the run is one the manifest records, with the recorded size and SHA-256, and
+    # every documented checkpoint (docs/pipeline.md) is among them, not empty
+    rec = recorded_outputs(m)
+    on_disk = {p.relative_to(run).as_posix() for p in run.rglob("*") if p.is_file()}
+    assert on_disk - set(rec) == {"manifest.json", ".lock"} and set(rec) <= on_disk
+    for f, r in rec.items():
+        data = (run / f).read_bytes()
+        assert len(data) == r["size"] and hashlib.sha256(data).hexdigest() == r["sha256"], f
     for f in ("geometry/villus.msh", "mesh/mesh.bp", "flow/flow.bp", "flow/velocity.bp", "flow/vtx/u.bp",
               "flow/vtx/p.bp", "flow/vtx/wss.bp", "transport/max/c_max.bp", "transport/dP_0.5/c.bp",
               "transport/dP_5/c.bp", "transport/dP_5/vtx/c_full.bp", "transport/dP_5/vtx/c_flow.bp",
               "postprocess/summary.json"):
-        assert (run / f).exists(), f
-    # a sweep point stores its two concentrations only (the mesh and u are in flow/velocity.bp)
+        assert any((k == f or k.startswith(f + "/")) and r["size"] > 0 for k, r in rec.items()), f
+    # a sweep point stores its two concentrations only (the mesh and u are in flow/velocity.bp):
+    # measured 0.21 of velocity.bp's size; with the mesh and u it would exceed 1
     size = lambda p: sum(f.stat().st_size for f in p.rglob("*") if f.is_file())  # noqa: E731
     assert size(run / "transport" / "dP_5" / "c.bp") < 0.5 * size(run / "flow" / "velocity.bp")
     assert not (run / ".tmp").exists()
     s = validate_summary(summary(run))
     assert s["run"]["run_ranks"] == ranks
-    g, fl, ox = s["geometry"], s["flow"], s["oxygen"]
-    # Poiseuille (Eq 11) for the faceted tube: the circle of the inlet's area
-    r_in = math.sqrt(g["inlet_area"] / math.pi)
-    mu, L = 1.0e-3, 30.0
-    R_exact = 8 * mu * L / (math.pi * r_in**4)
-    assert fl["R"] == pytest.approx(R_exact, rel=0.03)
-    assert fl["u_max"] == pytest.approx(fl["dP_ref"] * r_in**2 / (4 * mu * L), rel=0.05)
-    assert abs(fl["Q_balance"]) < 1e-6
-    assert fl["Q"]["INLET"] == pytest.approx(-fl["Q"]["OUTLET_1"], rel=1e-6)
-    assert fl["R_cap"] == pytest.approx(fl["R"] / g["capillary_volume"], rel=1e-12)
-    assert g["capillary_length"] == pytest.approx(L, rel=0.05)
-    # the concentric annulus (Eq 14 exact), radii of the faceted surfaces' areas
-    r_v = math.sqrt((g["inlet_area"] + (g["villous_volume"] - g["capillary_volume"]) / L) / math.pi)
-    D, c = 1.7e3, ox["c_mat"]
-    N_max_exact = 2 * math.pi * D * L * c / math.log(r_v / r_in)
-    # P1 with about two cells across the tissue: measured +5.9 %
-    assert ox["N_max"] == pytest.approx(N_max_exact, rel=0.08)
-    assert ox["N_max_balance_error"] < 1e-8
+    g, fl, ox, ph = s["geometry"], s["flow"], s["oxygen"], m["config"]["physics"]
+    mu, D, B, c = ph["mu"], ph["D"], ph["B"], ox["c_mat"]
+    # the exact references of the nominal straight villus R0 = 5, d = 5, L = 30 (verification.md 1, 3).
+    # curvature = 12 makes the cross-sections about 12-gons inscribed in the circles (inlet area
+    # -4.5 %), so faceting shrinks the lumen: R above Poiseuille's, u_max below it.  Measured over 17
+    # meshes (size 3.7-4.3, wall_size 2.2-2.8, wall_distance 3.4-4.6) and 2 ranks.
+    nominal = m["config"]["geometry"]["straight"]
+    R0, d, L = nominal["radius"], nominal["thickness"], nominal["length"]
+    R_exact = 8 * mu * L / (math.pi * R0**4)                 # Eq (11)
+    u_exact = fl["dP_ref"] * R0**2 / (4 * mu * L)
+    N_max_exact = 2 * math.pi * D * L * c / math.log1p(d / R0)  # the concentric annulus, exact in 3D
+    assert 0 < fl["R"] / R_exact - 1 < bound("run.R.tiny", 1.1e-1, measured=8.65e-2)
+    assert 0 < 1 - fl["u_max"] / u_exact < bound("run.u_max.tiny", 5.5e-2, measured=4.39e-2)
+    # R_cap = R / capillary volume: R up and the volume down, both by the faceting
+    R_cap_exact = R_exact / (math.pi * R0**2 * L)
+    assert 0 < fl["R_cap"] / R_cap_exact - 1 < bound("run.R_cap.tiny", 1.5e-1, measured=1.238e-1)
+    # one sum of int u.n over the openings, relative to Q: the Krylov solve's (ksp_rtol = 1e-8) mass balance
+    assert abs(fl["Q_balance"]) < bound("run.Q_balance.tiny", 4e-8, measured=1.41e-8)
+    # the skeleton of the straight tube is its axis between the cut planes: exactly L on every mesh measured
+    assert abs(g["capillary_length"] / L - 1) <= bound("run.length.tiny", 1e-12, measured=0.0)
+    # P1 with about two cells across the tissue overestimates the flux (the Galerkin energy bounds
+    # the exact one from above); the faceting of the two surfaces moves it both ways
+    assert 0 < ox["N_max"] / N_max_exact - 1 < bound("run.N_max.tiny", 6e-2, measured=4.56e-2)
+    # the residual fluxes through VILLUS and WALL cancel up to the Krylov tolerance (ksp_rtol = 1e-10)
+    assert ox["N_max_balance_error"] < bound("run.N_max_balance.tiny", 4e-11, measured=1.42e-11)
     rows = s["sweep"]
     assert [r["dP"] for r in rows] == [0.5, 5.0]
-    B = 141.0
     for r in rows:
-        assert r["balance_error"] < 1e-7 and r["balance_error_flow"] < 1e-7
+        assert r["balance_error"] < bound("run.balance.tiny", 5e-10, measured=1.71e-10)
+        assert r["balance_error_flow"] < bound("run.balance_flow.tiny", 1.4e-11, measured=4.97e-12)
         assert 0 < r["N"] < r["N_flow"] < B * r["Q"] * c  # N_flow below the saturated Eq 13 bound
         assert r["N"] < ox["N_max"]
-        assert r["Q"] == pytest.approx(r["dP"] / fl["R"], rel=1e-12)
     assert rows[1]["N"] > rows[0]["N"] and rows[1]["N_ratio"] < rows[0]["N_ratio"]
 
 
@@ -202,27 +209,37 @@ def test_rerun_of_a_finished_run_does_nothing(tiny_run, tiny_config, comm, capsy
 
 
 def test_run_with_the_nonlinear_haemoglobin_law(tiny_run, shared_tmp, comm):
-    """transport.nonlinear = true: Newton at every point; post-processing
-    recomputes N and the residual fluxes of Eq (2) from the stored c alone and
-    gets the solver's values; the law changes N (Fig 3C vs 3D) but not N_max."""
+    """transport.nonlinear = true on the linear run's own mesh (geometry.kind = "msh"): Newton at
+    every point; post-processing recomputes N and the residual fluxes of Eq (2) from the stored c
+    alone and gets the solver's values; the law changes N (Fig 3C vs 3D) but not N_max."""
     cfg = shared_tmp / f"tiny-nl-{comm.size}.toml"
-    on_root(comm, lambda: cfg.write_text(TINY.replace("[transport]\n", "[transport]\nnonlinear = true\n")))
+    msh = tiny_run / "geometry" / "villus.msh"
+    text = TINY.replace('kind = "straight"', f'kind = "msh"\nmsh = "{msh}"')
+    on_root(comm, lambda: cfg.write_text(text.replace("[transport]\n", "[transport]\nnonlinear = true\n")))
     comm.barrier()
     run = shared_tmp / f"tiny-nl-run-{comm.size}"
     assert main(["-q", "run", str(cfg), "--out", str(run)]) == 0
     comm.barrier()
     nl, lin = summary(run), summary(tiny_run)
     assert nl["oxygen"]["law"] == "hill(P50=20, n=2.6)" and lin["oxygen"]["law"] == "linear"
-    assert nl["oxygen"]["N_max"] == pytest.approx(lin["oxygen"]["N_max"], rel=1e-12)
+    # the same mesh, the same linear N_max problem: equal to round-off
+    assert abs(nl["oxygen"]["N_max"] / lin["oxygen"]["N_max"] - 1) <= bound("run.nl.N_max", 1e-12, measured=0.0)
     m = json.loads((run / "manifest.json").read_text())
     for row, row_lin in zip(nl["sweep"], lin["sweep"]):
         res = m["stages"]["transport"]["points"][f"dP_{row['dP']:g}"]["result"]
-        assert res["law"] == "hill(P50=20, n=2.6)" and res["newton_iterations"] >= 1
-        assert row["N"] == pytest.approx(res["N"], rel=1e-10)
-        assert row["N_flow"] == pytest.approx(res["N_flow"], rel=1e-10)
-        assert row["balance_error"] < 1e-6 and row["balance_error_flow"] < 1e-6
-        assert row["N"] != pytest.approx(row_lin["N"], rel=1e-3)  # the law matters ...
-        assert row["N"] == pytest.approx(row_lin["N"], rel=0.3)  # ... but stays close (Fig 3C/3D)
+        assert res["law"] == "hill(P50=20, n=2.6)"
+        # Newton steps of the two problems at each point (4-7 measured)
+        for its in (res["newton_iterations"], res["newton_iterations_flow"]):
+            assert 1 <= its <= bound("run.nl.newton", 9, measured=7, kind="count")
+        # post-processing's N and N_flow from the stored c against the solver's: round-off
+        recompute = bound("run.nl.recompute", 1e-12, measured=2.2e-16)
+        assert abs(row["N"] / res["N"] - 1) <= recompute and abs(row["N_flow"] / res["N_flow"] - 1) <= recompute
+        nl_balance = bound("run.nl.balance", 1.4e-11, measured=4.9e-12)
+        assert row["balance_error"] < nl_balance and row["balance_error_flow"] < nl_balance
+        # the law matters (+4 % at 0.5 Pa, -11 % at 5 Pa) but stays close (Fig 3C/3D)
+        change = abs(row["N"] / row_lin["N"] - 1)
+        assert bound("run.nl.law_floor", 2e-2, measured=3.82e-2, kind="floor") < change
+        assert change < bound("run.nl.law_change", 1.5e-1, measured=1.094e-1)
 
 
 def test_summary_schema_is_documented():
@@ -294,7 +311,7 @@ def test_rerun_and_refusals_on_two_ranks(tiny_run, tiny_config, shared_tmp, comm
 
 def test_postprocess_agrees_on_1_and_2_ranks(tiny_run, tiny_config, shared_tmp, comm):
     """A run written on 1 rank post-processed on 2, and one written on 2
-    post-processed on 1: every reported quantity agrees to 1e-8 relative."""
+    post-processed on 1: every reported quantity agrees to round-off."""
     if comm.size > 1:
         pytest.skip("spawns its own processes; run in the serial pass")
     # written on 1 (the fixture), read on 2
@@ -314,8 +331,11 @@ def test_postprocess_agrees_on_1_and_2_ranks(tiny_run, tiny_config, shared_tmp, 
     d21 = max_rel_diff(written, summary(b))
     print(f"\npostprocess 1 -> 2 ranks: max rel diff {d12[0]:.3e} ({d12[1]}), balance errors {d12[2]:.1e}"
           f"\npostprocess 2 -> 1 ranks: max rel diff {d21[0]:.3e} ({d21[1]}), balance errors {d21[2]:.1e}")
-    assert d12[0] < 1e-8 and d21[0] < 1e-8
-    assert d12[2] < 1e-10 and d21[2] < 1e-10
+    # rank independence: round-off (measured 1.6e-15 for the quantities, 7.3e-16 for the balance errors)
+    assert d12[0] <= bound("run.ranks.quantities", 1e-12, measured=1.62e-15)
+    assert d21[0] <= bound("run.ranks.quantities", 1e-12, measured=1.62e-15)
+    assert d12[2] <= bound("run.ranks.balance", 1e-12, measured=7.3e-16)
+    assert d21[2] <= bound("run.ranks.balance", 1e-12, measured=7.3e-16)
 
 
 # ------------------------------------------------------------ SIGKILL

@@ -1,78 +1,115 @@
 """Scaling laws (Eqs 11-19) and the exact references they rest on
 (../shared/reference/verification.md): Graetz series, Leveque constant,
-annulus.  Pure numbers, no FEniCSx."""
+annulus.  Pure numbers, no FEniCSx.  Measured figures: docs/scaling.md."""
 
 import math
 
 import numpy as np
 import pytest
+from evidence import bound
+from scipy.special import gamma, zeta
 
 from capillary import scaling as sc
 
-# verification.md, section 2: lambda_n, G_n (Brown 1960)
+# verification.md, section 2: lambda_n, G_n (Brown 1960), 8 decimals
 TABLE = [(2.70436442, 0.74877456), (6.67903145, 0.54382796), (10.67337954, 0.46286106),
          (14.67107846, 0.41541845), (18.66987186, 0.38291919)]
 # verification.md: x*, theta_m, mean Nusselt (converged series, 5 digits)
 THETA = [(0.001, 0.94032, 15.384), (0.005, 0.83622, 8.943), (0.01, 0.75111, 7.155), (0.02, 0.62803, 5.815),
          (0.05, 0.39530, 4.641), (0.1, 0.18971, 4.156), (0.2, 0.04393, 3.906)]
+#: the Leveque constant of the mean Nusselt number, 3^(1/3) / Gamma(4/3) = 1.61510 (verification.md: 1.6151)
+LEVEQUE = 3 ** (1 / 3) / gamma(4 / 3)
+#: formulas evaluated two ways (a product in another order): round-off
+ROUNDOFF = bound("scaling.formulas", 1e-12, measured=4.5e-16)
+
+
+def rel(x, ref):
+    """|x / ref - 1| (pytest.approx would add an absolute 1e-12, larger than these ug/s)."""
+    return abs(x / ref - 1)
 
 
 def test_graetz_eigen_matches_table():
     lam, G = sc.graetz_eigen(60)
+    # the table's 8 decimals: measured 4.5e-9 (lambda_n), 8.2e-9 (G_n)
+    tol = bound("scaling.graetz.table", 2.4e-8, measured=8.2e-9)
     for (l_ref, g_ref), l, g in zip(TABLE, lam, G):
-        assert l == pytest.approx(l_ref, abs=2e-7)
-        assert g == pytest.approx(g_ref, abs=2e-7)
-    # large-n asymptote lambda_n ~ 4 n + 8/3 (n from 0)
+        assert l == pytest.approx(l_ref, abs=tol)
+        assert g == pytest.approx(g_ref, abs=tol)
+    # the large-n asymptote lambda_n ~ 4 n + 8/3 (n from 0): the deviation shrinks with every n
+    # (0.038 at n = 0, 2.6e-4 at n = 30)
     n = np.arange(60)
-    assert np.max(np.abs(lam[30:] - (4 * n[30:] + 8 / 3))) < 1e-3
+    dev = np.abs(lam - (4 * n + 8 / 3))
+    assert np.all(np.diff(dev) < 0)
+    assert dev[30] < bound("scaling.graetz.asymptote_n30", 5e-4, measured=2.61e-4)
 
 
 def test_graetz_theta_m_table():
     for x, th, nu in THETA:
-        assert sc.graetz_theta_m(x) == pytest.approx(th, abs=1e-5)
-        assert sc.graetz_nusselt_mean(x) == pytest.approx(nu, rel=2e-4)
-    # theta_m(0) = 8 sum G/lambda^2 = 1 (the series' normalisation), decreasing
-    assert sc.graetz_theta_m(0.0) == pytest.approx(1.0, abs=2e-3)  # slow tail at x* = 0
+        # the table's 5 digits: measured 5.0e-6 (theta_m), 9.3e-5 relative (Nu_m)
+        assert sc.graetz_theta_m(x) == pytest.approx(th, abs=bound("scaling.graetz.theta_m", 1e-5, measured=4.98e-6))
+        assert rel(sc.graetz_nusselt_mean(x), nu) < bound("scaling.graetz.nu_m", 2e-4, measured=9.33e-5)
+    # theta_m(0) = 8 sum G_n / lambda_n^2 = 1: the 60 terms leave 1.0148e-3, which is the tail
+    # 8 sum_{n >= 60} 1.01276 lambda_n^(-7/3) of the asymptotes G_n ~ 1.01276 lambda_n^(-1/3)
+    # (Sellars, Tribus & Klein 1956), lambda_n ~ 4 n + 8/3 (a Hurwitz zeta)
+    tail = 8 * 1.01276 * 4 ** (-7 / 3) * zeta(7 / 3, 60 + 2 / 3)
+    assert abs(sc.graetz_theta_m(0.0) + tail - 1) < bound("scaling.graetz.normalisation", 1.5e-7, measured=5.83e-8)
     xs = np.logspace(-3, 0, 20)
     assert np.all(np.diff(sc.graetz_theta_m(xs)) < 0)
 
 
 def test_graetz_limits():
     lam, _ = sc.graetz_eigen(5)
-    # fully developed mean Nusselt number tends to lambda_1^2 / 2 = 3.65679
-    assert lam[0] ** 2 / 2 == pytest.approx(3.65679, abs=1e-5)
-    assert sc.graetz_nusselt_mean(5.0) == pytest.approx(3.65679 + math.log(8 * TABLE[0][1] / lam[0] ** 2) / -20,
-                                                        rel=1e-6)
-    # Leveque: Nu_m -> 1.6151 x*^(-1/3) for small x* (asymptote, ~2 % at x* = 1e-3)
-    assert sc.graetz_nusselt_mean(1e-3) == pytest.approx(1.6151 * 1e-3 ** (-1 / 3), rel=0.05)
+    # fully developed mean Nusselt number lambda_1^2 / 2 = 3.65679 (5 decimals; measured 3.5e-6)
+    assert lam[0] ** 2 / 2 == pytest.approx(3.65679, abs=bound("scaling.graetz.nu_inf", 1e-5, measured=3.47e-6))
+    # at x* = 5 the series is its first term: Nu_m = lambda_1^2/2 - ln(8 G_1 / lambda_1^2) / (4 x*),
+    # here with the table's lambda_1, G_1 (their 8 decimals: measured 2.1e-9 relative)
+    (l1, g1), x = TABLE[0], 5.0
+    assert rel(sc.graetz_nusselt_mean(x), l1**2 / 2 - math.log(8 * g1 / l1**2) / (4 * x)) < bound(
+        "scaling.graetz.nu_x5", 6e-9, measured=2.09e-9)
+
+
+def test_leveque_is_the_small_x_asymptote():
+    """Nu_m -> 1.6151 x*^(-1/3) as x* -> 0 (the leading term only: Nu_m - 1.6151 x*^(-1/3) is
+    -0.77 at x* = 1e-3 and -0.99 at 1e-4, tending to a constant, so the relative deficit
+    shrinks like x*^(1/3)).  The series approaches the asymptote from below."""
+    assert round(LEVEQUE, 4) == 1.6151
+    deficit = {x: 1 - sc.graetz_nusselt_mean(x) / (LEVEQUE * x ** (-1 / 3)) for x in (1e-3, 1e-4)}
+    assert 0 < deficit[1e-3] < bound("scaling.leveque.x1e-3", 5e-2, measured=4.748e-2)
+    assert 0 < deficit[1e-4] < bound("scaling.leveque.x1e-4", 3e-2, measured=2.834e-2)
+    assert deficit[1e-4] < deficit[1e-3]
 
 
 def test_alpha_and_leveque_consistency():
-    assert sc.ALPHA == pytest.approx(5.49944, abs=1e-5)
-    # Eq (12) equals B Q c (1 - theta_m) with the Leveque theta_m = exp(-4 x* Nu_m) ~ 4 x* Nu_m
+    # alpha = (12 pi^2)^(1/3) / Gamma(4/3) = (4 pi^2)^(1/3) x the Leveque constant, quoted as 5.49944
+    assert round(sc.ALPHA, 5) == 5.49944
+    assert rel(sc.ALPHA, (4 * math.pi**2) ** (1 / 3) * LEVEQUE) <= ROUNDOFF
+    # Eq (12) equals B Q c (1 - theta_m) with the Leveque theta_m = exp(-4 x* Nu_m) ~ 4 x* Nu_m:
+    # an identity with the exact constant (the quoted 1.6151 is 1.1e-6 off)
     D, B, L, R0, mu, c = 1.7e3, 141.0, 100.0, 5.0, 1e-3, 2.24e-12
     R = sc.poiseuille_resistance(mu, L, R0)
     dP = 50.0
     Q = dP / R
     x = sc.graetz_x_star(D, L, B, Q)
-    leveque = B * Q * c * 4 * x * 1.6151 * x ** (-1 / 3)
-    assert sc.n_flow_leveque(c, D, B, dP, L, R) == pytest.approx(leveque, rel=2e-4)
+    leveque = B * Q * c * 4 * x * LEVEQUE * x ** (-1 / 3)
+    assert rel(sc.n_flow_leveque(c, D, B, dP, L, R), leveque) <= ROUNDOFF
 
 
 def test_flow_regression_limits():
+    """Eq (15) tends to Eq (13) at small dP and to Eq (12) at large dP: the relative gaps are
+    K1 dP^(2/3) / K2 and K2 / (K1 dP^(2/3)), 1.4e-6 at dP = 1e-8 and 1.6e-5 at 1e8 here."""
     D, B, L, R, c = 1.7e3, 141.0, 100.0, 4e-4, 2.24e-12
     small, large = 1e-8, 1e8
-    assert sc.n_flow_regression(c, D, B, small, L, R) == pytest.approx(sc.n_flow_equilibrated(c, B, small, R),
-                                                                      rel=1e-4)
-    assert sc.n_flow_regression(c, D, B, large, L, R) == pytest.approx(sc.n_flow_leveque(c, D, B, large, L, R),
-                                                                      rel=1e-3)
+    assert rel(sc.n_flow_regression(c, D, B, small, L, R), sc.n_flow_equilibrated(c, B, small, R)) < bound(
+        "scaling.eq15.small_dP", 4e-6, measured=1.37e-6)
+    assert rel(sc.n_flow_regression(c, D, B, large, L, R), sc.n_flow_leveque(c, D, B, large, L, R)) < bound(
+        "scaling.eq15.large_dP", 4.5e-5, measured=1.57e-5)
 
 
 def test_graetz_n_flow_limits():
     D, B, L, c = 1.7e3, 141.0, 100.0, 2.24e-12
-    # small Q: the blood leaves saturated (Eq 13)
+    # small Q (x* = 947): the blood leaves saturated (Eq 13), theta_m = 0 in double precision
     Q = 1.0
-    assert sc.graetz_n_flow(D, L, B, Q, c) == pytest.approx(B * Q * c, rel=1e-12)
+    assert rel(sc.graetz_n_flow(D, L, B, Q, c), B * Q * c) <= ROUNDOFF
     # 0 < N_flow < B Q c
     Q = 2e3
     assert 0 < sc.graetz_n_flow(D, L, B, Q, c) < B * Q * c
@@ -81,21 +118,24 @@ def test_graetz_n_flow_limits():
 def test_annulus():
     D, L, c, R0, d = 1.7e3, 100.0, 2.24e-12, 5.0, 10.0
     exact = sc.n_max_annulus_exact(D, L, c, R0, d)
-    assert exact == pytest.approx(2 * math.pi * D * L * c / math.log(3.0), rel=1e-14)
-    assert sc.n_max_annulus(D, 2 * math.pi * R0 * L, c, R0, d) == pytest.approx(exact, rel=1e-14)
-    with pytest.raises(ValueError, match="d must be"):
+    assert rel(exact, 2 * math.pi * D * L * c / math.log(3.0)) <= ROUNDOFF
+    # Eq (14) with A = 2 pi R0 L is the exact annulus
+    assert rel(sc.n_max_annulus(D, 2 * math.pi * R0 * L, c, R0, d), exact) <= ROUNDOFF
+    with pytest.raises(ValueError, match=r"d must be a finite number > 0, got -1\.0"):
         sc.n_max_annulus_exact(D, L, c, R0, -1.0)
 
 
 def test_regression_and_wall_concentration():
-    assert sc.n_regression(1e-9, 1.0) == pytest.approx(1e-9, rel=1e-8)   # flow-limited
-    assert sc.n_regression(1e9, 1.0) == pytest.approx(1.0, rel=1e-8)     # saturation at N_max
-    assert sc.c_inner(2.0, 0.25, 1.0) == pytest.approx(1.5)
+    # Eq (19) N_flow / (1 + N_flow / N_max): relative gap N_flow / N_max = 1e-9 from either limit
+    limit = bound("scaling.eq19.limits", 3e-9, measured=1.0000002e-9)
+    assert rel(sc.n_regression(1e-9, 1.0), 1e-9) < limit   # flow-limited
+    assert rel(sc.n_regression(1e9, 1.0), 1.0) < limit     # saturation at N_max
+    assert sc.c_inner(2.0, 0.25, 1.0) == 1.5               # 2 (1 - 1/4), exact in binary
 
 
 def test_peclet_and_radius():
     # Poiseuille: u_max = 2 U_mean, so B u_max R0 / D = B U_mean (2 R0) / D (the Graetz Pe)
     B, D, R0, U = 141.0, 1.7e3, 5.0, 100.0
-    assert sc.peclet_eff(B, 2 * U, R0, D) == pytest.approx(B * U * 2 * R0 / D)
-    assert sc.equivalent_radius(math.pi * 25 * 10, 10) == pytest.approx(5.0)
-    assert sc.poiseuille_resistance(1e-3, 100.0, 5.0) == pytest.approx(8e-1 / (math.pi * 625))
+    assert rel(sc.peclet_eff(B, 2 * U, R0, D), B * U * 2 * R0 / D) <= ROUNDOFF
+    assert rel(sc.equivalent_radius(math.pi * 25 * 10, 10), 5.0) <= ROUNDOFF
+    assert rel(sc.poiseuille_resistance(1e-3, 100.0, 5.0), 8e-1 / (math.pi * 625)) <= ROUNDOFF

@@ -2,9 +2,10 @@
 
 Round trip (issue 3, Must show): a generated villus is exported as two closed
 STL surfaces extended past its cut planes, fed back with the matching planes
-and inlet, and every tag's volume/area must agree with the generator's own
-mesh within 1 %.  Both meshes approximate the same curved geometry at the
-same sizes, so the comparison is between two independent discretisations.
+and inlet, and every tag's volume/area is compared with the generator's exact
+(CAD) value and with the generator's own mesh at the same sizes (two
+independent discretisations of the same curved geometry).  Gmsh's meshes are
+not bit-identical between runs and machines: the bounds cover that.
 Model building runs on rank 0 (as in the CLI); mesh loading is collective.
 """
 
@@ -23,6 +24,7 @@ from capillary.geometry import surfaces as su
 from capillary.geometry import tags, villi
 from capillary.geometry.model import GeometryError
 from capillary.pipeline import on_root
+from evidence import bound
 
 trimesh = pytest.importorskip("trimesh")
 
@@ -30,6 +32,18 @@ SIZES = dict(size=4.0, wall_size=1.0, wall_distance=6.0)
 #: element sizes of the exported STL surfaces (villus, capillary), um
 EXPORT = dict(size=1.5, capillary_size=0.5)
 KINDS = ("straight", "branched")
+#: round-off level: transforms composed with their inverse, the planes mapped to z = 0 and 100
+#: (measured at most 3.6e-15)
+ROUNDOFF = bound("surfaces.roundoff", 1e-12, measured=3.6e-15)
+#: every tag's volume or area (measured worst: straight CUT -0.848 %, branched OUTLET_k -0.859 % vs
+#: the exact CAD values, all of them below it; straight OUTLET_1 -0.207 %, branched TISSUE -0.186 %
+#: vs the generator's mesh)
+VS_EXACT = bound("surfaces.round_trip.vs_exact", 1.5e-2, measured=8.59e-3)
+VS_GENERATOR = bound("surfaces.round_trip.vs_generator", 5.5e-3, measured=2.07e-3)
+#: the rotated straight round trip against the unrotated one, worst tag: measured 1.1e-5 (TISSUE) for the
+#: test's motion, at most 2.55e-5 over 6 motions, the same with 1 and 4 Gmsh threads (the surface path
+#: meshes in the normalised frame, where the two inputs differ by a turn about z and float32 rounding)
+ROTATED = bound("surfaces.rotated.vs_unrotated", 7.5e-5, measured=2.55e-5)
 
 
 def measures(path, comm):
@@ -60,7 +74,7 @@ def rel_errors(a: dict, b: dict) -> dict:
 
 
 def _table(kind, what, rel):
-    print(f"{kind} vs {what}: " + ", ".join(f"{k} {100 * r:+.2f} %" for k, r in sorted(rel.items())))
+    print(f"{kind} vs {what}: " + ", ".join(f"{k} {100 * r:+.4f} %" for k, r in sorted(rel.items())))
 
 
 # ------------------------------------------------------------------ fixtures
@@ -123,13 +137,16 @@ def _planes(info):
 
 def test_round_trip_same_tags(round_trip):
     """The same physical groups as the generator's mesh, each opening at the
-    same place (centroids within 0.1 um), and the record maps them back."""
+    same place (centroids measured at most 2.6e-3 um apart), and the record
+    maps them back (the record's centres, from the STL's cut loops, measured
+    at most 2.5e-3 um from the mesh's centroids)."""
     kind, info, rec, (mine, mc), (gen, gc), _ = round_trip
     assert set(mine) == set(gen), (sorted(mine), sorted(gen))
     assert set(mc) == set(gc) and "INLET" in mc and "OUTLET_1" in mc
     assert len(gc) == (2 if kind == "straight" else 3)
+    same_place = bound("surfaces.round_trip.opening_centroid", 7.5e-3, measured=2.58e-3)
     for name in gc:
-        assert np.linalg.norm(mc[name] - gc[name]) < 0.1, (name, mc[name], gc[name])
+        assert np.linalg.norm(mc[name] - gc[name]) < same_place, (name, mc[name], gc[name])
     assert rec["inlet_rule"] == ("point" if kind == "straight" else "branching-angle")
     if kind == "branched":
         print("branched: branching angles seen by each candidate inlet (deg):",
@@ -137,36 +154,39 @@ def test_round_trip_same_tags(round_trip):
     assert [o["group"] for o in rec["openings"]] == sorted(mc, key=tags.name_to_id)
     for o in rec["openings"]:
         # identity transform here: model frame = input frame = generator frame
-        np.testing.assert_allclose(o["centre_input"], mc[o["group"]], atol=0.1)
-    np.testing.assert_allclose(rec["transform"], np.eye(4), atol=1e-12)
+        np.testing.assert_allclose(o["centre_input"], mc[o["group"]],
+                                   atol=bound("surfaces.round_trip.opening_record", 7.5e-3, measured=2.53e-3))
+    np.testing.assert_allclose(rec["transform"], np.eye(4), atol=ROUNDOFF)
     assert rec["geometry_transform"]["matrix"] == np.eye(3).tolist()
 
 
 def test_round_trip_vs_generator_mesh(round_trip):
-    """Every tag's volume/area within 1 % of the generator's mesh (same sizes)."""
+    """Every tag's volume/area near the generator's mesh (same sizes)."""
     kind, _, _, (mine, _), (gen, _), _ = round_trip
     rel = rel_errors(mine, gen)
     _table(kind, "generator mesh", rel)
-    bad = {k: r for k, r in rel.items() if abs(r) > 0.01}
-    assert not bad, f"above 1 %: {bad}"
+    bad = {k: r for k, r in rel.items() if abs(r) > VS_GENERATOR}
+    assert not bad, f"above {VS_GENERATOR}: {bad}"
 
 
 def test_round_trip_vs_exact(round_trip):
-    """Every tag's volume/area within 1 % of the generator's exact (CAD) value."""
+    """Every tag's volume/area near the generator's exact (CAD) value."""
     kind, info, _, (mine, _), _, _ = round_trip
     rel = rel_errors(mine, exact_of(info["exact"], mine))
     _table(kind, "exact CAD", rel)
-    bad = {k: r for k, r in rel.items() if abs(r) > 0.01}
-    assert not bad, f"above 1 %: {bad}"
+    bad = {k: r for k, r in rel.items() if abs(r) > VS_EXACT}
+    assert not bad, f"above {VS_EXACT}: {bad}"
 
 
 def test_rotated_round_trip_transform_maps_back(straight, shared_tmp, comm):
     """A rigid motion Q of the input is undone by the recorded transform T:
     T Q is a turn about z (planes normal to z, inlet at the origin), the
-    volumes and areas of every tag match the unrotated run within 1 %, and
+    volumes and areas of every tag match the unrotated run (to 1e-5), and
     the inverse transform maps the mesh's WALL nodes back onto the input
-    capillary: Q^-1 of them lies on the cylinder r = R0, 0 <= z <= L (up to
-    the STL's faceting, sagitta h^2 / (8 R0) = 6e-3 um)."""
+    capillary: Q^-1 of them lies on the cylinder r = R0, 0 <= z <= L, up to
+    the faceting of the input: the nodes lie on its facets, so no farther out
+    than its farthest vertex (float32: 2.3e-6 um outside r = R0) and inside
+    by at most the sagitta h^2 / (8 R0) of its edges (measured 6.2e-3 um)."""
     kind, info, rec0, (mine0, _), _, (v, c) = straight
     d = shared_tmp / "rotated"
     from scipy.spatial.transform import Rotation
@@ -189,15 +209,17 @@ def test_rotated_round_trip_transform_maps_back(straight, shared_tmp, comm):
                   inlet=inlet, **SIZES)
     T = np.asarray(rec["transform"])
     M = T @ Q  # generator frame -> model frame: at most a turn about z
-    np.testing.assert_allclose(M[2, :3], [0, 0, 1], atol=1e-9)
-    np.testing.assert_allclose(M[:3, 2], [0, 0, 1], atol=1e-9)
-    np.testing.assert_allclose(M[:3, 3], 0, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(rec["inverse"]) @ T, np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(M[2, :3], [0, 0, 1], atol=ROUNDOFF)
+    np.testing.assert_allclose(M[:3, 2], [0, 0, 1], atol=ROUNDOFF)
+    np.testing.assert_allclose(M[:3, 3], 0, atol=ROUNDOFF)
+    np.testing.assert_allclose(np.asarray(rec["inverse"]) @ T, np.eye(4), atol=ROUNDOFF)
     gt = rec["geometry_transform"]
-    np.testing.assert_allclose(np.asarray(gt["matrix"]), T[:3, :3], atol=1e-15)
-    np.testing.assert_allclose(gt["offset"], T[:3, 3], atol=1e-12)
-    assert rec["z_planes_model"] == pytest.approx([0.0, 100.0], abs=1e-9)
-    np.testing.assert_allclose(rec["openings"][0]["centre_input"], inlet, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(gt["matrix"]), T[:3, :3], atol=ROUNDOFF)
+    np.testing.assert_allclose(gt["offset"], T[:3, 3], atol=ROUNDOFF)
+    assert rec["z_planes_model"] == pytest.approx([0.0, 100.0], abs=ROUNDOFF)
+    # the inlet opening's centre (from the cut loop of the float32 STL): measured 6.5e-8 um off
+    np.testing.assert_allclose(rec["openings"][0]["centre_input"], inlet,
+                               atol=bound("surfaces.rotated.inlet_centre", 1.9e-7, measured=6.52e-8))
 
     def wall_nodes_in_generator_frame():
         import meshio
@@ -209,17 +231,25 @@ def test_rotated_round_trip_transform_maps_back(straight, shared_tmp, comm):
         back = np.c_[m.points[nodes], np.ones(len(nodes))] @ np.asarray(rec["inverse"]).T  # input frame
         return (back @ np.linalg.inv(Q).T)[:, :3]  # generator frame
 
+    def input_vertices_in_generator_frame():
+        p = trimesh.load(str(d / "capillary.ply"), force="mesh")
+        return (np.c_[p.vertices, np.ones(len(p.vertices))] @ np.linalg.inv(Q).T)[:, :3]
+
     xyz = on_root(comm, wall_nodes_in_generator_frame)
+    vin = on_root(comm, input_vertices_in_generator_frame)
     r = np.hypot(xyz[:, 0], xyz[:, 1])
     R0, L = villi.StraightParams().radius, villi.StraightParams().length
-    print(f"rotated: mapped-back WALL nodes: |r - R0| <= {np.abs(r - R0).max():.2e} um, "
-          f"z in [{xyz[:, 2].min():.2e}, {xyz[:, 2].max():.6g}]")
-    assert np.abs(r - R0).max() < 0.01
-    assert xyz[:, 2].min() > -1e-6 and xyz[:, 2].max() < L + 1e-6
+    r_in = np.hypot(vin[:, 0], vin[:, 1])
+    r_in = r_in[r_in > R0 - 0.1]                                  # the tube's vertices, not the caps'
+    print(f"rotated: mapped-back WALL nodes: r - R0 in [{(r - R0).min():.2e}, {(r - R0).max():.2e}] um "
+          f"(the input's vertices up to {(r_in - R0).max():.2e}), z in [{xyz[:, 2].min():.2e}, {xyz[:, 2].max():.6g}]")
+    assert (r - R0).max() <= (r_in - R0).max() + ROUNDOFF
+    assert (R0 - r).max() < bound("surfaces.rotated.wall_sagitta", 1e-2, measured=6.21e-3)
+    assert xyz[:, 2].min() > -ROUNDOFF and xyz[:, 2].max() < L + ROUNDOFF
     mine, _ = measures(d / "out" / "villus.msh", comm)
     rel = rel_errors(mine, mine0)
     _table("rotated straight", "unrotated", rel)
-    assert max(abs(x) for x in rel.values()) < 0.01, rel
+    assert max(abs(x) for x in rel.values()) < ROTATED, rel
 
 
 def test_pipeline_geometry_from_config(straight, shared_tmp, comm):
@@ -238,8 +268,14 @@ def test_pipeline_geometry_from_config(straight, shared_tmp, comm):
     assert res["kind"] == "surfaces" and res["inlet_rule"] == "point" and res["n_tets"] > 0
     assert res["z_planes"] == [0.0, 100.0]
     assert res["sources_sha256"]["villus"] == hashlib.sha256(v.read_bytes()).hexdigest()
-    assert (out / "villus.msh").is_file() and (out / "surfaces.json").is_file()
     assert res["transform"]["matrix"] == np.eye(3).tolist()
+    # the files are the summary's: surfaces.json records this mesh, villus.msh holds its tetrahedra
+    import meshio
+
+    rec = json.loads((out / "surfaces.json").read_text())
+    assert rec["mesh"]["tetrahedra"] == res["n_tets"] and rec["geometry_transform"] == res["transform"]
+    m = meshio.read(str(out / "villus.msh"))
+    assert sum(len(c.data) for c in m.cells if c.type == "tetra") == res["n_tets"]
 
 
 # --------------------------------------------------------------- inlet rule
@@ -294,10 +330,14 @@ def test_inlet_by_branching_angle(shared_tmp, comm, mirror):
     assert rule == "branching-angle"
     assert n_inlet > 0
     assert {"INLET", "OUTLET_1", "OUTLET_2", "WALL", "VILLUS", "CUT", "LUMEN", "TISSUE"} <= set(names)
-    # the opening of branch A is the inlet (its centre is where A crosses z = 0)
-    np.testing.assert_allclose(centre[:2], ends[0][:2], atol=0.5)
+    # the opening of branch A is the inlet (its centre is where A crosses z = 0). The Y's STL is a
+    # Gmsh mesh (element size 0.8): measured over sizes 0.75-0.85 and both mirrors, the centre is at
+    # most 8.8e-4 um off, and the angles seen change by up to 60 deg but the rule still picks A, by a
+    # margin of at least 6.95 deg (size 0.8, mirror +1; 22.1 deg mirrored)
+    np.testing.assert_allclose(centre[:2], ends[0][:2], atol=bound("surfaces.y.inlet_centre", 2.5e-3,
+                                                                     measured=8.8e-4))
     # the daughters B, C make the smallest angle, not by a coin flip
-    assert sorted(scores)[1] - min(scores) > 5.0, scores
+    assert sorted(scores)[1] - min(scores) > bound("surfaces.y.angle_margin", 5.0, measured=6.95, kind="floor"), scores
     print(f"branching angles seen by each candidate inlet (deg), mirror {mirror}: {np.round(scores, 1)}")
 
 
@@ -330,7 +370,9 @@ def test_obj_and_ply_read_like_stl(tmp_path):
         vols[ext] = su.load_surface(tmp_path / f"c.{ext}", "capillary").volume
     meshio.write(str(tmp_path / "c.vtu"), meshio.Mesh(m.vertices, [("triangle", m.faces)]))
     vols["vtu"] = su.load_surface(tmp_path / "c.vtu", "capillary").volume
-    assert vols == pytest.approx({k: m.volume for k in vols}, rel=1e-6)
+    # float32 STL and PLY: measured 1.3e-9
+    assert vols == pytest.approx({k: m.volume for k in vols}, rel=bound("surfaces.formats.volume", 3.8e-9,
+                                                                         measured=1.3e-9))
 
 
 # --------------------------------------------------------------- bad input
@@ -374,7 +416,9 @@ def test_good_input_passes(good):
     assert {"LUMEN", "TISSUE", "WALL", "VILLUS", "CUT", "INLET", "OUTLET_1"} == set(sm.groups)
     assert sm.opening_groups == {"INLET": 0, "OUTLET_1": 1}
     prism = 24 * 25 * math.sin(2 * math.pi / 48)  # the 48-gon's area
-    assert [o.area for o in sm.openings] == pytest.approx([prism] * 2, rel=1e-6)  # float32 STL
+    # float32 STL: measured 4.3e-9
+    assert [o.area for o in sm.openings] == pytest.approx([prism] * 2, rel=bound("surfaces.good.opening_area",
+                                                                                  1.2e-8, measured=4.31e-9))
 
 
 def test_bad_not_closed(tmp_path, good):

@@ -25,6 +25,7 @@ from capillary.geometry import image as im
 from capillary.geometry import surfaces as su
 from capillary.geometry.model import GeometryError
 from capillary.pipeline import on_root
+from evidence import bound
 
 trimesh = pytest.importorskip("trimesh")
 
@@ -69,7 +70,7 @@ def test_an_isosurface_is_valid_in_every_orientation(tmp_path):
     import pymeshfix
 
     iso = _isosurface()
-    assert len(iso.faces) > 1.5e4
+    assert len(iso.faces) > 15_000          # (19636)
     old = []
     for k, Q in enumerate(_motions(10)):
         p = _moved_stl(iso, Q, tmp_path / f"iso{k}.stl")
@@ -88,11 +89,14 @@ def test_a_self_intersecting_surface_is_refused_in_every_orientation(tmp_path):
     with a location near the intersection circle.  The count of intersecting
     pairs may differ by the pairs that only graze each other within the
     tolerance (which grows with the float32 rounding of coordinates far from
-    the origin): measured 86 unmoved, 78 in each of 4 motions."""
+    the origin): measured 86 unmoved, 78 in each of 4 motions (86 / 78 - 1 =
+    0.103).  The location is read back from the message (4 significant
+    digits: +-0.05 um at 700 um): measured at most 0.055 um off the circle."""
     a = trimesh.creation.icosphere(subdivisions=3, radius=4.0)
     b = trimesh.creation.icosphere(subdivisions=3, radius=4.0)
     b.apply_translation([3.0, 0, 0])
     both = trimesh.util.concatenate([a, b])
+    near_circle = bound("surfaces_input.self_intersecting.location", 0.15, measured=0.0552)
     counts = []
     for k, Q in enumerate([np.eye(4)] + _motions(4, seed=5)):
         p = _moved_stl(both, Q, tmp_path / f"si{k}.stl")
@@ -101,9 +105,12 @@ def test_a_self_intersecting_surface_is_refused_in_every_orientation(tmp_path):
         counts.append(int(str(e.value).split("self-intersecting: ")[1].split()[0]))
         near = np.array([float(x) for x in str(e.value).split("near (")[1].split(")")[0].split(",")])
         back = su.transform_point(np.linalg.inv(Q), near)       # on the circle x = 1.5, y^2 + z^2 = 4^2 - 1.5^2
-        assert abs(back[0] - 1.5) < 0.3 and abs(math.hypot(back[1], back[2]) - math.sqrt(16 - 2.25)) < 0.3, back
+        off = max(abs(back[0] - 1.5), abs(math.hypot(back[1], back[2]) - math.sqrt(16 - 2.25)))
+        assert off < near_circle, back
     print("intersecting pairs per orientation:", counts)
-    assert min(counts) > 0 and max(counts) <= 1.15 * min(counts)
+    assert min(counts) > 0
+    assert max(counts) / min(counts) - 1 <= bound("surfaces_input.self_intersecting.count_spread", 0.15,
+                                                  measured=0.103)
 
 
 def _tube(a, b, z0, z1, n=160, rings=40):
@@ -129,20 +136,32 @@ def _tube(a, b, z0, z1, n=160, rings=40):
 
 
 SIZES = dict(size=3.0, wall_size=0.8, wall_distance=3.0, curvature=0)
-#: measured: lumen, tissue volumes differ by 0.124 %, 0.0032 % between the
-#: two orientations, and by -1.27 %, -1.58 % from the prisms
-SPREAD = np.array([0.0037, 0.0001])
-FACETING = np.array([0.038, 0.048])
+#: Gmsh's meshes of these surfaces differ between machines: on this one the
+#: same input meshed twice with Gmsh's threads (General.NumThreads 0, as
+#: before capillary.geometry.model.generate set 1) gave lumen volumes 0.1 %
+#: apart; with one thread a run repeats here, but the CI machine's meshes
+#: differ again (its figures below).  Measured over 22 meshes (the unrotated
+#: pair and 8 motions, seed 11, in 4 runs): lumen -1.146 .. -1.365 %, tissue
+#: -1.518 .. -1.644 % from the prisms; the largest difference between any two
+#: of them (what one rotated and one unrotated mesh may show) lumen 2.23e-3,
+#: tissue 1.28e-3 (between a motion and the unrotated mesh of the same run
+#: 1.96e-3, 6.45e-4; CI: 3.24e-4, 1.30e-4).
+SPREAD = np.array([bound("surfaces_input.coax.lumen_spread", 5.5e-3, measured=2.23e-3),
+                   bound("surfaces_input.coax.tissue_spread", 3.2e-3, measured=1.28e-3)])
+#: faceting: every mesh node lies on the STL's 160-gon prisms, so the mesh's
+#: lumen (a polyhedron inscribed in a convex prism) is smaller: one-sided
+FACETING = np.array([bound("surfaces_input.coax.lumen_faceting", 2.0e-2, measured=1.366e-2),
+                     bound("surfaces_input.coax.tissue_faceting", 2.4e-2, measured=1.644e-2)])
 
 
 def test_coaxial_tubes_rotated_mesh_like_unrotated(shared_tmp, comm):
     """An elliptic capillary (semi-axes 3 and 2 um) inside a round villus
     (r = 8 um), 160 x 40 facets each, through the planes z = 0 and z = 30:
     the unrotated pair and a rigid motion of it both mesh (the old checks
-    refused the moved pair: "the two surfaces cross"), and their lumen and
-    tissue volumes agree (two Gmsh meshes of the same surfaces) and are
-    near the polygons' exact prism volumes (the difference is the faceting
-    of the tetrahedral mesh at these coarse sizes)."""
+    refused the moved pair: "the two surfaces cross"), their lumen and
+    tissue volumes agree (two Gmsh meshes of the same surfaces), and each
+    mesh is below the polygons' exact prism volumes by the faceting of the
+    tetrahedral mesh at these coarse sizes (lumen: always below)."""
     from capillary import mesh as cm
     from capillary.geometry import tags
 
@@ -166,17 +185,22 @@ def test_coaxial_tubes_rotated_mesh_like_unrotated(shared_tmp, comm):
     vols = np.array(vols)
     poly = lambda a, b: 0.5 * 160 * a * b * math.sin(2 * math.pi / 160)  # noqa: E731 (area of the 160-gon)
     exact = np.array([poly(3, 2) * 30, (poly(8, 8) - poly(3, 2)) * 30])
-    spread = np.ptp(vols, axis=0) / vols.mean(axis=0)
-    err = vols.mean(axis=0) / exact - 1
-    print(f"coaxial tubes: lumen, tissue spread over orientations {100 * spread} %, vs the prisms {100 * err} %")
-    assert np.all(spread < SPREAD)
-    assert np.all(np.abs(err) < FACETING)
+    dev = vols[1] / vols[0] - 1
+    err = vols / exact - 1                      # (orientation, lumen/tissue)
+    print(f"coaxial tubes: lumen, tissue of the rotated vs the unrotated mesh {dev}, vs the prisms {err.tolist()}")
+    assert np.all(np.abs(dev) < SPREAD), dev
+    assert np.all(err[:, 0] < 0) and np.all(-err[:, 0] < FACETING[0]), err
+    assert np.all(np.abs(err[:, 1]) < FACETING[1]), err
 
 
 def _cyl(path, r, z0, z1, x=0.0, sections=48):
     m = trimesh.creation.cylinder(radius=r, segment=[[x, 0, z0], [x, 0, z1]], sections=sections)
     m.export(str(path))
     return m
+
+
+#: measured -1.169 % (4 runs alike)
+REPAIRED_FACETING = bound("surfaces_input.repair.lumen_faceting", 2.5e-2, measured=1.17e-2)
 
 
 def test_repair_is_opt_in_and_says_what_it_changed(tmp_path, comm, capsys):
@@ -196,7 +220,20 @@ def test_repair_is_opt_in_and_says_what_it_changed(tmp_path, comm, capsys):
     assert main(base + ["--out", str(tmp_path / "b"), "--repair"]) == 0
     err = capsys.readouterr().err
     assert "repaired capillary surface" in err and "(pymeshfix)" in err, err
-    assert (tmp_path / "b" / "villus.msh").is_file()
+    # the repaired capillary is meshed as the closed 48-gon tube: its lumen between the planes is the
+    # prism's, less the faceting of the mesh (a polyhedron inscribed in the convex prism: one-sided)
+    import meshio
+
+    from capillary.geometry import tags
+
+    m = meshio.read(str(tmp_path / "b" / "villus.msh"))
+    tet = np.vstack([c.data for c in m.cells if c.type == "tetra"])
+    phys = np.concatenate([m.cell_data["gmsh:physical"][i] for i, c in enumerate(m.cells) if c.type == "tetra"])
+    x = m.points[tet[phys == tags.LUMEN]]
+    lumen = np.abs(np.einsum("ij,ij->i", x[:, 1] - x[:, 0], np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]))).sum() / 6
+    prism = 0.5 * 48 * 9 * math.sin(2 * math.pi / 48) * 30
+    print(f"repaired: lumen {100 * (lumen / prism - 1):+.3f} % from the 48-gon prism")
+    assert 0 < 1 - lumen / prism < REPAIRED_FACETING
 
 
 def test_user_mistakes_get_clear_messages(tmp_path, comm, capsys):

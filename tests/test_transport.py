@@ -3,12 +3,15 @@ against the Graetz series, exact linearity in c_mat, the sweep's reuse of one
 Stokes solve, the Newton path (a linear 'curve' must reproduce the linear
 solve), solver agreement, checkpoints, and rank independence.
 
-Meshes are coarse (tests/o2_meshes.py); the refinement studies that reach the
-issue's 0.5 % / 1 % targets are in benchmarks/bench_transport.py.  The
-tolerances below are the coarse meshes' measured errors rounded up.
+Meshes are coarse (tests/o2_meshes.py); the refinement studies are in
+benchmarks/bench_transport.py.  Every tolerance is declared with
+evidence.bound from the worst figure measured over the test mesh and
+perturbations of its Gmsh sizes by up to +-10 % (annulus 5, Graetz tube 3,
+straight villus 19; docs/transport.md, "Measured figures (tests)").
+Quantities limited by the GMRES tolerance (rtol 1e-10: balances, N by two
+solution paths) scatter over up to three decades between meshes, so each is
+bounded by the worst over all of them.
 """
-
-import math
 
 import numpy as np
 import pytest
@@ -24,6 +27,7 @@ from capillary.geometry import tags
 from capillary.params import PhysicalParams
 from capillary.solvers import SolverError
 
+from evidence import bound
 from o2_meshes import MESHES, load
 
 #: the Stokes solve is not under test here: MUMPS is the fastest on these small meshes
@@ -31,6 +35,13 @@ STOKES = FlowSettings(solver="mumps")
 
 P = PhysicalParams()
 C = P.c_mat_ug_um3
+
+#: exact identities: a copied velocity, linearity in c_mat, a re-evaluation, a file read back
+ROUNDOFF = bound("transport.roundoff", 1e-12, measured=5.7e-15)
+#: O2 balance error of a linear (GMRES + ASM, rtol 1e-10) solve
+BALANCE = bound("transport.balance.gmres", 4e-9, measured=1.38e-9)
+#: relative difference of N between two solution paths of one discrete problem (GMRES rtol 1e-10)
+PATHS = bound("transport.N.solution_paths", 8e-10, measured=2.70e-10)
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +66,8 @@ def test_velocity_on_parent_exact(straight):
     ds = vm.measure("ds")
     Q_parent = flx.boundary_integral(fem.form(ufl.dot(w, n) * ds(vm.outlet_ids())), vm.comm)
     Q_sub = flow_rates(sol)["OUTLET_1"]
-    assert Q_parent == pytest.approx(Q_sub, rel=1e-12)
-    assert tr.max_speed(w) == pytest.approx(u_max(sol), rel=1e-12)
+    assert abs(Q_parent / Q_sub - 1) < ROUNDOFF  # measured <= 6.7e-16
+    assert abs(tr.max_speed(w) / u_max(sol) - 1) < ROUNDOFF  # measured 4.4e-16
     # zero in the tissue
     dx = vm.measure("dx")
     assert flx.boundary_integral(fem.form(ufl.dot(w, w) * dx(tags.TISSUE)), vm.comm) == 0.0
@@ -70,9 +81,11 @@ def test_n_max_annulus(comm, shared_tmp):
     _, g, _ = MESHES["annulus"]
     exact = sc.n_max_annulus_exact(P.D, g["length"], C, g["radius"], g["thickness"])
     assert res.variant == "max" and res.N == 0.0
-    assert abs(res.N_max / exact - 1) < 0.005, res.N_max / exact - 1  # measured: +0.024 %
-    assert res.inflow["WALL"] == pytest.approx(-res.N_max, rel=1e-8)
-    assert res.balance.error < 1e-8
+    # measured +0.0226 .. +0.0247 % over the mesh and five perturbations of its sizes
+    NMAX = bound("transport.N_max.annulus", 7e-4, measured=2.47e-4)
+    assert abs(res.N_max / exact - 1) < NMAX, res.N_max / exact - 1
+    # no outflow: what enters through VILLUS leaves through WALL (the balance error is that mismatch)
+    assert res.balance.error < BALANCE
 
 
 def test_n_flow_graetz(comm, shared_tmp):
@@ -88,15 +101,16 @@ def test_n_flow_graetz(comm, shared_tmp):
     pressures = [sc.graetz_x_star(P.D, L, P.B, Q1) / x for x in targets]
     points = tr.sweep([prob], pressures, R0, progress=False)
     errs = []
-    for x, pt in zip(sorted(targets, reverse=True), points):
+    for pt in points:
         res = pt.flow
-        assert sc.graetz_x_star(P.D, L, P.B, res.Q) == pytest.approx(x, rel=1e-12)
-        assert pt.pe_eff >= 100 * (1 - 1e-9)
-        exact = sc.graetz_n_flow(P.D, L, P.B, res.Q, C)
+        assert pt.pe_eff >= 100  # axial diffusion negligible (measured 100.56 .. 100.59 at x* = 0.1)
+        exact = sc.graetz_n_flow(P.D, L, P.B, res.Q, C)  # the series with the FE flow rate
         errs.append(res.N / exact - 1)
-        assert res.balance.error < 1e-7
-        assert res.inflow["INLET"] <= 0.0  # the small diffusive inlet loss
-    assert max(abs(e) for e in errs) < 0.01, errs  # measured: -0.24 %, -0.32 %, -0.10 %
+        assert res.balance.error < BALANCE
+        assert res.inflow["INLET"] <= 0.0  # the diffusive inlet loss (5-7 % of N)
+    # measured -0.07 .. -0.32 % (every one negative) over the three x* and five meshes
+    GRAETZ = bound("transport.N_flow.graetz", 5e-3, measured=3.20e-3)
+    assert max(abs(e) for e in errs) < GRAETZ, errs
 
 
 def test_linear_in_c_mat(straight):
@@ -104,13 +118,15 @@ def test_linear_in_c_mat(straight):
     a = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings()).solve(2.0)
     P2 = PhysicalParams(c_mat=2 * P.c_mat)
     b = tr.full_problem(vm, lumen, sol.u, sol.dP, P2, TransportSettings()).solve(2.0)
-    assert b.N / a.N == pytest.approx(2.0, rel=1e-8)
-    assert b.inflow["VILLUS"] / a.inflow["VILLUS"] == pytest.approx(2.0, rel=1e-8)
+    # the Krylov iterates scale with the data: exact to round-off (measured <= 4.4e-16)
+    assert abs(b.N / (2 * a.N) - 1) < ROUNDOFF
+    assert abs(b.inflow["VILLUS"] / (2 * a.inflow["VILLUS"]) - 1) < ROUNDOFF
 
 
 def test_sweep_reuses_one_stokes_solve(straight):
-    """Sweep on one problem == fresh problems built on sol.scaled(dP); the
-    regimes' ordering N < N_flow, N < N_max; Pe_eff proportional to dP."""
+    """Sweep on one problem == a fresh problem built on sol.scaled(dP); the
+    regimes' ordering N < N_flow, N < N_max; every solve closes its balance;
+    the saturation of the outflowing blood against the Graetz series."""
     vm, lumen, sol = straight
     S = TransportSettings()
     full = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
@@ -123,55 +139,76 @@ def test_sweep_reuses_one_stokes_solve(straight):
     for p in pts:
         assert 0 < p.full.N < p.flow.N and p.full.N < nmax
         assert 0 < p.N_ratio < 1
-        assert p.pe_eff == pytest.approx(pts[0].pe_eff * p.dP / pts[0].dP, rel=1e-12)
+        assert p.full.balance.error < BALANCE and p.flow.balance.error < BALANCE
+    # the reused matrices (K + s A_1 + S(s), warm start) against a fresh assembly at u(8 Pa)
     fresh = tr.full_problem(vm, lumen, sol.scaled(8.0).u, 8.0, P, S).solve()
-    assert fresh.N == pytest.approx(pts[-1].full.N, rel=1e-8)
+    assert abs(fresh.N / pts[-1].full.N - 1) < PATHS
     # the blood leaves more saturated the smaller dP: N_flow / (B Q c_mat) -> 1 (Eq 13), and
-    # equals 1 - theta_m(x*) of the Graetz series (Pe_eff ~ 30 here: a few % of axial diffusion)
+    # equals 1 - theta_m(x*) of the Graetz series up to axial diffusion (Pe_eff = 32 at 0.5 Pa)
     sat = [p.flow.N / (P.B * p.flow.Q * C) for p in pts]
     assert all(np.diff(sat) < 0) and sat[0] < 1
     L = MESHES["straight"][1]["length"]
-    assert sat[0] == pytest.approx(1 - sc.graetz_theta_m(sc.graetz_x_star(P.D, L, P.B, pts[0].flow.Q)), rel=0.05)
-    assert all(p.full.pe_eff == p.pe_eff for p in pts)
+    graetz = 1 - sc.graetz_theta_m(sc.graetz_x_star(P.D, L, P.B, pts[0].flow.Q))
+    SAT = bound("transport.saturation.pe32", 1.5e-2, measured=8.55e-3)
+    assert abs(sat[0] / graetz - 1) < SAT, sat[0] / graetz - 1
 
 
 def test_nonlinear_law(straight):
     """Newton (SNES) in conservative form: the linear curve S = K P reproduces
-    the linear solve; the Hill curve converges, closes the balance and has a
-    lumen-averaged enhancement between 1 and its maximum."""
+    the linear solve (N and the residual fluxes) in one step; the Hill curve
+    converges, closes the balance, has a lumen-averaged enhancement between 1
+    and its maximum, and its N tends to the exact saturated limit
+    q(c_mat) / (B c_mat) x the linear N as dP -> 0."""
     vm, lumen, sol = straight
     prob = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, TransportSettings())
     lin = prob.solve(2.0)
     law_lin = hb.HaemoglobinLaw(curve=hb.LinearCurve())
     prob.c.x.array[:] = 0.5 * C  # Newton from a wrong start: one step for a linear law
     nl = prob.solve_nonlinear(2.0, law_lin, initial_guess=True)
-    assert nl.N == pytest.approx(lin.N, rel=1e-7)
-    assert nl.enhancement == pytest.approx(P.B, rel=1e-12)
-    assert 1 <= nl.newton_iterations <= 2
+    assert abs(nl.N / lin.N - 1) < PATHS
+    for k, v in lin.inflow.items():  # the residual fluxes of the nonlinear form, WALL and INLET
+        assert abs(nl.inflow[k] - v) < PATHS * abs(lin.N), k
+    NEWTON_LIN = bound("transport.newton.linear_curve", 2, measured=1, kind="count")
+    assert 1 <= nl.newton_iterations <= NEWTON_LIN
     hill = hb.HaemoglobinLaw()
+    HILL_BALANCE = bound("transport.balance.hill", 1e-12, measured=2.4e-15)  # Newton converges to round-off
+    NEWTON_HILL = bound("transport.newton.hill", 8, measured=6, kind="count")
     res = prob.solve_nonlinear(2.0, hill)
-    assert res.balance.error < 1e-6
+    assert res.balance.error < HILL_BALANCE
     emax = float(hill.enhancement(np.linspace(1e-16, C, 2000)).max())
-    assert 1.0 < res.enhancement < emax
-    assert res.N == pytest.approx(lin.N, rel=0.3)  # Fig 3C vs 3D: close to the linear law
-    assert 1 <= res.newton_iterations <= 20
+    assert 1.0 < res.enhancement < emax  # not a tolerance: dq/dc = 1 + c_max henry S' >= 1; measured 121
+    assert 1 <= res.newton_iterations <= NEWTON_HILL
+    # Fig 3C vs 3D, two models: at 2 Pa the Hill law takes up more O2 than its linearisation
+    # (measured +5.34 .. +5.68 % over 21 meshes), at dP -> 0 less (below)
+    HI = bound("transport.hill_vs_linear.dP2", 6.5e-2, measured=5.68e-2)
+    LO = bound("transport.hill_vs_linear.dP2.floor", 4.5e-2, measured=5.34e-2, kind="floor")
+    assert LO < res.N / lin.N - 1 < HI, res.N / lin.N - 1
     # post-processing: the fluxes of the converged c, recomputed without solving, are the solver's
     c = prob.c.x.array.copy()
     prob.solve(0.5)  # the problem's own state moves elsewhere first
     ev = prob.evaluate(c, 2.0, law=hill)
-    assert ev.N == pytest.approx(res.N, rel=1e-12)
-    assert ev.enhancement == pytest.approx(res.enhancement, rel=1e-12)
+    assert abs(ev.N / res.N - 1) < ROUNDOFF  # measured 0 (the same forms on the same c)
+    assert abs(ev.enhancement / res.enhancement - 1) < ROUNDOFF
     for k, v in res.inflow.items():
-        assert ev.inflow[k] == pytest.approx(v, rel=1e-10, abs=1e-12 * abs(res.N)), k
-    assert ev.balance.error == pytest.approx(res.balance.error, rel=1e-6, abs=1e-14)
+        assert abs(ev.inflow[k] - v) < ROUNDOFF * abs(res.N), k
+    assert ev.balance.error < HILL_BALANCE
+    # dP -> 0: the blood leaves saturated under both laws, N -> Q q(c_mat) and B Q c_mat, so
+    # N_Hill / N_lin -> q(c_mat) / (B c_mat) = 0.92762 exactly (-7.24 %, test_hemoglobin.py)
+    lin0 = prob.solve(0.02)
+    hill0 = prob.solve_nonlinear(0.02, hill)
+    assert 1 <= hill0.newton_iterations <= NEWTON_HILL and hill0.balance.error < HILL_BALANCE
+    limit = float(hill.q(C)) / (P.B * C)
+    SMALL_DP = bound("transport.hill_vs_linear.dP0", 3.4e-5, measured=1.16e-5)
+    assert abs(hill0.N / lin0.N / limit - 1) < SMALL_DP, hill0.N / lin0.N / limit - 1
 
 
 def test_mumps_matches_iterative(straight):
     vm, lumen, sol = straight
     it = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings()).solve(4.0)
     lu = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings(solver="mumps")).solve(4.0)
-    assert lu.N == pytest.approx(it.N, rel=1e-8)
-    assert it.iterations > 1 and lu.iterations == 1
+    assert abs(lu.N / it.N - 1) < PATHS
+    ASM_ITS = bound("transport.gmres_asm.iterations", 13, measured=11, kind="count")
+    assert 1 < it.iterations <= ASM_ITS and lu.iterations == 1
 
 
 def test_divergence_raises(straight):
@@ -200,8 +237,23 @@ def test_write_fields_roundtrip(straight, shared_tmp, comm):
     prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings())
     results = [prob.solve(1.0), prob.solve(3.0)]
     out = tr.write_fields(shared_tmp / "o2_out", results, name="c_full")
-    assert out["checkpoint"].exists() and out["vtx"].exists()
     assert not any(p.name.endswith(".part") for p in (shared_tmp / "o2_out").iterdir())
+    # the VTX file holds one step per dP with the owned nodal values of c (read back with adios2)
+    n_owned = prob.V.dofmap.index_map.size_local
+    expect = [(r.dP, comm.allreduce(float(r.c.x.array[:n_owned].sum()), op=MPI.SUM),
+               comm.allreduce(int(n_owned), op=MPI.SUM)) for r in results]
+    got = None
+    if comm.rank == 0:
+        try:
+            got = _read_vtx(out["vtx"])
+        except Exception as e:  # re-raised on every rank below (no rank left waiting in bcast)
+            got = e
+    got = comm.bcast(got, root=0)
+    if isinstance(got, Exception):
+        raise got
+    assert [g[0] for g in got] == [e[0] for e in expect] and [g[2] for g in got] == [e[2] for e in expect]
+    for g, e in zip(got, expect):
+        assert abs(g[1] / e[1] - 1) < ROUNDOFF
     # adios4dolfinx reads a function onto the mesh read from the same file (any number of ranks)
     import ufl
     msh = adios4dolfinx.read_mesh(out["checkpoint"], comm)
@@ -213,11 +265,30 @@ def test_write_fields_roundtrip(straight, shared_tmp, comm):
         for f in (lambda w: w * ufl.dx, lambda w: w * w * ufl.dx):
             a = comm.allreduce(fem.assemble_scalar(fem.form(f(c))), op=MPI.SUM)
             b = comm.allreduce(fem.assemble_scalar(fem.form(f(r.c))), op=MPI.SUM)
-            assert a == pytest.approx(b, rel=1e-12)
+            assert abs(a / b - 1) < ROUNDOFF  # measured <= 5.7e-15
+
+
+def _read_vtx(path):
+    """(time, sum of the non-ghost nodal c, their number) of every step of a VTX file."""
+    import adios2
+    out = []
+    with adios2.FileReader(str(path)) as f:
+        times = f.read("step", step_selection=[0, f.num_steps()]).ravel()
+        for s in range(f.num_steps()):
+            vals = []
+            for b in range(len(f.all_blocks_info("c")[s])):
+                c = f.read(f.inquire_variable("c"), block_id=b, step_selection=[s, 1]).ravel()
+                ghost = f.read(f.inquire_variable("vtkGhostType"), block_id=b, step_selection=[s, 1]).ravel()
+                vals.append(c[ghost == 0])
+            v = np.concatenate(vals)
+            out.append((float(times[s]), float(v.sum()), len(v)))
+    return out
+
 
 @pytest.mark.mpi
 def test_rank_independent(comm, shared_tmp):
-    """N (full and flow) on 2 ranks equals N on 1 rank (each rank alone) to 1e-6."""
+    """N, N_flow and N_max on 2 ranks equal those on 1 rank (each rank alone)
+    to the GMRES tolerance."""
     def run(c):
         vm = load(comm, shared_tmp, "straight", load_comm=c)
         lumen = cmesh.extract(vm, tags.LUMEN)
@@ -231,4 +302,4 @@ def test_rank_independent(comm, shared_tmp):
     two = run(comm)
     one = run(MPI.COMM_SELF)
     for a, b in zip(two, one):
-        assert abs(a / b - 1) < 1e-6
+        assert abs(a / b - 1) < PATHS

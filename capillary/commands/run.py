@@ -62,8 +62,11 @@ def print_outcome(rep, comm) -> None:
         extra = ""
         if name in rep.points:
             extra = f", points computed now: {', '.join(rep.points[name]) or 'none'}"
-        wall = entry.get("wall_time")
-        print(f"{name:<12} {how}{extra}" + (f" ({wall:.1f} s)" if wall is not None else ""))
+        wall, rss = entry.get("wall_time"), entry.get("peak_rss_mb")
+        when = f"{wall:.1f} s" if wall is not None else ""
+        if rss:
+            when += f", peak {max(rss):.0f} MB per rank so far"
+        print(f"{name:<12} {how}{extra}" + (f" ({when})" if when else ""))
     summary = rep.run_dir / "postprocess" / stages.SUMMARY
     if m["stages"].get("postprocess", {}).get("status") == "complete" and summary.is_file():
         print_summary(read_summary(summary))

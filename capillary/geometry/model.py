@@ -252,7 +252,13 @@ def generate(order: int = 1, algorithm3d: int = 1, steps=None) -> int:
     volumes and optimise the tetrahedra as three logged steps (Gmsh's
     ``Mesh.Optimize`` pass run explicitly after the 3D mesh)."""
     gmsh.option.setNumber("Mesh.Algorithm3D", algorithm3d)
-    gmsh.option.setNumber("General.NumThreads", 0)
+    # one thread: Gmsh meshes surfaces in parallel otherwise, and the mesh
+    # then depends on the thread schedule (measured: the same straight villus
+    # meshed three times in one process gave 4212, 4211 and 4197 tetrahedra
+    # with all threads; 4203 every time, in every process, with one), so a
+    # configuration would not give one mesh and a study's expanded member
+    # would not be similar to its base
+    gmsh.option.setNumber("General.NumThreads", 1)
     if steps is None:
         gmsh.model.mesh.generate(3)
     else:

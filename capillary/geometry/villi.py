@@ -111,9 +111,20 @@ class StraightParams(GeneratorParams):
                                                       "unit": "um", "check": "positive"})
     length: float = field(default=100.0, metadata={"help": "length L between the two cut planes",
                                                    "unit": "um", "check": "positive"})
+    jitter: float = field(default=0.08, metadata={"help": "relative s.d. of the random size of a look-alike "
+                                                  "(each length also gets its own factor of s.d. jitter/2; "
+                                                  "seed > 0)", "check": "nonnegative"})
+    max_draws: int = field(default=40, metadata={"help": "random draws tried before a seed is rejected",
+                                                 "check": "positive_int"})
+
+    #: length fields that the random family perturbs
+    _LENGTHS = ("radius", "thickness", "length")
 
     def __post_init__(self):
         _pos(self, "radius", "thickness", "length")
+        _nonneg(self, "jitter")
+        if self.jitter >= 0.5:
+            raise ValueError(f"jitter must be < 0.5 (a relative s.d.), got {self.jitter!r}")
 
 
 @dataclass(frozen=True)
@@ -139,32 +150,38 @@ class BuiltVillus:
 
 
 def build_straight(p: StraightParams, seed: int = 0) -> BuiltVillus:
-    """``straight``: tube r < R0 inside villus r < R0 + d, 0 < z < L (``seed`` unused)."""
-    occ = gmsh.model.occ
-    R0, Rv, L = p.radius, p.radius + p.thickness, p.length
-    outer = occ.addCylinder(0, 0, 0, 0, 0, L, Rv)
-    inner = occ.addCylinder(0, 0, 0, 0, 0, L, R0)
-    out, out_map = occ.fragment([(3, outer)], [(3, inner)])
-    occ.synchronize()
-    lumen = [t for d, t in out_map[1] if d == 3]
-    tissue = [t for d, t in out_map[0] if d == 3 and t not in lumen]
-    exact = {
-        "lumen_volume": math.pi * R0**2 * L,
-        "villus_volume": math.pi * Rv**2 * L,
-        "tissue_volume": math.pi * (Rv**2 - R0**2) * L,
-        "wall_area": 2 * math.pi * R0 * L,
-        "villus_area": 2 * math.pi * Rv * L,
-        "inlet_area": math.pi * R0**2,
-        "outlet_area": math.pi * R0**2,
-        "cut_area": 2 * math.pi * (Rv**2 - R0**2),
-        "capillary_length": L,
-        "longest_path": L,
-        "radius": R0,
-        "villous_distance_mean": p.thickness,
-        "villous_distance_sd": 0.0,
-    }
-    line = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, L]])
-    return BuiltVillus(lumen, tissue, (0.0, L), (0.0, 0.0, 0.0), exact, (line,), params=p)
+    """``straight``: tube r < R0 inside villus r < R0 + d, 0 < z < L; seed > 0:
+    a look-alike whose R0, d and L are drawn as the bulbs' lengths are
+    (:func:`_perturb`; the exact values are those of the drawn tube)."""
+
+    def once(q, rng, angle):
+        occ = gmsh.model.occ
+        R0, Rv, L = q.radius, q.radius + q.thickness, q.length
+        outer = occ.addCylinder(0, 0, 0, 0, 0, L, Rv)
+        inner = occ.addCylinder(0, 0, 0, 0, 0, L, R0)
+        out, out_map = occ.fragment([(3, outer)], [(3, inner)])
+        occ.synchronize()
+        lumen = [t for d, t in out_map[1] if d == 3]
+        tissue = [t for d, t in out_map[0] if d == 3 and t not in lumen]
+        exact = {
+            "lumen_volume": math.pi * R0**2 * L,
+            "villus_volume": math.pi * Rv**2 * L,
+            "tissue_volume": math.pi * (Rv**2 - R0**2) * L,
+            "wall_area": 2 * math.pi * R0 * L,
+            "villus_area": 2 * math.pi * Rv * L,
+            "inlet_area": math.pi * R0**2,
+            "outlet_area": math.pi * R0**2,
+            "cut_area": 2 * math.pi * (Rv**2 - R0**2),
+            "capillary_length": L,
+            "longest_path": L,
+            "radius": R0,
+            "villous_distance_mean": q.thickness,
+            "villous_distance_sd": 0.0,
+        }
+        line = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, L]])
+        return BuiltVillus(lumen, tissue, (0.0, L), (0.0, 0.0, 0.0), exact, (line,), params=q)
+
+    return _with_retries(once, p, seed, "straight")
 
 
 # ---------------------------------------------------------- bulb generators

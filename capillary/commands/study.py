@@ -1,0 +1,156 @@
+"""``capillary study plan|run|report STUDY``: many villi, each a full run.
+
+    capillary study plan   STUDY [--out DIR] [--json | --count]
+    mpirun -n N capillary study run STUDY [--out DIR] [--ranks-per-member M] [--index I] [--force]
+    capillary study report STUDY [--out DIR] [--wide] [--dP V ...] [--allow-mixed-physics]
+
+``plan`` lists the members and their state; ``run`` runs the members that
+are not complete (a failed one is recorded and the others go on; run again
+to retry it); ``report`` aggregates the finished members' ``summary.json``
+into ``STUDY_DIR/report/`` (tables, figures, regression, sensitivity,
+distributions: docs/study.md).  The study file's format:
+:mod:`capillary.study.plan`.  A study whose members all finished exits 0;
+``run`` exits 1 if a member failed.
+"""
+
+from __future__ import annotations
+
+
+def _plan(args):
+    from mpi4py import MPI
+
+    from capillary.pipeline import on_root
+    from capillary.study.plan import load_plan
+
+    return on_root(MPI.COMM_WORLD, load_plan, args.study, args.out)
+
+
+def plan_cmd(args) -> int:
+    import json
+
+    from mpi4py import MPI
+
+    from capillary.study.execute import statuses
+
+    plan = _plan(args)
+    if MPI.COMM_WORLD.rank != 0:
+        return 0
+    if args.count:
+        print(len(plan.members))
+        return 0
+    st = {s.name: s for s in statuses(plan)}
+    if args.json:
+        print(json.dumps({"name": plan.name, "directory": str(plan.directory),
+                          "members": [{"index": i, "name": m.name, **m.meta, "state": st[m.name].state,
+                                       "error": st[m.name].error, "run_dir": str(plan.member_dir(m.name))}
+                                      for i, m in enumerate(plan.members)]}, indent=2))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"study {plan.name}: {len(plan.members)} member(s) in {plan.directory}")
+    for c in ("#", "member", "source", "geometry", "seed", "variation", "state"):
+        t.add_column(c)
+    for i, m in enumerate(plan.members):
+        v = m.meta.get("variation")
+        var = "" if not v else f"{v['key'] or v['kind']} = {v['value']}"
+        s = st[m.name]
+        state = s.state + (f" ({s.error})" if s.error else "")
+        t.add_row(str(i), m.name, m.meta["source"], str(m.config.geometry.kind), str(m.config.geometry.seed), var,
+                  state)
+    Console(width=160).print(t)
+    return 0
+
+
+def run_cmd(args) -> int:
+    from mpi4py import MPI
+
+    from capillary.study.execute import run_study
+
+    comm = MPI.COMM_WORLD
+    plan = _plan(args)
+
+    def progress(st):
+        how = f"failed: {st.error}" if st.state == "failed" else "complete"
+        print(f"member {st.name}: {how} ({st.wall_time:.1f} s on {st.ranks} rank(s))", flush=True)
+
+    result = run_study(plan, comm, ranks_per_member=args.ranks_per_member, index=args.index, force=args.force,
+                       progress=progress)
+    failed = [s for s in result if s.state == "failed"]
+    if comm.rank == 0:
+        done = sum(s.state == "complete" for s in result)
+        print(f"study {plan.name}: {done} of {len(result)} member(s) complete"
+              + (f"; failed: {', '.join(s.name for s in failed)}" if failed else ""))
+    ran = {plan.members[args.index].name} if args.index is not None else {s.name for s in result}
+    return 1 if any(s.name in ran for s in failed) else 0
+
+
+def report_cmd(args) -> int:
+    from mpi4py import MPI
+
+    from capillary.pipeline import on_root
+
+    plan = _plan(args)
+
+    def make():
+        import json
+
+        from capillary.study import report as sr
+        from capillary.study.execute import statuses
+
+        results = []
+        for m, s in zip(plan.members, statuses(plan)):
+            summary, error = None, s.error
+            if s.state == "complete":
+                path = plan.member_dir(m.name) / "postprocess" / "summary.json"
+                try:          # the report checks it against the schema and lists a bad one
+                    summary = json.loads(path.read_text())
+                except (OSError, json.JSONDecodeError) as exc:
+                    error = f"{path}: unreadable ({exc})"
+            elif s.state in ("missing", "partial"):
+                error = f"not run to completion ({s.state}): run `capillary study run`"
+            results.append(sr.MemberResult(m.name, m.meta, summary, error, s.wall_time))
+        rep = sr.build_report(results, plan.directory / "report", wide=args.wide,
+                              quantiles_dP=tuple(args.dP) if args.dP else None,
+                              allow_mixed_physics=args.allow_mixed_physics)
+        sr.print_report(rep)
+        print(f"report: {plan.directory / 'report'}")
+        return rep
+
+    on_root(MPI.COMM_WORLD, make)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("study", help="many villi, each a full run: plan, run (communicator groups, SLURM "
+                                     "arrays), report (Table 3 side by side, Figs 2-3, Eq 19, sensitivity)")
+    ss = p.add_subparsers(dest="study_command", metavar="ACTION", required=True)
+
+    def common(q):
+        q.add_argument("study", metavar="STUDY", help="study TOML (docs/study.md)")
+        q.add_argument("--out", metavar="DIR", help="study directory (default: [study] directory)")
+
+    q = ss.add_parser("plan", help="list the members and their state")
+    common(q)
+    q.add_argument("--json", action="store_true", help="print the plan as JSON")
+    q.add_argument("--count", action="store_true", help="print the number of members only (jobs/study.sbatch)")
+    q.set_defaults(func=plan_cmd)
+    q = ss.add_parser("run", help="run the members that are not complete")
+    common(q)
+    q.add_argument("--ranks-per-member", type=int, metavar="M",
+                   help="split the ranks into groups of M, each running its own members (default: all ranks "
+                        "on each member in turn)")
+    q.add_argument("--index", type=int, metavar="I", help="run only member I (0-based; a SLURM array task)")
+    q.add_argument("--force", action="store_true",
+                   help="accept a changed member configuration (recompute what it affects) or take over a "
+                        "study directory of another study")
+    q.set_defaults(func=run_cmd)
+    q = ss.add_parser("report", help="tables and figures from the members' summary.json files (no re-solve)")
+    common(q)
+    q.add_argument("--wide", action="store_true", help="Table 3 with one row per member")
+    q.add_argument("--dP", type=float, nargs="+", metavar="V",
+                   help="pressure drops (Pa) of the distributions of N and N/N_flow (default: the smallest "
+                        "and largest common dP)")
+    q.add_argument("--allow-mixed-physics", action="store_true",
+                   help="aggregate members of different physics (B, D, mu, c_mat, haemoglobin law)")
+    q.set_defaults(func=report_cmd)

@@ -1,0 +1,8 @@
+"""Studies over many villi (``capillary study``): the paper's cross-villus
+results (Figs 2-3, Tables 1 and 3, the sensitivity of section 3.3) and
+distributions over members.
+
+* :mod:`capillary.study.plan`    the study TOML -> the members, each a full run configuration
+* :mod:`capillary.study.execute` run the missing members (communicator groups, SLURM array tasks)
+* :mod:`capillary.study.report`  aggregate the members' ``summary.json`` files (no re-solve)
+"""
