@@ -445,7 +445,8 @@ class TransportProblem:
             from capillary.solvers import clear_options
             clear_options(self._prefix, ksp_options(self.settings))
             self._options_cleared = True
-        what = f"O2 transport ({self.variant}, dP = {dP:g} Pa)"
+        # the diffusion-limited (N_max) problem has no flow, hence no dP
+        what = f"O2 transport ({self.variant}, dP = {dP:g} Pa)" if self.advective else f"O2 transport ({self.variant})"
         its = check_converged(self.ksp, what)
         self._check_true_residual(x, what, its)
         self.c.x.scatter_forward()
