@@ -91,6 +91,32 @@ values = [100.0, 200.0]
     assert all(m.config.output.directory == str(tmp_path / "out" / "members" / m.name) for m in plan.members)
 
 
+def test_population_ranges_are_drawn_per_member(tmp_path):
+    """``ranges``: each member's parameter uniform in [low, high], the same
+    draw for the same generator and seed whatever else the study holds, and
+    only for the generators that have the parameter."""
+    def plan(gens, seeds, ranges="radius = [4.5, 5.5], thickness = [8.0, 9.0]"):
+        study = _write(tmp_path / "r.toml", f"""
+[study]
+name = "r"
+[[population]]
+generators = {json.dumps(gens)}
+seeds = {json.dumps(seeds)}
+ranges = {{ {ranges} }}
+""")
+        return {m.name: m for m in load_plan(study, tmp_path / "out").members}
+
+    a = plan(["straight", "loop"], [0, 1, 2])
+    b = plan(["loop"], [2], "radius = [4.5, 5.5]")
+    radii = [a[f"loop-s{s}"].config.geometry.loop.radius for s in (0, 1, 2)]
+    assert all(4.5 <= r <= 5.5 for r in radii) and len(set(radii)) == 3
+    assert a["straight-s1"].config.geometry.straight.thickness != 10.0        # the default
+    assert 8.0 <= a["straight-s1"].config.geometry.straight.thickness <= 9.0
+    assert b["loop-s2"].config.geometry.loop.radius == a["loop-s2"].config.geometry.loop.radius
+    assert a["loop-s2"].meta["drawn"] == {"radius": a["loop-s2"].config.geometry.loop.radius}
+    assert set(a["straight-s0"].meta["drawn"]) == {"radius", "thickness"}
+
+
 STUDY_HEAD = '[study]\nname = "bad"\n'
 
 
@@ -108,6 +134,12 @@ STUDY_HEAD = '[study]\nname = "bad"\n'
     ('[[variation]]\nname = "v"\nset = { "geometry.kind" = "msh", "geometry.msh" = "x.msh" }\nexpand_radius = [1.1]\n',
      r"expand_radius needs a synthetic generator"),
     ('', r"the study has no members"),
+    ('[[population]]\ngenerators = ["loop"]\nseeds = [1]\nranges = { width = [1.0, 2.0] }\n',
+     r"population\[0\]\.ranges\.width: not a parameter of loop"),
+    ('[[population]]\ngenerators = ["loop"]\nseeds = [1]\nranges = { radius = [6.0, 5.0] }\n',
+     r"population\[0\]\.ranges\.radius: expected \[low, high\] with low <= high"),
+    ('[[population]]\ngenerators = ["loop"]\nseeds = [0]\nranges = { radius = [9.0, 9.5] }\n',
+     r"member loop-s0: invalid configuration: .*legs would touch"),
 ])
 def test_bad_study_input_is_refused_before_anything_runs(tmp_path, capsys, body, message):
     study = _write(tmp_path / "s.toml", STUDY_HEAD + body)

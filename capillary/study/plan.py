@@ -13,6 +13,7 @@ checkpointed like a single run).  The file::
     [[population]]                    # synthetic villi: every generator x every seed
     generators = ["straight", "loop", "dilated-loop", "branched"]
     seeds = [1, 2, 3]                 # seed > 0: random look-alikes (docs/geometry.md)
+    ranges = { radius = [4.5, 6.5] }  # optional: parameters drawn uniformly per member
     set = { "mesh.wall_size" = 0.8 }  # optional
 
     [[cases]]                         # user cases: one subdirectory each, with a case.toml
@@ -41,12 +42,16 @@ configuration is invalid (named in the message) raise :class:`StudyError`.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import re
 import tomllib
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from capillary.config import ConfigError, RunConfig, from_dict
 from capillary.geometry import villi
@@ -209,9 +214,32 @@ def _check_keys(table: dict, allowed: tuple[str, ...], where: str) -> None:
         raise StudyError(f"{where}.{unknown[0]}: unknown key; allowed keys: {', '.join(allowed)}")
 
 
+def _ranges(t: dict, gens: list[str], where: str) -> dict[str, tuple[float, float]]:
+    """``ranges = { radius = [4.5, 6.5], ... }``: generator parameters drawn
+    uniformly per member; each must be a parameter of one of ``gens``."""
+    ranges = t.get("ranges", {})
+    if not isinstance(ranges, dict):
+        raise StudyError(f"{where}.ranges: expected a table of parameter = [low, high]")
+    out = {}
+    for k, v in ranges.items():
+        ok = (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                          and math.isfinite(x) for x in v) and v[0] <= v[1])
+        if not ok:
+            raise StudyError(f"{where}.ranges.{k}: expected [low, high] with low <= high, got {v!r}")
+        if not any(k in _param_names(g) for g in gens):
+            raise StudyError(f"{where}.ranges.{k}: not a parameter of {', '.join(gens)} (see `capillary config "
+                             "--example`, [geometry.<generator>])")
+        out[k] = (float(v[0]), float(v[1]))
+    return out
+
+
+def _param_names(gen: str) -> set[str]:
+    return {f.name for f in dataclasses.fields(villi.GENERATORS[gen][0])}
+
+
 def _population(i: int, t: dict, base: dict) -> list[tuple[str, dict, dict]]:
     where = f"population[{i}]"
-    _check_keys(t, ("generators", "seeds", "set"), where)
+    _check_keys(t, ("generators", "seeds", "ranges", "set"), where)
     gens = _strings(t.get("generators"), "generators", where)
     bad = [g for g in gens if g not in villi.GENERATORS]
     if bad:
@@ -220,12 +248,24 @@ def _population(i: int, t: dict, base: dict) -> list[tuple[str, dict, dict]]:
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool)
                                                            and s >= 0 for s in seeds):
         raise StudyError(f"{where}.seeds: expected a non-empty list of integers >= 0, got {seeds!r}")
+    ranges = _ranges(t, gens, where)
     d0 = _apply(base, t.get("set"), f"{where}.set")
     out = []
     for g in gens:
         for s in seeds:
             d = _apply(d0, {"geometry.kind": g, "geometry.seed": s}, where)
-            out.append((f"{g}-s{s}", {"source": "population", "generator": g, "seed": s, "variation": None}, d))
+            drawn = {}
+            if ranges:
+                # deterministic per (generator, seed), whatever else the study holds
+                rng = np.random.default_rng([s, zlib.crc32(g.encode())])
+                for k, (lo, hi) in sorted(ranges.items()):
+                    if k in _param_names(g):
+                        drawn[k] = float(lo + (hi - lo) * rng.random())
+                        _set(d, f"geometry.{villi.params_field(g)}.{k}", drawn[k], where)
+            meta = {"source": "population", "generator": g, "seed": s, "variation": None}
+            if drawn:
+                meta["drawn"] = drawn
+            out.append((f"{g}-s{s}", meta, d))
     return out
 
 
