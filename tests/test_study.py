@@ -109,9 +109,9 @@ ranges = {{ {ranges} }}
     a = plan(["straight", "loop"], [0, 1, 2])
     b = plan(["loop"], [2], "radius = [4.5, 5.5]")
     radii = [a[f"loop-s{s}"].config.geometry.loop.radius for s in (0, 1, 2)]
-    assert all(4.5 <= r <= 5.5 for r in radii) and len(set(radii)) == 3
+    assert all(4.5 <= r <= 5.5 for r in radii) and len(set(radii)) == 3  # not a tolerance: the range of the study file
     assert a["straight-s1"].config.geometry.straight.thickness != 10.0        # the default
-    assert 8.0 <= a["straight-s1"].config.geometry.straight.thickness <= 9.0
+    assert 8.0 <= a["straight-s1"].config.geometry.straight.thickness <= 9.0  # not a tolerance: the range of the study file
     assert b["loop-s2"].config.geometry.loop.radius == a["loop-s2"].config.geometry.loop.radius
     assert a["loop-s2"].meta["drawn"] == {"radius": a["loop-s2"].config.geometry.loop.radius}
     assert set(a["straight-s0"].meta["drawn"]) == {"radius", "thickness"}
