@@ -18,8 +18,11 @@ test: install
 	$(MAKE) --no-print-directory test-serial
 	$(MAKE) --no-print-directory test-mpi
 
+# The serial half runs in TEST_WORKERS processes (pytest-xdist), one test file
+# per worker at a time (module fixtures are built once); 1 runs it in-process.
+TEST_WORKERS ?= 2
 test-serial:
-	$(PYTEST) -m "not mpi" tests
+	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(PYTEST) -m "not mpi" $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile) tests
 
 # A rank that fails inside a collective leaves the other waiting for ever:
 # the MPI half is capped (seconds) so that a deadlock fails CI instead of hanging it.
