@@ -272,6 +272,20 @@ def _figure(data, png: Path, B: float) -> None:
 # ------------------------------------------------------------------ solvers
 
 
+#: named preconditioner variants of the ``solvers`` study: (TransportSettings.preconditioner, extra PETSc options)
+PC_VARIANTS: dict[str, tuple[str, dict]] = {
+    "asm-ilu0": ("asm", {"sub_pc_factor_levels": 0}),
+    "asm-ilu2": ("asm", {"sub_pc_factor_levels": 2}),
+    "bjacobi-ilu0": ("bjacobi", {"sub_pc_factor_levels": 0}),
+    # unsmoothed aggregation (nsmooths 0): the usual choice for non-symmetric (advective) operators
+    "gamg-unsm": ("gamg", {"pc_gamg_agg_nsmooths": 0}),
+    # ILU(0) smoother on every level (a fixed operator: Richardson with block Jacobi/ILU)
+    "gamg-ilu": ("gamg", {"mg_levels_pc_type": "bjacobi", "mg_levels_sub_pc_type": "ilu"}),
+    "gamg-unsm-ilu": ("gamg", {"pc_gamg_agg_nsmooths": 0, "mg_levels_pc_type": "bjacobi",
+                               "mg_levels_sub_pc_type": "ilu"}),
+}
+
+
 def worker(args) -> None:
     """One solver case in this (mpirun) process group; rank 0 prints JSON rows."""
     import numpy as np
@@ -288,8 +302,10 @@ def worker(args) -> None:
     vm, lumen = _setup(args.mesh, comm)
     sol = solve_stokes(lumen, 1.0, P.mu, FlowSettings(solver="mumps"))
     solver = "mumps" if args.pc == "mumps" else "iterative"
-    S = TransportSettings(degree=args.degree, solver=solver, preconditioner=args.pc if solver != "mumps" else "asm",
-                          petsc_options=json.loads(args.petsc_options) if args.petsc_options else {})
+    base, extra = PC_VARIANTS.get(args.pc, (args.pc, {}))
+    extra = dict(extra, **(json.loads(args.petsc_options) if args.petsc_options else {}))
+    S = TransportSettings(degree=args.degree, solver=solver, preconditioner=base if solver != "mumps" else "asm",
+                          petsc_options=extra)
     t0 = time.perf_counter()
     prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
     setup = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
@@ -331,7 +347,7 @@ def solvers(args) -> None:
     print(f"# load average before: {os.getloadavg()}", flush=True)
     rows = []
     for h in args.levels:
-        mesh = ensure_mesh(Path(args.cache), "straight", h, bulk=args.bulk, curvature=args.curv)
+        mesh = ensure_mesh(Path(args.cache), args.kind, h, bulk=args.bulk, curvature=args.curv)
         for k in args.ranks:
             for pc in args.pcs:
                 rr = run_worker(mesh, pc, k, args.degree, args.dP)
@@ -441,7 +457,9 @@ def main(argv=None) -> None:
     p.add_argument("--bulk", type=float, default=3.0)
     p.add_argument("--curv", type=int, default=24)
     p.add_argument("--ranks", type=ints, default=[1, 2])
-    p.add_argument("--pcs", type=lambda s: s.split(","), default=["asm", "bjacobi", "gamg", "mumps"])
+    p.add_argument("--kind", default="straight", choices=KINDS)
+    p.add_argument("--pcs", type=lambda s: s.split(","), default=["asm", "bjacobi", "gamg", "mumps"],
+                   help=f"asm, bjacobi, gamg, sor, mumps, or a variant: {', '.join(PC_VARIANTS)}")
     p.add_argument("--dP", type=floats, default=[0.5, 5.0, 40.0])
     p.add_argument("--degree", type=int, default=2)
     p.set_defaults(fn=solvers)

@@ -47,6 +47,7 @@ import hashlib
 import math
 import json
 import os
+import re
 import shutil
 import time
 import uuid
@@ -572,26 +573,81 @@ def _attempt(st: Stage, ctx: StageContext, dest: Path, record: dict, w, root, t0
     the temporary output removed.  Returns the wall time since ``t0``."""
     tmp, comm = ctx.out, ctx.comm
     root(lambda: (_rm(tmp), tmp.mkdir(parents=True)))
+    reset_peak_rss()
     try:
         result = _call_stage(st, ctx, comm)
+        collect_garbage(comm)
+        wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+        outputs = root(lambda: _commit_dir(tmp, dest))
+        record.update({"status": "complete", "finished": _now(), "wall_time": wall,
+                       "peak_rss_mb": peak_rss_mb(comm), "outputs": outputs, "result": result})
+        root(w.save)  # the marker, last
     except BaseException as exc:
-        _fail(w, record, exc, root, tmp)
-        raise
-    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
-    outputs = root(lambda: _commit_dir(tmp, dest))
-    record.update({"status": "complete", "finished": _now(), "wall_time": wall, "peak_rss_mb": peak_rss_mb(comm),
-                   "outputs": outputs, "result": result})
-    root(w.save)  # the marker, last
+        error = _fail(w, record, exc, root, tmp, ctx)
+        if error is exc:
+            raise
+        raise error from exc
     return wall
 
 
+def _vm_hwm_mb() -> float | None:
+    """This process's peak resident memory since the last :func:`reset_peak_rss` (MB), or None
+    where /proc has no VmHWM."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:  # pragma: no cover - not Linux
+        return None
+    return None  # pragma: no cover
+
+
+_PEAK_RESETTABLE: bool | None = None
+
+
+def reset_peak_rss() -> bool:
+    """Start a new peak-memory window for this process (Linux: ``5`` into
+    /proc/self/clear_refs resets VmHWM to the current RSS).  Returns whether
+    it could; where it cannot, :func:`peak_rss_mb` is the peak since start."""
+    global _PEAK_RESETTABLE
+    if _PEAK_RESETTABLE is False:
+        return False
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        _PEAK_RESETTABLE = True
+    except OSError:  # pragma: no cover - not Linux, or not permitted
+        _PEAK_RESETTABLE = False
+    return _PEAK_RESETTABLE
+
+
 def peak_rss_mb(comm: MPI.Comm) -> list[float]:
-    """Peak resident memory of each rank's process so far (MB; collective):
-    recorded at the end of every stage, so a stage's figure is the peak up
-    to its end (the largest of a run is the last stage's)."""
+    """Peak resident memory of each rank's process (MB; collective) since
+    the stage (or point) started: the pipeline calls :func:`reset_peak_rss`
+    when each starts, so the figure is that stage's own peak.  Without
+    /proc (not Linux) it is the peak since the process started."""
     import resource
 
-    return comm.allgather(round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1))
+    hwm = _vm_hwm_mb() if _PEAK_RESETTABLE else None
+    mb = hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return comm.allgather(round(mb, 1))
+
+
+def collect_garbage(comm: MPI.Comm) -> None:
+    """Free what a stage left behind (collective): Python's cycles, then the
+    PETSc objects of more than one rank, which petsc4py does not destroy when
+    their last reference goes but keeps until ``PETSc.garbage_cleanup`` (a
+    stage's matrices and preconditioners would otherwise stay allocated
+    through the next stages on every rank of a parallel run)."""
+    import gc
+
+    gc.collect()
+    try:
+        from petsc4py import PETSc
+    except ImportError:  # pragma: no cover - the pipeline without the solver stack
+        return
+    PETSc.garbage_cleanup(comm)
 
 
 def _call_stage(st: Stage, ctx: StageContext, comm: MPI.Comm) -> dict:
@@ -735,7 +791,7 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
             entry.setdefault("points", {})
             root(w.save)
             root(lambda: (run_dir / st.name).mkdir(exist_ok=True))
-            done = []
+            done, peaks = [], []
             for pid in pl.points.get(st.name, []):
                 pt = allpts[pid]
                 pe = {"params": pt.params, "status": "running", "started": _now(), "ranks": comm.size}
@@ -744,11 +800,14 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
                 wall = _attempt(st, StageContext(comm, config, run_dir, st.name, tmp_root / st.name / pid, pt, m),
                                 run_dir / st.name / pid, pe, w, root, time.perf_counter())
                 done.append(pid)
+                peaks.append(pe["peak_rss_mb"])
                 _log.info("  %s %s: %.2f s", st.name, pid, wall)
             computed_points[st.name] = done
+            # a sweep's peak: the largest of its points' own peaks (per rank)
+            peak = [max(col) for col in zip(*peaks)] if peaks else peak_rss_mb(comm)
             entry.update({"status": "complete", "finished": _now(),
                           "wall_time": comm.allreduce(time.perf_counter() - t0, op=MPI.MAX),
-                          "peak_rss_mb": peak_rss_mb(comm)})
+                          "peak_rss_mb": peak})
             root(w.save)
         else:
             root(w.save)
@@ -763,12 +822,65 @@ def _execute(stages, config, run_dir: Path, comm: MPI.Comm, pl: Plan, skipped, c
     return RunReport(run_dir, m, computed, computed_points, skipped, pl.notes)
 
 
-def _fail(w: _Writer, entry: dict, exc: BaseException, root, tmp: Path) -> None:
-    entry.update({"status": "failed", "finished": _now(), "error": f"{type(exc).__name__}: {exc}"})
+def _fail(w: _Writer, entry: dict, exc: BaseException, root, tmp: Path, ctx: StageContext) -> BaseException:
+    """Remove the stage's temporary output, mark ``entry`` failed (collective)
+    and return the error to raise: ``exc``, or for a full disk (:func:`disk_full`)
+    a one-line :class:`capillary.resources.ResourceError` naming the stage, the
+    file, the space the rest of the run needs and the space free."""
     try:
-        root(lambda: (_rm(tmp), w.save()))
+        root(lambda: _rm(tmp))
     except Exception:  # pragma: no cover - keep the original error
         pass
+    error = exc
+    full = disk_full(exc)
+    if full is not None:
+        from capillary.resources import ResourceError, disk_needed, human_bytes
+
+        what = f"stage {ctx.stage}" + (f" point {ctx.point.id}" if ctx.point is not None else "")
+        need = disk_needed(ctx.run_dir)
+        try:
+            free = root(lambda: float(shutil.disk_usage(ctx.run_dir).free))
+        except Exception:  # pragma: no cover - the run directory has gone
+            free = None
+        error = ResourceError(
+            f"{what}: no space left on device writing {full or 'a file of the stage'}: the rest of this run "
+            f"needs about {human_bytes(need) if need is not None else '(not estimated before the flow stage)'}, "
+            f"{human_bytes(free) if free is not None else '(unknown)'} is free on the filesystem of {ctx.run_dir} "
+            "(after removing the stage's partial output); free some space and run the same command again: the "
+            "run resumes at this stage")
+    entry.update({"status": "failed", "finished": _now(), "error": f"{type(error).__name__}: {error}"})
+    try:
+        root(w.save)
+    except Exception:  # pragma: no cover - keep the original error
+        pass
+    return error
+
+
+#: terminal colour codes (ADIOS2 colours its exception texts)
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+#: the file named in an ADIOS2 error text ("couldn't write to file /x/y.bp/data.0: errno = 28 ...")
+_ADIOS_FILE = re.compile(r"\bfile\s+([^\s:,]+(?::(?!\s)[^\s:,]*)*)")
+_ENOSPC_TEXT = re.compile(r"errno\s*=\s*28\b|No space left on device")
+
+
+def disk_full(exc: BaseException) -> str | None:
+    """None unless ``exc`` (or an exception it was raised from) is a full disk:
+    an OSError with errno ENOSPC (28), or a text with ``errno = 28`` or ``No
+    space left on device`` (ADIOS2's RuntimeError, colour codes removed); then
+    the file it names ("" if none)."""
+    import errno
+
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            return str(exc.filename or "")
+        text = _ANSI.sub("", str(exc))
+        if isinstance(exc, Exception) and (_ENOSPC_TEXT.search(text)):
+            m = _ADIOS_FILE.search(text)
+            return m.group(1) if m else ""
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 def status(run_dir: str | Path) -> dict[str, str]:

@@ -41,6 +41,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -309,6 +310,9 @@ def mesh_measures(vm) -> dict:
     outlets = vm.outlet_ids()
     res: dict[str, Any] = {
         "cells": cmesh.num_cells(vm.mesh),
+        "lumen_cells": comm.allreduce(int(np.count_nonzero(
+            vm.cell_tags.values[vm.cell_tags.indices < vm.mesh.topology.index_map(3).size_local] == tags.LUMEN)),
+            op=MPI.SUM),
         "vertices": comm.allreduce(vm.mesh.topology.index_map(0).size_local, op=MPI.SUM),
         "lumen_volume": cmesh.volume(vm.mesh, vm.cell_tags, tags.LUMEN),
         "tissue_volume": cmesh.volume(vm.mesh, vm.cell_tags, tags.TISSUE),
@@ -347,13 +351,16 @@ def mesh_stage(ctx: StageContext) -> dict:
     from capillary.geometry import morphometry
     from capillary.mesh import MeshError, load_msh
 
+    t0 = time.perf_counter()
     vm = load_msh(ctx.input("geometry") / VILLUS_MSH, ctx.comm)
+    read_time = ctx.comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     k = ctx.config.geometry.scale
     if k != 1.0:
         # uniform expansion of all lengths (geometry.scale): a similar mesh, so
         # that a sensitivity study sees the expansion and not a new meshing
         vm.mesh.geometry.x[:] *= k
     res = mesh_measures(vm)
+    res["read_time"] = read_time  # .msh read on rank 0 and distribution (s)
     try:
         md = _jsonable(morphometry.measure(vm).to_dict())
     except MeshError as exc:  # raised on every rank: the lengths are reported as null
@@ -364,6 +371,8 @@ def mesh_stage(ctx: StageContext) -> dict:
         (ctx.out / "mesh.json").write_text(json.dumps(res, indent=2) + "\n")
         (ctx.out / "morphometry.json").write_text(json.dumps(md, indent=2) + "\n")
     res["morphometry"] = {k: v for k, v in md.items() if k != "radius_profile"}
+    from capillary import resources
+    res.update(resources.mesh_counts(vm))  # exact dof counts for the resource estimates (docs/pipeline.md)
     return res
 
 
@@ -411,6 +420,9 @@ def transport_points(config) -> list[Point]:
 
 #: problems of the transport sweep kept between points of one process: {key: (...)}
 _CACHE: dict[tuple, Any] = {}
+#: {key: seconds} to read the velocity and build the problems of _CACHE[key] (reported once, by the
+#: point that built them)
+_BUILD_TIME: dict[tuple, float] = {}
 
 
 def release(comm: MPI.Comm = MPI.COMM_WORLD) -> None:
@@ -425,6 +437,7 @@ def release(comm: MPI.Comm = MPI.COMM_WORLD) -> None:
         for prob in entry[2:4]:
             prob.destroy()
     _CACHE.clear()
+    _BUILD_TIME.clear()
     gc.collect()
     comm.barrier()
     try:
@@ -473,12 +486,16 @@ def o2_problems(flow_dir: Path, comm: MPI.Comm, config):
 
 
 def _flow_problems(ctx: StageContext):
-    """:func:`o2_problems`, built once per process and run (the sweep's points reuse them)."""
-    key = (str(ctx.run_dir), ctx.manifest["stages"]["flow"].get("finished"), ctx.manifest["stages"][ctx.stage]["key"],
-           ctx.comm.size)
+    """:func:`o2_problems`, built once per process and run: the sweep's
+    points reuse them, and so does the post-processing of the same run in the
+    same process (instead of building a second set beside the first)."""
+    key = (str(ctx.run_dir), ctx.manifest["stages"]["flow"].get("finished"),
+           ctx.manifest["stages"]["transport"]["key"], ctx.comm.size)
     if key not in _CACHE:
         release(ctx.comm)
+        t0 = time.perf_counter()
         _CACHE[key] = o2_problems(ctx.input("flow"), ctx.comm, ctx.config)
+        _BUILD_TIME[key] = ctx.comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     return _CACHE[key]
 
 
@@ -498,16 +515,19 @@ def transport_stage(ctx: StageContext) -> dict:
     if ctx.point.id == MAX_POINT:
         vm = read_mesh_checkpoint(ctx.input("mesh") / MESH_CHECKPOINT, ctx.comm)
         tissue = extract(vm, tags.TISSUE)
+        t0 = time.perf_counter()
         prob = tr.diffusion_limited_problem(tissue, cfg.physics, cfg.transport)
+        setup = ctx.comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
         res = prob.solve()
         write_checkpoint(ctx.out / "c_max.bp", tissue.mesh, {"facet_tags": tissue.facet_tags}, {"c": res.c})
         if cfg.output.vtx:
             checkpoint.write_vtx(ctx.out / "vtx" / "c_max.bp", res.c)
         prob.destroy()
         return {"variant": "max", "N_max": res.N_max, "inflow": res.inflow, "balance_error": res.balance.error,
-                "iterations": res.iterations}
+                "iterations": res.iterations, "dofs": prob.dofs, "setup_time": setup, "solve_time": res.seconds}
     dP = float(ctx.point.params["dP"])
     vm, lumen, full, flw = _flow_problems(ctx)
+    setup = _BUILD_TIME.pop(next(k for k, v in _CACHE.items() if v[2] is full), 0.0)
     law = haemoglobin_law(cfg)
     rf = full.solve_point(dP, law)
     rl = flw.solve_point(dP, law)
@@ -523,7 +543,8 @@ def transport_stage(ctx: StageContext) -> dict:
             "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error, "Q": rf.Q,
             "iterations": rf.iterations, "iterations_flow": rl.iterations, "law": _law_name(cfg),
             "newton_iterations": rf.newton_iterations, "newton_iterations_flow": rl.newton_iterations,
-            "enhancement": rf.enhancement}
+            "enhancement": rf.enhancement, "dofs": full.dofs, "dofs_flow": flw.dofs,
+            "setup_time": setup, "solve_time": rf.seconds, "solve_time_flow": rl.seconds}
 
 
 # --------------------------------------------------------------- postprocess
@@ -599,14 +620,20 @@ def postprocess_stage(ctx: StageContext) -> dict:
     N_max_eq14 = (scaling.n_max_annulus(phys.D, A_wall, phys.c_mat_ug_um3, R0, d_mean) if d_mean else None)
     # the sweep: every point's concentrations live on velocity.bp's mesh, so the mesh, the lumen and
     # the two problems' operators are read and built once; evaluate() scales the velocity to each dP
+    dP_ref = sol.dP
+    del sol, fck
     points = [(p, d) for p, d, _res in ctx.points_of("transport") if p.id != MAX_POINT]
     law = haemoglobin_law(cfg)
     rows = []
-    vm, lumen, pf, pl = o2_problems(ctx.input("flow"), comm, cfg) if points else (None,) * 4
-    try:
+    if points:
+        # the transport stage's problems if this process built them (capillary run), else built now;
+        # evaluate() needs their operators, not their preconditioners: those are freed
+        vm, lumen, pf, pl = _flow_problems(ctx)
+        for prob in (pf, pl):
+            prob.free_preconditioner()
         for point, d in points:
             dP = float(point.params["dP"])
-            s = dP / sol.dP
+            s = dP / dP_ref
             ck = read_fields_on_input_mesh(d / POINT_FIELDS, vm.mesh, {"c_full": ("Lagrange", deg),
                                                                       "c_flow": ("Discontinuous Lagrange", deg)})
             rf = pf.evaluate(ck["c_full"], dP, law=law)
@@ -620,10 +647,6 @@ def postprocess_stage(ctx: StageContext) -> dict:
                 "balance_error": rf.balance.error, "balance_error_flow": rl.balance.error,
                 "enhancement": rf.enhancement,
             })
-    finally:
-        for prob in (pf, pl):
-            if prob is not None:
-                prob.destroy()
     rows.sort(key=lambda r: r["dP"])
     m = ctx.manifest
     summary = {
@@ -642,7 +665,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
             "inlet_area": tm["INLET"], "n_outlets": sum(k.startswith("OUTLET_") for k in q),
         },
         "flow": {
-            "dP_ref": sol.dP, "u_max": umax_ref, "R": R, "Q": q, "Q_balance": sum(q.values()) / Q_ref,
+            "dP_ref": dP_ref, "u_max": umax_ref, "R": R, "Q": q, "Q_balance": sum(q.values()) / Q_ref,
             "L2_over_R": (L**2 / R) if L else None, "R_cap": R / V_lum, "R_vil": R / V_vil,
             "wall_shear_stress": wss,
         },

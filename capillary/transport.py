@@ -329,12 +329,18 @@ class TransportProblem:
         self._nl = None
         self._law_used = None
         self._options_cleared = False
+        self._pc_freed = False
 
     # ------------------------------------------------------------ helpers
 
     @property
     def comm(self) -> MPI.Comm:
         return self.mesh.comm
+
+    @property
+    def dofs(self) -> int:
+        """Global number of unknowns of c."""
+        return self.V.dofmap.index_map.size_global * self.V.dofmap.index_map_bs
 
     def Q(self, dP: float) -> float:
         """Flow rate through the outlets at dP (um^3/s)."""
@@ -437,6 +443,11 @@ class TransportProblem:
             self.c.x.array[dofs] = value
         self.c.x.scatter_forward()
         self.A.zeroRows(self._bc_rows, self._diag, x=x, b=self.b)
+        if self._pc_freed:
+            # KSPReset dropped the sub-solvers, whose options were cleared after the first solve
+            _set_options(self._prefix, ksp_options(self.settings))
+            self.ksp.setFromOptions()
+            self._options_cleared = self._pc_freed = False
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(self.settings.solver != "mumps")
         self.ksp.solve(self.b, x)
@@ -490,6 +501,14 @@ class TransportProblem:
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
         self._law_used = None  # the linear law (feat/transport's outlet_fluxes reads it)
         return self._finish(dP, 0, t0, residual, N)
+
+    def free_preconditioner(self) -> None:
+        """Free the Krylov solver's preconditioner (the ASM/ILU factors or
+        AMG hierarchy: the largest objects of a problem after its matrices)
+        and its work vectors, e.g. before post-processing, which only
+        evaluates fluxes.  A later :meth:`solve` sets them up again."""
+        self.ksp.reset()
+        self._pc_freed = True
 
     def _set_c(self, c: fem.Function | np.ndarray) -> None:
         self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)

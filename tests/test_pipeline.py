@@ -26,6 +26,7 @@ from capillary import pipeline as pl
 from capillary.config import RunConfig, parse_config, to_dict
 
 import pipeline_driver as drv
+from evidence import bound
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -325,3 +326,46 @@ def test_sigkill_mid_point_resumes_the_unfinished_points_only(tmp_path, comm, ra
     m = json.loads((run / "manifest.json").read_text())
     assert all(e["status"] == "complete" for e in m["stages"]["sweep"]["points"].values())
     assert len(m["history"]) == 2 and m["ranks"] == ranks
+
+
+# ------------------------------------------------------------ peak memory per stage
+
+
+def test_each_stage_records_its_own_peak_memory(rundir, comm):
+    """A stage that touches ALLOC_MB and frees it has that in its peak; the
+    next stage, which allocates nothing, does not (the window is reset when
+    each stage starts), and a sweep's peak is its points' largest."""
+    import numpy as np
+
+    alloc_mb = 400
+
+    def big(ctx):
+        a = np.ones(alloc_mb * 2**20 // 8)  # touched: resident
+        del a
+        return {}
+
+    def small(ctx):
+        return {}
+
+    def points(config):
+        return [pl.Point("p1", {}), pl.Point("p2", {})]
+
+    def sweep(ctx):
+        if ctx.point.id == "p2":
+            a = np.ones(alloc_mb * 2**20 // 8)
+            del a
+        return {}
+
+    stages = [pl.Stage("big", big), pl.Stage("small", small), pl.Stage("sweep", sweep, points=points)]
+    pl.run(stages, cfg(), rundir / "run", comm)
+    m = json.loads((rundir / "run" / "manifest.json").read_text())
+    st = m["stages"]
+    assert all(len(st[s]["peak_rss_mb"]) == comm.size for s in ("big", "small", "sweep"))
+    big_mb, small_mb = max(st["big"]["peak_rss_mb"]), max(st["small"]["peak_rss_mb"])
+    p1, p2 = (max(st["sweep"]["points"][p]["peak_rss_mb"]) for p in ("p1", "p2"))
+    # the allocation shows in the stage (point) that made it, and only there
+    seen = bound("pipeline.peak.alloc_seen", 0.5, measured=0.999, kind="floor")
+    assert (big_mb - small_mb) / alloc_mb >= seen
+    assert (p2 - p1) / alloc_mb >= seen
+    assert st["sweep"]["peak_rss_mb"] == [max(a, b) for a, b in zip(st["sweep"]["points"]["p1"]["peak_rss_mb"],
+                                                                      st["sweep"]["points"]["p2"]["peak_rss_mb"])]

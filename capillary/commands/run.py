@@ -65,7 +65,7 @@ def print_outcome(rep, comm) -> None:
         wall, rss = entry.get("wall_time"), entry.get("peak_rss_mb")
         when = f"{wall:.1f} s" if wall is not None else ""
         if rss:
-            when += f", peak {max(rss):.0f} MB per rank so far"
+            when += f", peak memory {max(rss):.0f} MB on one rank, {sum(rss):.0f} MB over {len(rss)}"
         print(f"{name:<12} {how}{extra}" + (f" ({when})" if when else ""))
     summary = rep.run_dir / "postprocess" / stages.SUMMARY
     if m["stages"].get("postprocess", {}).get("status") == "complete" and summary.is_file():
