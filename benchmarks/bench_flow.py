@@ -90,7 +90,8 @@ def worker(args) -> None:
     base = comm.allreduce(_rss_now_mb(), op=MPI.MAX)
     opts = json.loads(args.petsc_options) if args.petsc_options else {}
     settings = FlowSettings(solver=args.solver, ksp_rtol=args.rtol, petsc_options=opts,
-                            ksp_type=args.ksp_type, preconditioner=args.preconditioner)
+                            ksp_type=args.ksp_type, preconditioner=args.preconditioner,
+                            velocity_operator=args.velocity_operator)
     row = {"mesh": Path(args.mesh).name, "solver": args.solver, "ranks": comm.size,
            "villus_cells": n_villus, "load_time": load_time}
     try:
@@ -111,10 +112,11 @@ def worker(args) -> None:
 
 
 def run_worker(mesh: Path, solver: str, ranks: int, rtol: float, mu: float, petsc_options: str = "",
-               timeout: float = 1800, ksp_type: str = "minres", preconditioner: str = "diagonal") -> dict:
+               timeout: float = 1800, ksp_type: str = "minres", preconditioner: str = "diagonal",
+               velocity_operator: str = "strain") -> dict:
     cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh),
            "--solver", solver, "--rtol", str(rtol), "--mu", str(mu), "--ksp-type", ksp_type,
-           "--preconditioner", preconditioner]
+           "--preconditioner", preconditioner, "--velocity-operator", velocity_operator]
     if petsc_options:
         cmd += ["--petsc-options", petsc_options]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -150,6 +152,7 @@ HEADER = ("| mesh                       | solver     | np | villus cells | lumen
 
 def _wargs(args) -> dict:
     return dict(petsc_options=args.petsc_options, ksp_type=args.ksp_type, preconditioner=args.preconditioner,
+                velocity_operator=args.velocity_operator,
                 timeout=args.timeout)
 
 
@@ -261,6 +264,7 @@ def main(argv=None) -> None:
         p.add_argument("--solvers", type=lambda s: s.split(","), default=["fieldsplit", "mumps"])
         p.add_argument("--ksp-type", default="minres")
         p.add_argument("--preconditioner", default="diagonal")
+        p.add_argument("--velocity-operator", default="strain", choices=("strain", "laplacian"))
         p.add_argument("--rtol", type=float, default=1e-8)
         p.add_argument("--mu", type=float, default=1e-3)
         p.add_argument("--mumps-max-dofs", type=int, default=2_000_000)
@@ -274,6 +278,7 @@ def main(argv=None) -> None:
     w.add_argument("--solver", default="fieldsplit")
     w.add_argument("--ksp-type", default="minres")
     w.add_argument("--preconditioner", default="diagonal")
+    w.add_argument("--velocity-operator", default="strain", choices=("strain", "laplacian"))
     w.add_argument("--rtol", type=float, default=1e-8)
     w.add_argument("--mu", type=float, default=1e-3)
     w.add_argument("--petsc-options", default="")

@@ -98,7 +98,7 @@ def case_numbers(run_dir: Path) -> dict:
     out = {"ranks": m.get("ranks"), "stages": {}}
     for name, entry in st.items():
         out["stages"][name] = {"wall": entry.get("wall_time"), "peak_mb": peak(entry),
-                               "peak_mb_ranks": entry.get("peak_rss_mb")}
+                               "peak_mb_ranks": entry.get("peak_rss_mb"), "start_mb_ranks": entry.get("start_rss_mb")}
     mesh = res("mesh")
     out["tets"] = mesh.get("cells")
     out["read_time"] = mesh.get("read_time")
@@ -109,7 +109,8 @@ def case_numbers(run_dir: Path) -> dict:
     for pid in st.get("transport", {}).get("order", []):
         e = pts.get(pid, {})
         r = e.get("result", {})
-        o2.append({"point": pid, "wall": e.get("wall_time"), "peak_mb": peak(e), **r})
+        o2.append({"point": pid, "wall": e.get("wall_time"), "peak_mb": peak(e), "peak_mb_ranks": e.get("peak_rss_mb"),
+                   "start_mb_ranks": e.get("start_rss_mb"), **r})
     out["o2"] = o2
     return out
 
@@ -152,6 +153,39 @@ def summarise(c: dict) -> dict:
     return row
 
 
+def _increment(entry: dict) -> float | None:
+    """The largest over the ranks of what a stage (point) added: its peak minus what the rank held as it started."""
+    pk, st = entry.get("peak_mb_ranks"), entry.get("start_mb_ranks")
+    if not pk or not st:
+        return None
+    return max(p - s for p, s in zip(pk, st))
+
+
+def memory_rows(c: dict, flow_solver: str, o2_solver: str) -> list[dict]:
+    """Measured increment of each solve stage (point) against :data:`capillary.resources.MEMORY`'s estimate."""
+    from capillary import resources as rs
+
+    ranks, out = c["ranks"], []
+
+    def add(what, model, dofs, entry):
+        inc = _increment(entry)
+        if inc is None or not dofs:
+            return
+        out.append({"what": what, "dofs": dofs, "measured_mb": inc,
+                    "estimate_mb": rs.rank_increment_mb(model, dofs, ranks)})
+
+    add("flow", rs.MEMORY[("stokes", flow_solver)], c["flow"]["dofs"], c["stages"].get("flow", {}))
+    first = True
+    for p in c["o2"]:
+        if p.get("variant") == "max":
+            add("N_max", rs.MEMORY[("o2_max", o2_solver)], p.get("dofs"), p)
+        else:
+            key = "o2" if first else "o2_reuse"
+            add(f"dP {p['point']}", rs.MEMORY[(key, o2_solver)], (p.get("dofs") or 0) + (p.get("dofs_flow") or 0), p)
+            first = False
+    return out
+
+
 def print_table(rows: list[dict], mumps: dict) -> None:
     print(f"# load average before: {rows[0].get('load', '?') if rows else '?'}")
     hdr = ("| tets | ranks | dofs Stokes / full / flow / max | mesh gen | read+dist | Stokes set-up + solve (its) "
@@ -189,6 +223,17 @@ def print_table(rows: list[dict], mumps: dict) -> None:
                   f"| {g(max(a['its_full']), max(b['its_full']))} | {g(sum(a['t_full']), sum(b['t_full']))} "
                   f"| {g(max(a['its_flow']), max(b['its_flow']))} | {g(a['its_max'], b['its_max'])} "
                   f"| {g(a['total'], b['total'])} |")
+    print()
+    print("Memory estimate (capillary.resources.MEMORY, what the run's pre-flight check uses) against the measured "
+          "increment (largest over the ranks of peak minus the resident memory as the stage / point started), MB "
+          "per rank:")
+    print()
+    print("| tets | ranks | stage / point | dofs | measured MB | estimate MB | estimate / measured |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        for m in r.get("memory", []):
+            print(f"| {r['tets']:,} | {r['ranks']} | {m['what']} | {m['dofs']:,} | {m['measured_mb']:.0f} "
+                  f"| {m['estimate_mb']:.0f} | {m['estimate_mb'] / max(m['measured_mb'], 1.0):.2f} |")
     if mumps:
         print()
         print("| tets | ranks | Stokes dofs | fieldsplit set-up + solve s | MUMPS s | speed-up | fieldsplit peak MB "
@@ -247,7 +292,9 @@ def main(argv=None) -> int:
                 prev.write_text(f"{wall}\n")
             c["wall"] = wall if wall is not None else (float(prev.read_text()) if prev.exists() else None)
             row = summarise(c)
-            row.update({"h": h, "load": load})
+            row.update({"h": h, "load": load,
+                        "memory": memory_rows(c, extra.get("flow.solver", "fieldsplit"),
+                                              extra.get("transport.solver", "iterative"))})
             rows.append(row)
             raw.append({"h": h, "ranks": k, "case": c})
             print(f"# h = {h:g}, {k} rank(s): {row['tets']:,} tets, {c['wall'] or 0:.0f} s, load {load:.2f}",

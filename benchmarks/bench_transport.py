@@ -277,12 +277,15 @@ PC_VARIANTS: dict[str, tuple[str, dict]] = {
     "asm-ilu0": ("asm", {"sub_pc_factor_levels": 0}),
     "asm-ilu2": ("asm", {"sub_pc_factor_levels": 2}),
     "bjacobi-ilu0": ("bjacobi", {"sub_pc_factor_levels": 0}),
-    # unsmoothed aggregation (nsmooths 0): the usual choice for non-symmetric (advective) operators
-    "gamg-unsm": ("gamg", {"pc_gamg_agg_nsmooths": 0}),
+    # (gamg itself is unsmoothed aggregation, nsmooths 0, with the interpolation reused between dP)
+    "gamg-smoothed": ("gamg", {"pc_gamg_agg_nsmooths": 1}),
+    "gamg-fresh": ("gamg", {"pc_gamg_reuse_interpolation": False}),
+    "gamg-smoothed-sor1": ("gamg", {"pc_gamg_agg_nsmooths": 1, "mg_levels_ksp_max_it": 1}),
+    "gamg-smoothed-t01": ("gamg", {"pc_gamg_agg_nsmooths": 1, "pc_gamg_threshold": 0.01}),
     # ILU(0) smoother on every level (a fixed operator: Richardson with block Jacobi/ILU)
     "gamg-ilu": ("gamg", {"mg_levels_pc_type": "bjacobi", "mg_levels_sub_pc_type": "ilu"}),
-    "gamg-unsm-ilu": ("gamg", {"pc_gamg_agg_nsmooths": 0, "mg_levels_pc_type": "bjacobi",
-                               "mg_levels_sub_pc_type": "ilu"}),
+    "gamg-smoothed-ilu": ("gamg", {"pc_gamg_agg_nsmooths": 1, "mg_levels_pc_type": "bjacobi",
+                                   "mg_levels_sub_pc_type": "ilu"}),
 }
 
 
@@ -300,7 +303,7 @@ def worker(args) -> None:
     comm = MPI.COMM_WORLD
     P = PhysicalParams()
     vm, lumen = _setup(args.mesh, comm)
-    sol = solve_stokes(lumen, 1.0, P.mu, FlowSettings(solver="mumps"))
+    sol = solve_stokes(lumen, 1.0, P.mu, FlowSettings())  # the pipeline's Stokes solver (MINRES rtol 1e-8)
     solver = "mumps" if args.pc == "mumps" else "iterative"
     base, extra = PC_VARIANTS.get(args.pc, (args.pc, {}))
     extra = dict(extra, **(json.loads(args.petsc_options) if args.petsc_options else {}))
@@ -317,6 +320,8 @@ def worker(args) -> None:
             t1 = time.perf_counter()
             res = prob.solve(dP)
             row.update(its=res.iterations, time=comm.allreduce(time.perf_counter() - t1, op=MPI.MAX), N=res.N,
+                       assemble=comm.allreduce(res.assemble_seconds, op=MPI.MAX),
+                       ksp=comm.allreduce(res.ksp_seconds, op=MPI.MAX),
                        pe=prob.peclet(dP, 5.0), balance=res.balance.error)
         except Exception as exc:
             row.update(error=f"{type(exc).__name__}: {exc}"[:160], pe=prob.peclet(dP, 5.0))
@@ -328,7 +333,7 @@ def worker(args) -> None:
         print("ROWS " + json.dumps(rows), flush=True)
 
 
-def run_worker(mesh: Path, pc: str, ranks: int, degree: int, dPs, timeout: float = 540) -> list[dict]:
+def run_worker(mesh: Path, pc: str, ranks: int, degree: int, dPs, timeout: float = 3600) -> list[dict]:
     cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh), "--pc", pc,
            "--degree", str(degree), "--dP", *[str(x) for x in dPs]]
     env = dict(os.environ, PYTHONPATH=str(ROOT))

@@ -235,7 +235,8 @@ class TransportSettings:
     ksp_rtol: float = _f(1e-10, "relative residual tolerance of the Krylov solver", check="positive")
     ksp_max_it: int = _f(2000, "maximum Krylov iterations", check="positive_int")
     preconditioner: str = _f("asm", "preconditioner of the iterative solver (asm: additive Schwarz with ILU "
-                             "subdomain solves; bjacobi: block Jacobi + ILU; gamg: smoothed aggregation AMG; "
+                             "subdomain solves; bjacobi: block Jacobi + ILU; gamg: unsmoothed aggregation AMG, "
+                             "iterations nearly independent of h (docs/transport.md); "
                              "sor)", choices=("asm", "bjacobi", "gamg", "sor"))
     ilu_levels: int = _f(1, "ILU fill levels of the asm/bjacobi subdomain solves", check="nonnegative_int")
     asm_overlap: int = _f(1, "overlap (cell layers) of the asm subdomains", check="nonnegative_int")

@@ -574,13 +574,39 @@ def _attempt(st: Stage, ctx: StageContext, dest: Path, record: dict, w, root, t0
     tmp, comm = ctx.out, ctx.comm
     root(lambda: (_rm(tmp), tmp.mkdir(parents=True)))
     reset_peak_rss()
+    start_rss = comm.allgather(round(_vm_rss_mb(), 1))  # what each rank holds as it starts
+
+    def stuck(exc: BaseException) -> None:
+        """This rank's disk filled and the other ranks are stuck inside the
+        stage: report, clean up what this rank may (rank 0: the temporary
+        output and the manifest), and abort the run (exit 2).  The next run
+        recomputes the stage as after a kill."""
+        free = _free_bytes(ctx.run_dir, tmp if comm.rank == 0 else None)
+        if comm.rank == 0:
+            try:
+                _rm(tmp)
+            except OSError:  # pragma: no cover
+                pass
+        msg = _disk_full_message(ctx, disk_full(exc) or "", free)
+        if comm.rank == 0:
+            record.update({"status": "failed", "finished": _now(), "error": f"ResourceError: {msg}"})
+            try:
+                w.save()
+            except Exception:  # pragma: no cover - the abort is what matters
+                pass
+        _log.error("error: %s (the other ranks did not return from the stage: aborting)", msg)
+        for h in _log.handlers + get_logger().handlers:
+            h.flush()
+        comm.Abort(2)
+
     try:
-        result = _call_stage(st, ctx, comm)
+        result = _call_stage(st, ctx, comm, stuck)
         collect_garbage(comm)
         wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
         outputs = root(lambda: _commit_dir(tmp, dest))
         record.update({"status": "complete", "finished": _now(), "wall_time": wall,
-                       "peak_rss_mb": peak_rss_mb(comm), "outputs": outputs, "result": result})
+                       "start_rss_mb": start_rss, "peak_rss_mb": peak_rss_mb(comm), "outputs": outputs,
+                       "result": result})
         root(w.save)  # the marker, last
     except BaseException as exc:
         error = _fail(w, record, exc, root, tmp, ctx)
@@ -588,6 +614,18 @@ def _attempt(st: Stage, ctx: StageContext, dest: Path, record: dict, w, root, t0
             raise
         raise error from exc
     return wall
+
+
+def _vm_rss_mb() -> float:
+    """This process's resident memory now (MB; 0 where /proc has no VmRSS)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return 0.0  # pragma: no cover
 
 
 def _vm_hwm_mb() -> float | None:
@@ -650,8 +688,17 @@ def collect_garbage(comm: MPI.Comm) -> None:
     PETSc.garbage_cleanup(comm)
 
 
-def _call_stage(st: Stage, ctx: StageContext, comm: MPI.Comm) -> dict:
-    """Call a stage function on every rank; any rank's exception is raised on all."""
+#: seconds a rank whose disk filled waits for the other ranks to leave the stage before it aborts the
+#: run: a collective write that fails on some ranks only can hold the others inside it for ever
+#: (ADIOS2's BP4 aggregation: the aggregator rank raises, the others wait for it in Close)
+STUCK_AFTER = 30.0
+
+
+def _call_stage(st: Stage, ctx: StageContext, comm: MPI.Comm,
+                on_stuck: Callable[[BaseException], None] | None = None) -> dict:
+    """Call a stage function on every rank; any rank's exception is raised on
+    all.  A rank whose disk filled (:func:`disk_full`) calls ``on_stuck(exc)``
+    if the others have not left the stage within :data:`STUCK_AFTER` s."""
     import pickle
 
     result, error = None, None
@@ -660,6 +707,15 @@ def _call_stage(st: Stage, ctx: StageContext, comm: MPI.Comm) -> dict:
         canonical_json(result)  # JSON-able, finite
     except Exception as exc:
         error = exc
+    req = comm.Ibarrier()
+    if error is not None and on_stuck is not None and disk_full(error) is not None:
+        deadline = time.monotonic() + STUCK_AFTER
+        while not req.Test():
+            if time.monotonic() > deadline:
+                on_stuck(error)
+                break
+            time.sleep(0.01)
+    req.Wait()
     sent = None
     if error is not None:
         try:
@@ -827,33 +883,50 @@ def _fail(w: _Writer, entry: dict, exc: BaseException, root, tmp: Path, ctx: Sta
     and return the error to raise: ``exc``, or for a full disk (:func:`disk_full`)
     a one-line :class:`capillary.resources.ResourceError` naming the stage, the
     file, the space the rest of the run needs and the space free."""
+    # a rank raises its own error if it had one: agree on whether any was a full disk
+    full = next((f for f in ctx.comm.allgather(disk_full(exc)) if f is not None), None)
+    free = root(lambda: _free_bytes(ctx.run_dir, tmp)) if full is not None else None
     try:
         root(lambda: _rm(tmp))
     except Exception:  # pragma: no cover - keep the original error
         pass
     error = exc
-    full = disk_full(exc)
     if full is not None:
-        from capillary.resources import ResourceError, disk_needed, human_bytes
+        from capillary.resources import ResourceError
 
-        what = f"stage {ctx.stage}" + (f" point {ctx.point.id}" if ctx.point is not None else "")
-        need = disk_needed(ctx.run_dir)
-        try:
-            free = root(lambda: float(shutil.disk_usage(ctx.run_dir).free))
-        except Exception:  # pragma: no cover - the run directory has gone
-            free = None
-        error = ResourceError(
-            f"{what}: no space left on device writing {full or 'a file of the stage'}: the rest of this run "
-            f"needs about {human_bytes(need) if need is not None else '(not estimated before the flow stage)'}, "
-            f"{human_bytes(free) if free is not None else '(unknown)'} is free on the filesystem of {ctx.run_dir} "
-            "(after removing the stage's partial output); free some space and run the same command again: the "
-            "run resumes at this stage")
+        error = ResourceError(_disk_full_message(ctx, full, free))
     entry.update({"status": "failed", "finished": _now(), "error": f"{type(error).__name__}: {error}"})
     try:
         root(w.save)
     except Exception:  # pragma: no cover - keep the original error
         pass
     return error
+
+
+def _free_bytes(path: Path, partial: Path | None = None) -> float | None:
+    """Free bytes on the filesystem of ``path`` once the files under
+    ``partial`` (about to be removed) are gone: their blocks are added, as a
+    file that a process still holds open keeps its space after removal."""
+    try:
+        free = float(shutil.disk_usage(path).free)
+        if partial is not None and partial.is_dir():
+            free += sum(p.lstat().st_blocks * 512 for p in partial.rglob("*") if p.is_file())
+        return free
+    except OSError:  # pragma: no cover - the run directory has gone
+        return None
+
+
+def _disk_full_message(ctx: StageContext, file: str, free: float | None) -> str:
+    """One line: the stage (point), the file, what the rest of the run needs, what is free."""
+    from capillary.resources import disk_needed, human_bytes
+
+    what = f"stage {ctx.stage}" + (f" point {ctx.point.id}" if ctx.point is not None else "")
+    need = disk_needed(ctx.run_dir)
+    return (f"{what}: no space left on device writing {file or 'a file of the stage'}: the rest of this run "
+            f"needs about {human_bytes(need) if need is not None else '(not estimated before the flow stage)'}, "
+            f"{human_bytes(free) if free is not None else '(unknown)'} is free on the filesystem of {ctx.run_dir} "
+            "once the stage's partial output is removed; free some space and run the same command again: the run "
+            "resumes at this stage")
 
 
 #: terminal colour codes (ADIOS2 colours its exception texts)

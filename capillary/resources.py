@@ -4,20 +4,19 @@
 point, before anything is assembled (collective, the verdict identical on
 every rank):
 
-* memory: the stage's peak resident memory per rank is ``base + k * dofs /
-  ranks`` (:class:`MemoryModel`, measured per problem and solver:
-  :data:`MEMORY`); the ranks sharing a node (``COMM_TYPE_SHARED``) add up and
-  are compared with that node's available memory (MemAvailable of
-  /proc/meminfo, or the cgroup's headroom if smaller, plus what the ranks
-  hold already; :data:`MEMORY_LIMIT_ENV` overrides it).  A stage that would
-  not fit is refused with :class:`ResourceError`, naming the element sizes
-  that would fit (dofs scale as h^-3);
-* disk: bytes per dof of every output (:class:`DiskModel`, :data:`DISK`);
-  the rest of the run's output is estimated, logged with the free space of
-  the run directory's filesystem, and refused if it exceeds it.
+* memory: a rank's peak during the stage is what it holds when the stage
+  starts plus ``k * (dofs / 1e6) ** power / ranks`` (:class:`MemoryModel`,
+  measured per problem and solver: :data:`MEMORY`); the ranks sharing a node
+  (``COMM_TYPE_SHARED``) add up, against MemAvailable of /proc/meminfo (or
+  the cgroup's headroom if smaller) plus what they hold, or against
+  :data:`MEMORY_LIMIT_ENV`.  A stage that would not fit is refused with
+  :class:`ResourceError`, naming element sizes that would fit (dofs ~ h^-3);
+* disk: bytes per dof of every output (:data:`DISK`); the rest of the run's
+  output is estimated, logged with the free space of the run directory's
+  filesystem, and refused if it exceeds it.
 
-The dof counts are exact when the mesh stage recorded its edge counts
-(:func:`mesh_counts`), else estimated from cells and vertices (Euler).
+The dof counts are exact when the mesh stage recorded its vertex and edge
+counts (:func:`mesh_counts`), else estimated from cells and vertices (Euler).
 docs/pipeline.md, *Memory and disk*, has the measurements behind the
 coefficients.
 """
@@ -43,6 +42,9 @@ _log = get_logger("resources")
 MEMORY_LIMIT_ENV = "CAPILLARY_MEMORY_LIMIT_GB"
 MB = 1024.0**2
 GB = 1024.0**3
+#: what a stage adds a rank whatever its size (MB): the first stage of a process loads the rest of the
+#: stack (a resumed run's flow stage adds 75-85 MB more than the same stage after the mesh stage)
+BASE_MB = 100.0
 
 
 class ResourceError(PipelineError):
@@ -138,57 +140,71 @@ def mesh_counts(vm) -> dict:
 
 @dataclass(frozen=True)
 class MemoryModel:
-    """Peak resident memory of one rank during a stage (or point):
-    ``base_mb + mb_per_mdof * dofs / ranks / 1e6`` (MB)."""
+    """What one rank adds to its resident memory during a stage (point):
+    ``base + k * (dofs / 1e6) ** power / ranks`` MB, with ``k = serial`` on
+    one rank and ``parallel`` on more (ghosts, halos, parallel
+    preconditioners).  A stage's peak is what the rank holds when it starts
+    plus this."""
 
     what: str
-    base_mb: float
-    mb_per_mdof: float
+    serial: float
+    parallel: float
+    power: float = 1.0
+    base: float = BASE_MB
 
 
-def rank_peak_mb(model: MemoryModel, dofs: float, ranks: int) -> float:
-    return model.base_mb + model.mb_per_mdof * dofs / ranks / 1e6
+def rank_increment_mb(model: MemoryModel, dofs: float, ranks: int) -> float:
+    k = model.serial if ranks == 1 else model.parallel
+    return model.base + k * (dofs / 1e6) ** model.power / ranks
 
 
-def node_peak_mb(model: MemoryModel, dofs: float, ranks: int, node_ranks: int) -> float:
-    """The peaks of the ``node_ranks`` ranks (of ``ranks``) that share a node, added."""
-    return node_ranks * rank_peak_mb(model, dofs, ranks)
+def node_need_mb(model: MemoryModel, dofs: float, ranks: int, node_ranks: int, held_mb: float) -> float:
+    """Peak of the ``node_ranks`` ranks (of ``ranks``) sharing a node that hold ``held_mb`` now."""
+    return held_mb + node_ranks * rank_increment_mb(model, dofs, ranks)
 
 
-def size_factor(model: MemoryModel, dofs: float, ranks: int, node_ranks: int, available_mb: float) -> float | None:
-    """Smallest factor s >= 1 by which every element size must grow for a node
-    to fit (dofs ~ h^-3), or None if even no dofs would not fit (the ranks'
-    base alone exceeds ``available_mb``)."""
-    room = available_mb / node_ranks - model.base_mb
+def size_factor(model: MemoryModel, dofs: float, ranks: int, node_ranks: int, available_mb: float,
+                held_mb: float) -> float | None:
+    """Smallest factor s >= 1 by which every element size must grow for the
+    node to fit (dofs ~ h^-3); None if no mesh would (the ranks hold, with
+    their base, ``available_mb`` already)."""
+    room = available_mb - held_mb - node_ranks * model.base
     if room <= 0:
         return None
-    fit = room * ranks * 1e6 / model.mb_per_mdof
+    k = model.serial if ranks == 1 else model.parallel
+    fit = 1e6 * (room / node_ranks * ranks / k) ** (1.0 / model.power)
     return max(1.0, (dofs / fit) ** (1.0 / 3.0))
 
 
-# Measured 2026-12-16 on this 2-core / 24 GB machine (DOLFINx 0.11, PETSc 3.24, MPICH), the branched
+# Measured 2026-12-16 on this 2-core / 24 GB machine (DOLFINx 0.11, PETSc 3.24, MPICH 4), the branched
 # villus of examples/demo.toml at mesh.wall_size = 1.0, 0.74, 0.55 um, mesh.size = 2.675 wall_size,
-# curvature 0 (60k, 142k, 330k tetrahedra), P2 oxygen, sweep [0.5, 20] Pa, vtx and figures off, on 1
-# and 2 ranks (`mpirun -n 2 python -m capillary run`): the manifest's peak_rss_mb (each rank's VmHWM,
-# reset when the stage or point starts) against the stage's dofs; base + k * dofs / ranks fitted to the
-# largest rank's peak and raised so that the line is above every run (docs/pipeline.md has the table).
-#: (problem, solver) -> model; problems: "stokes" (flow stage: Stokes dofs), "o2" (a transport point
-#: dP_<v>: full + flow dofs, both problems are held), "o2_max" (the point max: its dofs)
+# curvature 0 (60k, 142k, 330k tetrahedra), P2 oxygen, sweep [0.5, 20] Pa, vtx and figures off, 1 and 2
+# ranks (`mpirun -n 2 python -m capillary run`): each rank's peak_rss_mb of the manifest (VmHWM, reset
+# when the stage or point starts) minus its VmRSS when the stage started, per 1e6 dofs / ranks; the
+# largest over the runs (docs/pipeline.md, "Memory and disk", has the table).
+#: (problem, solver) -> model; problems: "stokes" (the flow stage: Stokes dofs), "o2" (the first dP
+#: point of a process, which builds the full and flow-limited problems: their dofs added), "o2_reuse"
+#: (a later dP point, which reuses them), "o2_max" (the point max: its dofs)
 MEMORY: dict[tuple[str, str], MemoryModel] = {
-    ("stokes", "fieldsplit"): MemoryModel("Stokes P2-P1 (MINRES + GAMG)", 500.0, 2000.0),
-    ("stokes", "mumps"): MemoryModel("Stokes P2-P1 (MUMPS)", 500.0, 8000.0),
-    ("o2", "iterative"): MemoryModel("O2 full + flow-limited (GMRES + ASM/ILU)", 500.0, 4000.0),
-    ("o2", "mumps"): MemoryModel("O2 full + flow-limited (MUMPS)", 500.0, 8000.0),
-    ("o2_max", "iterative"): MemoryModel("O2 N_max (GMRES + ASM/ILU)", 500.0, 2000.0),
-    ("o2_max", "mumps"): MemoryModel("O2 N_max (MUMPS)", 500.0, 6000.0),
+    ("stokes", "fieldsplit"): MemoryModel("Stokes P2-P1 (MINRES + GAMG)", 1650.0, 4800.0, 1.1),
+    ("stokes", "mumps"): MemoryModel("Stokes P2-P1 (MUMPS)", 23000.0, 27500.0, 4.0 / 3.0),
+    ("o2", "iterative"): MemoryModel("O2 full + flow-limited (GMRES + ASM/ILU)", 4650.0, 4900.0, 1.05),
+    ("o2", "mumps"): MemoryModel("O2 full + flow-limited (MUMPS)", 15100.0, 18000.0, 4.0 / 3.0),
+    ("o2_reuse", "iterative"): MemoryModel("O2 full + flow-limited, reused (GMRES + ASM/ILU)", 500.0, 500.0,
+                                           base=0.0),
+    ("o2_reuse", "mumps"): MemoryModel("O2 full + flow-limited, reused (MUMPS)", 650.0, 650.0, base=0.0),
+    ("o2_max", "iterative"): MemoryModel("O2 N_max (GMRES + ASM/ILU)", 3500.0, 3500.0, 1.1),
+    ("o2_max", "mumps"): MemoryModel("O2 N_max (MUMPS)", 13500.0, 16100.0, 4.0 / 3.0),
 }
 
 
-def memory_problems(config, stage: str, point_id: str | None, dofs: DofCounts) -> list[tuple[str, MemoryModel, int]]:
-    """[(label, model, dofs)] of the stage (point) about to run: the flow stage's
-    first, then (at the flow stage) the transport points' for information."""
+def memory_problems(config, stage: str, point_id: str | None, dofs: DofCounts,
+                    reuse: bool = False) -> list[tuple[str, MemoryModel, int]]:
+    """[(name, model, dofs)] of the stage (point) about to run, first; at the
+    flow stage the transport points' follow (for information).  ``reuse``: a
+    dP point whose problems this process has built already."""
     fs, ts = config.flow.solver, config.transport.solver
-    o2 = ("transport", MEMORY[("o2", ts)], dofs.full + dofs.flow)
+    o2 = ("transport dP points", MEMORY[("o2_reuse" if reuse else "o2", ts)], dofs.full + dofs.flow)
     o2_max = ("transport max", MEMORY[("o2_max", ts)], dofs.max)
     if stage == "flow":
         return [("flow", MEMORY[("stokes", fs)], dofs.stokes), o2, o2_max]
@@ -199,7 +215,7 @@ def memory_problems(config, stage: str, point_id: str | None, dofs: DofCounts) -
 
 
 def parse_meminfo(text: str, key: str = "MemAvailable") -> float | None:
-    """A /proc/meminfo field in MB."""
+    """A /proc/meminfo (or /proc/self/status) field in MB."""
     m = re.search(rf"^{key}:\s+(\d+)\s*kB", text, re.M)
     return int(m.group(1)) / 1024.0 if m else None
 
@@ -207,7 +223,7 @@ def parse_meminfo(text: str, key: str = "MemAvailable") -> float | None:
 def cgroup_headroom_mb(limit: str, current: str) -> float | None:
     """memory.max - memory.current (MB); None for an unlimited ("max") cgroup."""
     limit = limit.strip()
-    if not limit or limit == "max" or not limit.isdigit():
+    if not limit.isdigit():
         return None
     return max(0.0, (int(limit) - int(current.strip() or 0)) / MB)
 
@@ -235,7 +251,7 @@ def available_memory_mb() -> tuple[float, str]:
     for d in cgroup_dirs(_read("/proc/self/cgroup")):
         room = cgroup_headroom_mb(_read(d / "memory.max"), _read(d / "memory.current"))
         if room is not None and (best is None or room < best):
-            best, source = room, f"cgroup limit {d / 'memory.max'}"
+            best, source = room, f"the headroom of {d / 'memory.max'}"
     if best is None:  # pragma: no cover - not Linux
         return math.inf, "unknown (no /proc/meminfo)"
     return best, source
@@ -262,18 +278,18 @@ def rss_mb() -> float:
 
 @dataclass(frozen=True)
 class NodeMemory:
-    """One node of the run: its name, how many ranks it holds, the memory they may use (MB)."""
+    """One node of the run: its name, its ranks, what they hold now and what
+    they may use in all (MB; MemAvailable plus what they hold, or the limit)."""
 
     name: str
     ranks: int
+    held_mb: float
     available_mb: float
     source: str
 
 
 def node_memory(comm: MPI.Comm) -> list[NodeMemory]:
-    """Every node of ``comm`` (collective; the same list on every rank).  The
-    available memory counts what the node's ranks hold now (a stage's peak
-    includes it) unless :data:`MEMORY_LIMIT_ENV` gives it."""
+    """Every node of ``comm`` (collective; the same list on every rank)."""
     node = comm.Split_type(MPI.COMM_TYPE_SHARED)
     try:
         held = node.allreduce(rss_mb(), op=MPI.SUM)
@@ -282,11 +298,11 @@ def node_memory(comm: MPI.Comm) -> list[NodeMemory]:
             try:
                 limit = memory_limit_override()
                 if limit is not None:
-                    info = (MPI.Get_processor_name(), node.size, limit, MEMORY_LIMIT_ENV)
+                    info = (MPI.Get_processor_name(), node.size, held, limit, MEMORY_LIMIT_ENV)
                 else:
                     avail, source = available_memory_mb()
-                    info = (MPI.Get_processor_name(), node.size, avail + held,
-                            f"{source}, plus the {held / 1024:.2f} GB its ranks hold")
+                    info = (MPI.Get_processor_name(), node.size, held, avail + held,
+                            f"{source} {_gb(avail)} plus the {_gb(held)} its ranks hold")
             except ResourceError as exc:
                 error = str(exc)
     finally:
@@ -299,32 +315,38 @@ def node_memory(comm: MPI.Comm) -> list[NodeMemory]:
 
 
 def worst_node(model: MemoryModel, dofs: float, ranks: int, nodes: list[NodeMemory]) -> tuple[NodeMemory, float]:
-    """(the node with the largest estimate / available ratio, its estimate in MB)."""
-    def ratio(n):
-        return node_peak_mb(model, dofs, ranks, n.ranks) / n.available_mb
+    """(the node with the largest need / available ratio, its need in MB)."""
+    def need(n):
+        return node_need_mb(model, dofs, ranks, n.ranks, n.held_mb)
 
-    n = max(nodes, key=lambda n: (ratio(n), n.name))
-    return n, node_peak_mb(model, dofs, ranks, n.ranks)
+    n = max(nodes, key=lambda n: (need(n) / n.available_mb, n.name))
+    return n, need(n)
 
 
 def _gb(mb: float) -> str:
     return f"{mb / 1024:.2f} GB"
 
 
-def memory_message(stage: str, model: MemoryModel, dofs: int, ranks: int, node: NodeMemory, need_mb: float,
+def ceil_digits(x: float, digits: int = 3) -> float:
+    """``x`` rounded up to ``digits`` significant digits (a size that still fits)."""
+    q = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return math.ceil(x / q - 1e-9) * q
+
+
+def memory_message(what: str, model: MemoryModel, dofs: int, ranks: int, node: NodeMemory, need_mb: float,
                    wall_size: float, size: float) -> str:
-    """The one-paragraph refusal of a stage that would not fit in memory."""
-    s = size_factor(model, dofs, ranks, node.ranks, node.available_mb)
+    """The one-paragraph refusal of ``what`` ("stage flow") that would not fit in memory."""
+    s = size_factor(model, dofs, ranks, node.ranks, node.available_mb, node.held_mb)
     if s is None:
-        fix = (f"no mesh would fit: the {node.ranks} ranks' base alone is {_gb(node.ranks * model.base_mb)}; "
-               "run fewer ranks per node")
+        fix = (f"no mesh would fit: its ranks hold that much already (with {model.base:.0f} MB each for any "
+               "stage); run fewer ranks per node")
     else:
-        fix = (f"mesh.wall_size >= {wall_size * s:.3g} um and mesh.size >= {size * s:.3g} um would fit "
-               f"(dofs scale as h^-3: {dofs / s**3:,.0f} dofs), or spread the ranks over more nodes")
-    return (f"{stage} stage refused: not enough memory: {model.what} with {dofs:,} dofs on {ranks} rank(s) needs "
-            f"an estimated {_gb(need_mb)} on node {node.name} ({node.ranks} rank(s) there, "
-            f"{_gb(need_mb / node.ranks)} each), more than the {_gb(node.available_mb)} available there "
-            f"({node.source}); {fix}. {MEMORY_LIMIT_ENV} sets the memory available per node (inf: no check).")
+        fix = (f"mesh.wall_size >= {ceil_digits(wall_size * s):g} um and mesh.size >= {ceil_digits(size * s):g} um "
+               f"would fit (dofs scale as h^-3: {dofs / s**3:,.0f} dofs), or spread the ranks over more nodes")
+    return (f"{what} refused: not enough memory: {model.what} with {dofs:,} dofs on {ranks} rank(s) needs an "
+            f"estimated {_gb(need_mb)} on node {node.name} ({node.ranks} rank(s) there: the {_gb(node.held_mb)} "
+            f"they hold and {_gb(need_mb - node.held_mb)} more), more than the {_gb(node.available_mb)} available "
+            f"there ({node.source}); {fix}. {MEMORY_LIMIT_ENV} sets the memory available per node (inf: no check).")
 
 
 # ------------------------------------------------------------------- disk
@@ -348,8 +370,8 @@ class DiskModel:
 
 #: measured with `du -sb` of the stage directories of the runs of :data:`MEMORY` (and the same runs with
 #: vtx and figures on), 1 and 2 ranks; the largest bytes per dof seen (docs/pipeline.md)
-DISK = DiskModel(flow_bp=200.0, velocity_bp=300.0, flow_vtx=200.0, max_bp=200.0, max_vtx=200.0,
-                 point_bp=250.0, point_vtx=250.0, summary=2e4, figures=2e6)
+DISK = DiskModel(flow_bp=80.0, velocity_bp=440.0, flow_vtx=60.0, max_bp=103.0, max_vtx=106.0, point_bp=210.0,
+                 point_vtx=158.0, summary=2e4, figures=2e6)
 
 
 def disk_estimate(d: DofCounts, points: list[str], flow: bool, vtx: bool, figures: bool,
@@ -418,28 +440,39 @@ def _pending_points(ctx) -> list[str]:
     return [pid for pid in order if pid not in done or pid == ctx.point.id]
 
 
+def _o2_reused(ctx) -> bool:
+    """Whether this process holds the O2 problems of this run already (a dP
+    point after the first: :func:`capillary.stages._flow_problems` reuses them)."""
+    from capillary import stages
+
+    return any(k and k[0] == str(ctx.run_dir) for k in getattr(stages, "_CACHE", {}))
+
+
 def preflight(ctx) -> None:
     """Refuse (:class:`ResourceError` on every rank) the stage or point about
     to run if it would not fit in memory, or the rest of the run if it would
-    not fit on disk; log both estimates (rank 0).  Collective."""
+    not fit on disk; log both estimates (rank 0; INFO the first time in a
+    process for a run's stage, then DEBUG).  Collective."""
     cfg, comm = ctx.config, ctx.comm
+    what = f"stage {ctx.stage}" + (f" point {ctx.point.id}" if ctx.point is not None else "")
     dofs = dof_counts(MeshCounts.from_result(ctx.result("mesh")), cfg.transport.degree)
     nodes = node_memory(comm)
-    first = (str(ctx.run_dir), ctx.stage) not in _LOGGED
-    _LOGGED.add((str(ctx.run_dir), ctx.stage))
-    info = _log.info if first else _log.debug
+    key = (str(ctx.run_dir), ctx.stage)
+    info = _log.debug if key in _LOGGED else _log.info
+    reuse = ctx.stage == "transport" and comm.allreduce(int(_o2_reused(ctx)), op=MPI.MIN) == 1
     lines = []
-    for i, (label, model, n) in enumerate(memory_problems(cfg, ctx.stage, ctx.point and ctx.point.id, dofs)):
+    for i, (name, model, n) in enumerate(memory_problems(cfg, ctx.stage, ctx.point and ctx.point.id, dofs, reuse)):
         node, need = worst_node(model, n, comm.size, nodes)
-        msg = memory_message(label, model, n, comm.size, node, need, cfg.mesh.wall_size, cfg.mesh.size)
         if need > node.available_mb:
+            msg = memory_message(what if i == 0 else name, model, n, comm.size, node, need, cfg.mesh.wall_size,
+                                 cfg.mesh.size)
             if i == 0:
                 raise ResourceError(msg)
-            _log.warning("%s will be refused: %s", label, msg)
-        lines.append(f"{label} {_gb(need / node.ranks)} per rank ({n:,} dofs)")
-    worst = min(nodes, key=lambda n: n.available_mb / n.ranks)
-    info("memory: estimated peak %s; %s available on node %s (%d rank(s))", ", ".join(lines),
-         _gb(worst.available_mb), worst.name, worst.ranks)
+            _log.warning("%s", msg.replace(" refused:", " will be refused:", 1))
+        lines.append(f"{name} +{_gb((need - node.held_mb) / node.ranks)} a rank ({n:,} dofs)")
+    worst = max(nodes, key=lambda n: (n.held_mb / n.available_mb, n.name))
+    info("memory: estimated %s over the %s each rank holds; %s available on node %s (%d rank(s))",
+         ", ".join(lines), _gb(worst.held_mb / worst.ranks), _gb(worst.available_mb), worst.name, worst.ranks)
     points = _pending_points(ctx)
     parts = disk_estimate(dofs, points, ctx.stage == "flow", cfg.output.vtx, cfg.output.figures)
     need = sum(parts.values())
@@ -447,13 +480,14 @@ def preflight(ctx) -> None:
     _NEEDED[str(ctx.run_dir)] = need
     line = disk_line(parts, len(points), free, ctx.run_dir)
     if need > free:
-        raise ResourceError(f"{ctx.stage} stage refused: not enough disk space: {line.removeprefix('disk: ')}; "
-                            "free some space (or use another --out) and run again: the run resumes here")
+        raise ResourceError(f"{what} refused: not enough disk space: {line.removeprefix('disk: ')}; free some "
+                            "space (or use another --out) and run again: the run resumes here")
     info("%s", line)
+    _LOGGED.add(key)
 
 
 __all__ = ["ResourceError", "MeshCounts", "DofCounts", "MemoryModel", "DiskModel", "NodeMemory", "MEMORY", "DISK",
-           "MEMORY_LIMIT_ENV", "dof_counts", "euler_edges", "mesh_counts", "rank_peak_mb", "node_peak_mb",
+           "MEMORY_LIMIT_ENV", "dof_counts", "euler_edges", "mesh_counts", "rank_increment_mb", "node_need_mb",
            "size_factor", "memory_problems", "memory_message", "worst_node", "node_memory", "disk_estimate",
            "disk_free", "disk_needed", "preflight", "parse_meminfo", "cgroup_headroom_mb", "cgroup_dirs",
            "memory_limit_override", "available_memory_mb"]

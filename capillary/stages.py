@@ -384,6 +384,8 @@ def flow_stage(ctx: StageContext) -> dict:
     (:func:`capillary.flow.solve_stokes`), from ``mesh/mesh.bp``; writes
     ``flow/flow.bp`` (:func:`capillary.checkpoint.write_flow`), the velocity
     on the whole villus ``flow/velocity.bp`` and VTX fields."""
+    from capillary import resources
+    resources.preflight(ctx)  # refuses a run that would not fit in memory or on disk (docs/pipeline.md)
     flow = _needs("capillary.flow", "flow")
     from capillary import checkpoint
     from capillary.geometry import tags
@@ -506,6 +508,8 @@ def transport_stage(ctx: StageContext) -> dict:
     from ``mesh/mesh.bp``: N_max.  ``dP_<v>``: the full problem (N) and the
     flow-limited problem (c = c_mat on WALL: N_flow) with the velocity of
     ``flow/velocity.bp`` scaled to dP.  Writes c (and u) checkpoints and VTX."""
+    from capillary import resources
+    resources.preflight(ctx)  # refuses a point that would not fit in memory or on disk (docs/pipeline.md)
     tr = _needs("capillary.transport", "transport")
     from capillary import checkpoint
     from capillary.geometry import tags
@@ -544,7 +548,9 @@ def transport_stage(ctx: StageContext) -> dict:
             "iterations": rf.iterations, "iterations_flow": rl.iterations, "law": _law_name(cfg),
             "newton_iterations": rf.newton_iterations, "newton_iterations_flow": rl.newton_iterations,
             "enhancement": rf.enhancement, "dofs": full.dofs, "dofs_flow": flw.dofs,
-            "setup_time": setup, "solve_time": rf.seconds, "solve_time_flow": rl.seconds}
+            "setup_time": setup, "solve_time": rf.seconds, "solve_time_flow": rl.seconds,
+            "assemble_time": rf.assemble_seconds, "ksp_time": rf.ksp_seconds,
+            "assemble_time_flow": rl.assemble_seconds, "ksp_time_flow": rl.ksp_seconds}
 
 
 # --------------------------------------------------------------- postprocess

@@ -160,6 +160,8 @@ class TransportResult:
     newton_iterations: int = 0
     outflow: dict = field(default_factory=dict)  #: advective outflow through each OUTLET_k (sums to N)
     pe_eff: float = float("nan")   #: Pe_eff = B u_max R0 / D if R0 was known (see TransportProblem.peclet)
+    assemble_seconds: float = 0.0  #: of :attr:`seconds`: the operator's assembly (linear solve; rank 0's clock)
+    ksp_seconds: float = 0.0       #: of :attr:`seconds`: the Krylov solve incl. the preconditioner's set-up
 
     @property
     def N_max(self) -> float:
@@ -196,7 +198,13 @@ def ksp_options(settings: TransportSettings) -> dict:
                          "sub_pc_factor_levels": settings.ilu_levels})
         elif pc == "gamg":
             # smoothers must be *linear* (fixed) operators: GMRES is not flexible
+            # unsmoothed aggregation: smoothed aggregation broke down (DIVERGED_BREAKDOWN) at
+            # Pe_eff 1032 on the straight villus, unsmoothed took 42-52 iterations over Pe_eff
+            # 13-1032 there (docs/transport.md).  The sweep's operators differ only in the velocity
+            # scale: the first point's aggregates and prolongator are kept and only the Galerkin
+            # coarse operators redone (the same iterations as a fresh set-up)
             opts.update({"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_sym_graph": True,
+                         "pc_gamg_agg_nsmooths": 0, "pc_gamg_reuse_interpolation": True,
                          "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2,
                          "mg_levels_pc_type": "sor"})
         elif pc == "sor":
@@ -330,6 +338,7 @@ class TransportProblem:
         self._law_used = None
         self._options_cleared = False
         self._pc_freed = False
+        self._assemble_seconds = self._ksp_seconds = 0.0
 
     # ------------------------------------------------------------ helpers
 
@@ -421,7 +430,9 @@ class TransportProblem:
         c.name = self.c.name
         res = TransportResult(self.variant, float(dP), c, N, inflow, bal, its, time.perf_counter() - t0,
                               Q=self.Q(dP), u_max=self.u_max(dP), enhancement=enhancement,
-                              newton_iterations=newton, outflow=self.outlet_fluxes(law=self._law_used))
+                              newton_iterations=newton, outflow=self.outlet_fluxes(law=self._law_used),
+                              assemble_seconds=self._assemble_seconds, ksp_seconds=self._ksp_seconds)
+        self._assemble_seconds = self._ksp_seconds = 0.0
         _log.info("O2 %-4s dP=%8.4g Pa  N=%.6e ug/s  balance %.2e  %d its  %.2f s", self.variant, dP, N,
                   bal.error, its, res.seconds)
         return res
@@ -434,6 +445,7 @@ class TransportProblem:
         t0 = time.perf_counter()
         s = dP / self.dP_ref
         self._operator(s)
+        self._assemble_seconds = time.perf_counter() - t0
         self.b.zeroEntries()
         x = self.c.x.petsc_vec
         if not initial_guess:
@@ -450,7 +462,9 @@ class TransportProblem:
             self._options_cleared = self._pc_freed = False
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(self.settings.solver != "mumps")
+        t1 = time.perf_counter()
         self.ksp.solve(self.b, x)
+        self._ksp_seconds = time.perf_counter() - t1
         if not self._options_cleared:
             # every option has been read (the ASM/ILU sub-solvers at the first PCSetUp)
             from capillary.solvers import clear_options

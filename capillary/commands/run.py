@@ -5,7 +5,9 @@
 geometry -> mesh -> flow -> transport sweep -> postprocess (see
 :mod:`capillary.pipeline`).  Re-running a finished run does nothing; an
 interrupted run resumes; a run directory of another configuration is refused
-unless ``--force``.
+unless ``--force``.  A stage that would not fit in memory or on disk is
+refused before it starts (:mod:`capillary.resources`), and a disk that fills
+during a stage is reported in one line; both exit 2.
 """
 
 from __future__ import annotations
@@ -93,7 +95,12 @@ def register(sub) -> None:
     from capillary.stages import STAGE_NAMES
 
     p = sub.add_parser("run", help="run geometry -> mesh -> flow -> transport sweep -> postprocess into a run "
-                                   "directory (resumes; refuses a changed configuration unless --force)")
+                                   "directory (resumes; refuses a changed configuration unless --force)",
+                       epilog="Before the flow stage and every transport point the run estimates its memory per "
+                              "node and the disk space it still needs, and refuses (exit 2) what would not fit; "
+                              "CAPILLARY_MEMORY_LIMIT_GB=G sets the memory the ranks of one node may use together "
+                              "(default: MemAvailable, or the cgroup limit if smaller; inf: no check). "
+                              "See docs/pipeline.md, 'Memory and disk'.")
     p.add_argument("config", metavar="CONFIG", help="TOML run configuration (see `capillary config --example`)")
     p.add_argument("--out", metavar="DIR", help="run directory (default: [output] directory of CONFIG)")
     p.add_argument("--force", action="store_true",
