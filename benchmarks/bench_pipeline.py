@@ -186,6 +186,27 @@ def memory_rows(c: dict, flow_solver: str, o2_solver: str) -> list[dict]:
     return out
 
 
+def disk_rows(run_dir: Path) -> list[dict]:
+    """Bytes each stage wrote (files under its directory) against
+    :func:`capillary.resources.disk_estimate` from the run's own dof counts."""
+    from capillary import resources as rs
+
+    m = json.loads((run_dir / "manifest.json").read_text())
+    st = m["stages"]
+    cfg = m.get("config", {})
+    degree = cfg.get("transport", {}).get("degree", 2)
+    vtx = cfg.get("output", {}).get("vtx", True)
+    figures = cfg.get("output", {}).get("figures", True)
+    dofs = rs.dof_counts(rs.MeshCounts.from_result(st["mesh"]["result"]), degree)
+    points = st.get("transport", {}).get("order", [])
+    est = rs.disk_estimate(dofs, points, True, vtx, figures)
+    out = []
+    for name, e in est.items():
+        written = sum(f.stat().st_size for f in (run_dir / name).rglob("*") if f.is_file())
+        out.append({"stage": name, "estimate": e, "written": written})
+    return out
+
+
 def print_table(rows: list[dict], mumps: dict) -> None:
     print(f"# load average before: {rows[0].get('load', '?') if rows else '?'}")
     hdr = ("| tets | ranks | dofs Stokes / full / flow / max | mesh gen | read+dist | Stokes set-up + solve (its) "
@@ -234,6 +255,16 @@ def print_table(rows: list[dict], mumps: dict) -> None:
         for m in r.get("memory", []):
             print(f"| {r['tets']:,} | {r['ranks']} | {m['what']} | {m['dofs']:,} | {m['measured_mb']:.0f} "
                   f"| {m['estimate_mb']:.0f} | {m['estimate_mb'] / max(m['measured_mb'], 1.0):.2f} |")
+    print()
+    print("Disk: bytes written per stage against capillary.resources.disk_estimate (the run's pre-flight estimate, "
+          "from its dof counts):")
+    print()
+    print("| tets | ranks | stage | written MB | estimate MB | estimate / written |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        for d in r.get("disk", []):
+            print(f"| {r['tets']:,} | {r['ranks']} | {d['stage']} | {d['written'] / 2**20:.1f} "
+                  f"| {d['estimate'] / 2**20:.1f} | {d['estimate'] / max(d['written'], 1):.2f} |")
     if mumps:
         print()
         print("| tets | ranks | Stokes dofs | fieldsplit set-up + solve s | MUMPS s | speed-up | fieldsplit peak MB "
@@ -294,7 +325,8 @@ def main(argv=None) -> int:
             row = summarise(c)
             row.update({"h": h, "load": load,
                         "memory": memory_rows(c, extra.get("flow.solver", "fieldsplit"),
-                                              extra.get("transport.solver", "iterative"))})
+                                              extra.get("transport.solver", "iterative")),
+                        "disk": disk_rows(out)})
             rows.append(row)
             raw.append({"h": h, "ranks": k, "case": c})
             print(f"# h = {h:g}, {k} rank(s): {row['tets']:,} tets, {c['wall'] or 0:.0f} s, load {load:.2f}",

@@ -176,12 +176,11 @@ def size_factor(model: MemoryModel, dofs: float, ranks: int, node_ranks: int, av
     return max(1.0, (dofs / fit) ** (1.0 / 3.0))
 
 
-# Measured 2026-12-16 on this 2-core / 24 GB machine (DOLFINx 0.11, PETSc 3.24, MPICH 4), the branched
-# villus of examples/demo.toml at mesh.wall_size = 1.0, 0.74, 0.55 um, mesh.size = 2.675 wall_size,
-# curvature 0 (60k, 142k, 330k tetrahedra), P2 oxygen, sweep [0.5, 20] Pa, vtx and figures off, 1 and 2
-# ranks (`mpirun -n 2 python -m capillary run`): each rank's peak_rss_mb of the manifest (VmHWM, reset
-# when the stage or point starts) minus its VmRSS when the stage started, per 1e6 dofs / ranks; the
-# largest over the runs (docs/pipeline.md, "Memory and disk", has the table).
+# Fitted 2026-12-16 on this 2-core / 24 GB machine (DOLFINx 0.11, PETSc 3.25, MPICH), and checked with
+# benchmarks/bench_pipeline.py (the branched villus, mesh.wall_size 1.48 ... 0.37 um, 2.1e4 ... 1.04e6
+# tetrahedra, 1 and 2 ranks): each rank's peak_rss_mb of the manifest (VmHWM, reset when the stage or point
+# starts) minus its start_rss_mb.  At 3.9e5 and 1.04e6 tetrahedra the estimates are 0-5 % above the
+# measured increments (smaller meshes: more, the base term); docs/pipeline.md, "Memory and disk".
 #: (problem, solver) -> model; problems: "stokes" (the flow stage: Stokes dofs), "o2" (the first dP
 #: point of a process, which builds the full and flow-limited problems: their dofs added), "o2_reuse"
 #: (a later dP point, which reuses them), "o2_max" (the point max: its dofs)
@@ -193,7 +192,7 @@ MEMORY: dict[tuple[str, str], MemoryModel] = {
     ("o2_reuse", "iterative"): MemoryModel("O2 full + flow-limited, reused (GMRES + ASM/ILU)", 500.0, 500.0,
                                            base=0.0),
     ("o2_reuse", "mumps"): MemoryModel("O2 full + flow-limited, reused (MUMPS)", 650.0, 650.0, base=0.0),
-    ("o2_max", "iterative"): MemoryModel("O2 N_max (GMRES + ASM/ILU)", 3500.0, 3500.0, 1.1),
+    ("o2_max", "iterative"): MemoryModel("O2 N_max (GMRES + ASM/ILU)", 3500.0, 3600.0, 1.1),
     ("o2_max", "mumps"): MemoryModel("O2 N_max (MUMPS)", 13500.0, 16100.0, 4.0 / 3.0),
 }
 

@@ -223,6 +223,15 @@ def error_lines(err: str) -> list[str]:
     return [ln[ln.index("error: "):] for ln in err.splitlines() if "error: " in ln]
 
 
+def the_error(err: str, comm) -> list[str]:
+    """Rank 0's error lines, on every rank (collective): a stage's error that
+    every rank raised alike is printed by rank 0 only."""
+    lines = error_lines(err)
+    if comm.rank > 0:
+        assert not lines, lines
+    return comm.bcast(lines, root=0)
+
+
 def node_ranks(comm) -> int:
     node = comm.Split_type(MPI.COMM_TYPE_SHARED)
     n = node.size
@@ -244,7 +253,7 @@ def test_flow_that_would_not_fit_is_refused_with_a_mesh_that_would(meshed, share
     monkeypatch.setenv(rs.MEMORY_LIMIT_ENV, repr(limit))
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(run)]) == 2
-    err = error_lines(capsys.readouterr().err)
+    err = the_error(capsys.readouterr().err, comm)
     assert len(err) == 1, err
     msg = err[0]
     for part in ("stage flow refused: not enough memory: Stokes P2-P1", f"with {dofs:,} dofs",
@@ -275,7 +284,7 @@ def test_transport_that_would_not_fit_is_refused(meshed, shared_tmp, comm, monke
     monkeypatch.setenv(rs.MEMORY_LIMIT_ENV, "0.01")
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(run)]) == 2
-    msg = error_lines(capsys.readouterr().err)[0]
+    msg = the_error(capsys.readouterr().err, comm)[0]
     assert msg.startswith("error: stage transport point max refused: not enough memory: O2 N_max")
     assert "no mesh would fit: its ranks hold that much already" in msg
     assert "more than the 0.01 GB available there" in msg
@@ -292,7 +301,7 @@ def test_disk_estimate_is_logged_and_a_run_that_would_not_fit_is_refused(meshed,
     monkeypatch.setattr(rs, "disk_free", lambda path: 1e5)
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(run)]) == 2
-    msg = error_lines(capsys.readouterr().err)[0]
+    msg = the_error(capsys.readouterr().err, comm)[0]
     assert msg.startswith("error: stage flow refused: not enough disk space: the rest of this run writes about")
     assert "97.7 kB free on the filesystem of" in msg and "the run resumes here" in msg
     assert not (run / "flow").exists()
@@ -340,7 +349,7 @@ def test_disk_full_in_the_flow_stage_is_one_line_and_the_run_resumes(meshed, sha
     monkeypatch.setattr(stages, "write_checkpoint", full)
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(run)]) == 2
-    msg = error_lines(capsys.readouterr().err)[0]
+    msg = the_error(capsys.readouterr().err, comm)[0]
     assert "\x1b" not in msg and "\n" not in msg
     assert msg.startswith(f"error: stage flow: no space left on device writing {run}/.tmp/flow/velocity.bp/data.0: "
                           "the rest of this run needs about ")
@@ -365,7 +374,7 @@ def test_enospc_in_a_transport_point_is_one_line_and_only_that_point_reruns(mesh
     monkeypatch.setattr(stages, "write_fields_on_input_mesh", full)
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(run)]) == 2
-    msg = error_lines(capsys.readouterr().err)[0]
+    msg = the_error(capsys.readouterr().err, comm)[0]
     assert msg.startswith(f"error: stage transport point dP_0.5: no space left on device writing "
                           f"{run}/.tmp/transport/dP_0.5/c.bp/data.0: the rest of this run needs about ")
     m = manifest(run)
@@ -449,6 +458,29 @@ def test_disk_full_on_one_rank_while_the_others_wait_aborts_with_the_line(meshed
         fcntl.flock(f, fcntl.LOCK_UN)
     assert main(["-q", "run", str(cfg), "--out", str(run)]) == 0
     assert all(e["status"] == "complete" for e in manifest(run)["stages"].values())
+
+
+def test_a_refusal_on_two_ranks_is_printed_once(meshed, shared_tmp, comm):
+    """Every rank refuses the flow stage alike (a collective verdict): a
+    2-rank run prints the message once, from rank 0, and exits 2."""
+    import os
+    import subprocess
+    import sys
+
+    if comm.size > 1:
+        pytest.skip("spawns its own 2-rank run; run in the serial pass")
+    cfg, base = meshed
+    run = copy_run(comm, base, shared_tmp / "res-once")
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PMI_", "PMIX_", "MPI_", "HYDRA_"))}
+    env.update({"PYTHONPATH": str(root), rs.MEMORY_LIMIT_ENV: "0.01"})
+    r = subprocess.run([str(Path(sys.executable).parent / "mpirun"), "-n", "2", sys.executable, "-m", "capillary",
+                        "run", str(cfg), "--out", str(run)], cwd=root, env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "error" in ln.lower()]
+    assert len(lines) == 1 and lines[0].startswith("error: stage flow refused: not enough memory"), r.stderr
+    assert "[rank 1]" not in r.stderr, r.stderr
 
 
 def test_disk_full_is_recognised_from_the_error_alone():
