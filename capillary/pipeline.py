@@ -618,29 +618,28 @@ def _attempt(st: Stage, ctx: StageContext, dest: Path, record: dict, w, root, t0
     return wall
 
 
-def _vm_rss_mb() -> float:
-    """This process's resident memory now (MB; 0 where /proc has no VmRSS)."""
+def proc_status_mb(field: str) -> float | None:
+    """A memory field of /proc/self/status ("VmRSS", "VmHWM") in MB, or None
+    where /proc has none (not Linux)."""
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024.0
     except OSError:  # pragma: no cover - not Linux
-        pass
-    return 0.0  # pragma: no cover
+        return None
+    return None  # pragma: no cover
+
+
+def _vm_rss_mb() -> float:
+    """This process's resident memory now (MB; 0 where /proc has no VmRSS)."""
+    return proc_status_mb("VmRSS") or 0.0
 
 
 def _vm_hwm_mb() -> float | None:
     """This process's peak resident memory since the last :func:`reset_peak_rss` (MB), or None
     where /proc has no VmHWM."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:  # pragma: no cover - not Linux
-        return None
-    return None  # pragma: no cover
+    return proc_status_mb("VmHWM")
 
 
 _PEAK_RESETTABLE: bool | None = None

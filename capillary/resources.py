@@ -272,7 +272,9 @@ def memory_limit_override(env: dict | None = None) -> float | None:
 
 def rss_mb() -> float:
     """This process's resident memory now (MB)."""
-    return parse_meminfo(_read("/proc/self/status"), "VmRSS") or 0.0
+    from capillary.pipeline import proc_status_mb
+
+    return proc_status_mb("VmRSS") or 0.0
 
 
 @dataclass(frozen=True)

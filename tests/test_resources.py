@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import errno
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mpi4py import MPI
-from tiny import TINY
+from tiny import TINY, copy_run
 
 from evidence import bound
 
@@ -198,16 +197,6 @@ def meshed(shared_tmp, comm):
     run = shared_tmp / f"res-meshed-{comm.size}"
     assert main(["-q", "run", str(cfg), "--out", str(run), "--until", "mesh"]) == 0
     return cfg, run
-
-
-def copy_run(comm, src: Path, dst: Path) -> Path:
-    def do():
-        if dst.exists():
-            shutil.rmtree(dst)
-        shutil.copytree(src, dst)
-
-    on_root(comm, do)
-    return dst
 
 
 def manifest(run: Path) -> dict:

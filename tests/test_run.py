@@ -11,7 +11,6 @@ import hashlib
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +18,7 @@ from pathlib import Path
 import pytest
 from evidence import bound
 from mpi4py import MPI
-from tiny import TINY
+from tiny import TINY, copy_run
 
 from capillary import pipeline as pl
 from capillary.cli import main
@@ -46,16 +45,6 @@ def cli(*args, ranks: int = 1, timeout: int = 300) -> subprocess.CompletedProces
 
 def on_root(comm, fn):
     return pl.on_root(comm, fn)
-
-
-def copytree(comm, src: Path, dst: Path) -> Path:
-    def do():
-        if dst.exists():
-            shutil.rmtree(dst)
-        shutil.copytree(src, dst)
-
-    on_root(comm, do)
-    return dst
 
 
 def summary(run: Path) -> dict:
@@ -272,14 +261,14 @@ def test_a_run_directory_of_another_configuration_is_refused(tiny_run, shared_tm
 
 
 def test_missing_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys):
-    run = copytree(comm, tiny_run, shared_tmp / f"missing-{comm.size}")
+    run = copy_run(comm, tiny_run, shared_tmp / f"missing-{comm.size}")
     on_root(comm, lambda: (run / "transport" / "dP_5" / "c.bp" / "data.0").unlink())
     _refused(["postprocess", str(run)], run, "c.bp/data.0 is missing", capsys, comm)
     _refused(["run", str(tiny_run.parent / "tiny.toml"), "--out", str(run)], run, "is damaged", capsys, comm)
 
 
 def test_truncated_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys):
-    run = copytree(comm, tiny_run, shared_tmp / f"truncated-{comm.size}")
+    run = copy_run(comm, tiny_run, shared_tmp / f"truncated-{comm.size}")
 
     def cut():
         f = run / "flow" / "flow.bp" / "data.0"
@@ -315,7 +304,7 @@ def test_postprocess_agrees_on_1_and_2_ranks(tiny_run, tiny_config, shared_tmp, 
     if comm.size > 1:
         pytest.skip("spawns its own processes; run in the serial pass")
     # written on 1 (the fixture), read on 2
-    a = copytree(comm, tiny_run, shared_tmp / "pp-1to2")
+    a = copy_run(comm, tiny_run, shared_tmp / "pp-1to2")
     r = cli("postprocess", str(a), ranks=2)
     assert r.returncode == 0, r.stderr
     assert summary(a)["run"]["postprocess_ranks"] == 2
