@@ -50,7 +50,7 @@ from mpi4py import MPI
 
 from capillary.fsutil import sha256_file
 from capillary.log import get_logger
-from capillary.pipeline import PipelineError, Point, Stage, StageContext
+from capillary.pipeline import PipelineError, Point, Stage, StageContext, free_petsc_garbage
 
 _log = get_logger("stages")
 
@@ -404,10 +404,15 @@ def flow_stage(ctx: StageContext) -> dict:
     if cfg.output.vtx:
         wss, _ = flow.wall_shear_stress(sol)
         checkpoint.write_flow_vtx(ctx.out / "vtx", sol, wss)
+        del wss
     Q = -q[tags.facet_name(sol.inlet)]
-    return {"dP_ref": FLOW_DP_REF, "Q": Q, "R": FLOW_DP_REF / Q, "flow_rates": q, "iterations": sol.iterations,
-            "ksp_reason": sol.ksp_reason, "solver": sol.solver, "dofs": sol.info.get("dofs"),
-            "solve_time": sol.solve_time, "setup_time": sol.setup_time}
+    result = {"dP_ref": FLOW_DP_REF, "Q": Q, "R": FLOW_DP_REF / Q, "flow_rates": q, "iterations": sol.iterations,
+              "ksp_reason": sol.ksp_reason, "solver": sol.solver, "dofs": sol.info.get("dofs"),
+              "solve_time": sol.solve_time, "setup_time": sol.setup_time}
+    # the Stokes solver's PETSc objects live on the meshes' communicators: free them while these exist
+    del sol, w
+    free_petsc_garbage(lumen.mesh.comm, vm.mesh.comm)
+    return result
 
 
 # ----------------------------------------------------------------- transport
