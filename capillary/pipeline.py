@@ -716,8 +716,7 @@ def release_free_memory() -> bool:
     ``malloc_trim``), so that what a stage freed does not stay in this
     process's resident memory under the next stage's peak.  Measured at 1e6
     tetrahedra on 2 ranks: 0.5 GB less resident on rank 0 after the mesh
-    stage, 0.3 GB less after the flow stage (which still leaves 3.5 GB a
-    rank resident: live data, not free heap).  Returns whether it could."""
+    stage, 0.3 GB less after the flow stage.  Returns whether it could."""
     import ctypes
 
     try:

@@ -449,6 +449,25 @@ def _o2_reused(ctx) -> bool:
     return any(k and k[0] == str(ctx.run_dir) for k in getattr(stages, "_CACHE", {}))
 
 
+def _later_stages_note(later, ranks: int, nodes: list[NodeMemory], mesh) -> str:
+    """For a refused flow stage: the mesh sizes at which the later problems
+    (the transport points) would fit too, when they need coarser ones."""
+    worst = None
+    for name, model, n in later:
+        node, _ = worst_node(model, n, ranks, nodes)
+        s = size_factor(model, n, ranks, node.ranks, node.available_mb, node.held_mb)
+        s = math.inf if s is None else s
+        if s > 1.0 and (worst is None or s > worst[0]):
+            worst = (s, name)
+    if worst is None:
+        return ""
+    s, name = worst
+    if not math.isfinite(s):
+        return f" The {name} would not fit at any mesh size on these nodes."
+    return (f" The {name} need more: mesh.wall_size >= {ceil_digits(mesh.wall_size * s):g} um and mesh.size >= "
+            f"{ceil_digits(mesh.size * s):g} um would fit the whole run.")
+
+
 def preflight(ctx) -> None:
     """Refuse (:class:`ResourceError` on every rank) the stage or point about
     to run if it would not fit in memory, or the rest of the run if it would
@@ -462,13 +481,14 @@ def preflight(ctx) -> None:
     info = _log.debug if key in _LOGGED else _log.info
     reuse = ctx.stage == "transport" and comm.allreduce(int(_o2_reused(ctx)), op=MPI.MIN) == 1
     lines = []
-    for i, (name, model, n) in enumerate(memory_problems(cfg, ctx.stage, ctx.point and ctx.point.id, dofs, reuse)):
+    problems = memory_problems(cfg, ctx.stage, ctx.point and ctx.point.id, dofs, reuse)
+    for i, (name, model, n) in enumerate(problems):
         node, need = worst_node(model, n, comm.size, nodes)
         if need > node.available_mb:
             msg = memory_message(what if i == 0 else name, model, n, comm.size, node, need, cfg.mesh.wall_size,
                                  cfg.mesh.size)
             if i == 0:
-                raise ResourceError(msg)
+                raise ResourceError(msg + _later_stages_note(problems[1:], comm.size, nodes, cfg.mesh))
             _log.warning("%s", msg.replace(" refused:", " will be refused:", 1))
         lines.append(f"{name} +{_gb((need - node.held_mb) / node.ranks)} a rank ({n:,} dofs)")
     worst = max(nodes, key=lambda n: (n.held_mb / n.available_mb, n.name))

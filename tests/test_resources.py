@@ -140,6 +140,29 @@ def test_worst_node_and_the_refusal_message():
     assert rs.ceil_digits(6.7177) == 6.72 and rs.ceil_digits(1.6794) == 1.68 and rs.ceil_digits(2.5) == 2.5
 
 
+def test_a_refused_flow_stage_names_the_sizes_that_fit_the_whole_run():
+    """The flow stage refused, with transport points that need a coarser mesh
+    still: the message adds the sizes at which the whole run fits."""
+    from types import SimpleNamespace
+
+    nodes = [rs.NodeMemory("a", 2, 400.0, 4000.0, "x")]
+    mesh = SimpleNamespace(wall_size=1.0, size=3.0)
+    small = rs.MemoryModel("small", 1000.0, 1000.0, base=0.0)
+    big = rs.MemoryModel("big", 8000.0, 8000.0, base=0.0)
+    # 400 + 2 x 500 MB of 4000: fits, nothing to add
+    assert rs._later_stages_note([("transport dP points", small, 1e6)], 2, nodes, mesh) == ""
+    # 400 + 2 x 4000 MB: 4.5e5 dofs fit, sizes x (1e6 / 4.5e5)^(1/3)
+    note = rs._later_stages_note([("transport dP points", small, 1e6), ("transport max", big, 1e6)], 2, nodes, mesh)
+    ws = float(note.split("mesh.wall_size >= ")[1].split()[0])
+    sz = float(note.split("mesh.size >= ")[1].split()[0])
+    assert note.startswith(" The transport max need more:") and note.endswith("would fit the whole run.")
+    assert ws > 1.0 and rs.node_need_mb(big, 1e6 / ws**3, 2, 2, 400.0) <= 4000.0
+    assert sz > 3.0 and rs.node_need_mb(big, 1e6 / (sz / 3.0) ** 3, 2, 2, 400.0) <= 4000.0
+    # a node whose ranks hold all its memory already: no size fits
+    full = [rs.NodeMemory("a", 2, 4000.0, 4000.0, "x")]
+    assert "would not fit at any mesh size" in rs._later_stages_note([("transport max", big, 1e6)], 2, full, mesh)
+
+
 def test_available_memory_sources():
     meminfo = "MemTotal:       24000000 kB\nMemFree:   1000 kB\nMemAvailable:   2097152 kB\n"
     assert rs.parse_meminfo(meminfo) == 2048.0
