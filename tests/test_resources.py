@@ -156,8 +156,10 @@ def test_a_refused_flow_stage_names_the_sizes_that_fit_the_whole_run():
     ws = float(note.split("mesh.wall_size >= ")[1].split()[0])
     sz = float(note.split("mesh.size >= ")[1].split()[0])
     assert note.startswith(" The transport max need more:") and note.endswith("would fit the whole run.")
-    assert ws > 1.0 and rs.node_need_mb(big, 1e6 / ws**3, 2, 2, 400.0) <= 4000.0
-    assert sz > 3.0 and rs.node_need_mb(big, 1e6 / (sz / 3.0) ** 3, 2, 2, 400.0) <= 4000.0
+    # the suggested sizes are coarser than the mesh's and the node fits the problem at them
+    fits = [rs.node_need_mb(big, 1e6 / grown**3, 2, 2, nodes[0].held_mb) <= nodes[0].available_mb
+            for grown in (ws / mesh.wall_size, sz / mesh.size)]
+    assert ws > mesh.wall_size and sz > mesh.size and all(fits), (ws, sz)
     # a node whose ranks hold all its memory already: no size fits
     full = [rs.NodeMemory("a", 2, 4000.0, 4000.0, "x")]
     assert "would not fit at any mesh size" in rs._later_stages_note([("transport max", big, 1e6)], 2, full, mesh)
