@@ -574,7 +574,7 @@ def _attempt(st: Stage, ctx: StageContext, dest: Path, record: dict, w, root, t0
     tmp, comm = ctx.out, ctx.comm
     root(lambda: (_rm(tmp), tmp.mkdir(parents=True)))
     reset_peak_rss()
-    start_rss = comm.allgather(round(_vm_rss_mb(), 1))  # what each rank holds as it starts
+    start_rss = comm.allgather(round(rss_mb(), 1))  # what each rank holds as it starts
 
     def stuck(exc: BaseException) -> None:
         """This rank's disk filled and the other ranks are stuck inside the
@@ -631,15 +631,9 @@ def proc_status_mb(field: str) -> float | None:
     return None  # pragma: no cover
 
 
-def _vm_rss_mb() -> float:
+def rss_mb() -> float:
     """This process's resident memory now (MB; 0 where /proc has no VmRSS)."""
     return proc_status_mb("VmRSS") or 0.0
-
-
-def _vm_hwm_mb() -> float | None:
-    """This process's peak resident memory since the last :func:`reset_peak_rss` (MB), or None
-    where /proc has no VmHWM."""
-    return proc_status_mb("VmHWM")
 
 
 _PEAK_RESETTABLE: bool | None = None
@@ -668,7 +662,7 @@ def peak_rss_mb(comm: MPI.Comm) -> list[float]:
     /proc (not Linux) it is the peak since the process started."""
     import resource
 
-    hwm = _vm_hwm_mb() if _PEAK_RESETTABLE else None
+    hwm = proc_status_mb("VmHWM") if _PEAK_RESETTABLE else None
     mb = hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return comm.allgather(round(mb, 1))
 

@@ -33,7 +33,7 @@ from pathlib import Path
 from mpi4py import MPI
 
 from capillary.log import get_logger
-from capillary.pipeline import PipelineError
+from capillary.pipeline import PipelineError, rss_mb
 
 _log = get_logger("resources")
 
@@ -268,13 +268,6 @@ def memory_limit_override(env: dict | None = None) -> float | None:
     if not gb > 0:
         raise ResourceError(f"{MEMORY_LIMIT_ENV}={raw!r}: expected a memory size in GB > 0 (inf: no check)")
     return gb * 1024.0
-
-
-def rss_mb() -> float:
-    """This process's resident memory now (MB)."""
-    from capillary.pipeline import proc_status_mb
-
-    return proc_status_mb("VmRSS") or 0.0
 
 
 @dataclass(frozen=True)
