@@ -638,10 +638,10 @@ def postprocess_stage(ctx: StageContext) -> dict:
     rows = []
     if points:
         # the transport stage's problems if this process built them (capillary run), else built now;
-        # evaluate() needs their operators, not their preconditioners: those are freed
+        # evaluate() assembles residual vectors: their matrices and solvers are freed (or never built)
         vm, lumen, pf, pl = _flow_problems(ctx)
         for prob in (pf, pl):
-            prob.free_preconditioner()
+            prob.free_operators()
         for point, d in points:
             dP = float(point.params["dP"])
             s = dP / dP_ref

@@ -63,7 +63,9 @@ the Galerkin advection matrix A_1 (at u_ref) are assembled once; for each
 dP the operator is K + s A_1 + S(s), s = dP/dP_ref, where only the SUPG
 matrix S is re-assembled (tau depends on |u| nonlinearly).  The Dirichlet
 rows are imposed by MatZeroRows on a copy, so the unconstrained K, A_1, S
-also give the residual for the consistent fluxes (capillary.fluxes).
+also give the residual for the consistent fluxes (capillary.fluxes).  The
+fluxes of a given c (post-processing from checkpoints) come from the same
+residual a(c, v) assembled as a vector: no matrix is built for them.
 
 Solvers
 -------
@@ -263,9 +265,8 @@ class TransportProblem:
         # Eq (6), diffusion everywhere:  int D grad c . grad v dx
         a_K = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx
         self._a_K = fem.form(a_K)
-        self.K = fem_petsc.create_matrix(self._a_K)
-        fem_petsc.assemble_matrix(self.K, self._a_K)
-        self.K.assemble()
+        a = a_K  # the whole bilinear form at the current scale s, for the residual vector
+        self._a_S = None
         self.advective = u_ref is not None
         if self.advective:
             u = u_ref
@@ -275,11 +276,7 @@ class TransportProblem:
             if self.io_ids:
                 a_A += B * c * ufl.dot(u, n) * v * ds(self.io_ids)
             self._a_A = fem.form(a_A)
-            self.A1 = fem_petsc.create_matrix(self._a_K)
-            self.A1.zeroEntries()
-            fem_petsc.assemble_matrix(self.A1, self._a_A)
-            self.A1.assemble()
-            self.S = fem_petsc.create_matrix(self._a_K) if settings.supg else None
+            a = a + self.scale * a_A
             if settings.supg:
                 # SUPG on the consistent residual r(c) = B div(s u c) - D lap c
                 s = self.scale
@@ -289,17 +286,21 @@ class TransportProblem:
                 r = s * B * ufl.div(u * c) - D * ufl.div(ufl.grad(c))
                 a_S = tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
                 self._a_S = fem.form(a_S)
+                a = a + a_S
             # advective outflow N = int_out B c u.n ds (Methods), at u = s u_ref
             self.c = fem.Function(V, name="c")
             self._N_form = fem.form(self.scale * B * self.c * ufl.dot(u, n) * ds(self.outlet_ids))
             self._Q_ref = flx.boundary_integral(fem.form(ufl.dot(u, n) * ds(self.outlet_ids)), comm)
             self._umax_ref = max_speed(u)
         else:
-            self.A1 = self.S = None
             self.c = fem.Function(V, name="c")
             self._Q_ref = 0.0
             self._umax_ref = 0.0
         self.c.name = f"c_{variant}"
+        # the unconstrained residual of the current c, a(c, v) at s (no source term): the vector
+        # whose Dirichlet-row entries are the consistent fluxes (capillary.fluxes); assembled as a
+        # vector, it needs none of the matrices (post-processing evaluates fluxes only)
+        self._a_c = fem.form(ufl.action(a, self.c))
 
         # Dirichlet data (Eq 7d and the variants): later entries win on shared dofs
         order = [t for t, _ in self.dirichlet]
@@ -315,6 +316,28 @@ class TransportProblem:
         self.g.x.scatter_forward()
         owned = np.concatenate(list(self.groups.values())) if self.groups else np.zeros(0, np.int32)
         self._bc_rows = V.dofmap.index_map.local_to_global(owned).astype(PETSc.IntType)
+        self._prefix = f"o2_{variant}_{id(self)}_"
+        # the matrices and the Krylov solver, built by the first solve (_build_operators)
+        self.K = self.A1 = self.S = self.A = self.b = self.r = self.ksp = None
+        self._nl = None
+        self._snes_problem = None
+        self._law_used = None
+        self._options_cleared = False
+        self._assemble_seconds = self._ksp_seconds = 0.0
+
+    def _build_operators(self) -> None:
+        """K and A_1 (assembled once), the pattern of S, the work matrix A
+        and the Krylov solver (collective; by the first :meth:`solve`)."""
+        comm = self.comm
+        self.K = fem_petsc.create_matrix(self._a_K)
+        fem_petsc.assemble_matrix(self.K, self._a_K)
+        self.K.assemble()
+        if self.advective:
+            self.A1 = fem_petsc.create_matrix(self._a_K)
+            self.A1.zeroEntries()
+            fem_petsc.assemble_matrix(self.A1, self._a_A)
+            self.A1.assemble()
+            self.S = fem_petsc.create_matrix(self._a_K) if self._a_S is not None else None
         # Dirichlet rows get a diagonal of the size of K's (not 1): keeps the
         # operator well scaled for the Krylov solver and its convergence test
         diag = self.K.getDiagonal()
@@ -322,23 +345,17 @@ class TransportProblem:
         self._diag = comm.allreduce(float(np.abs(diag.getArray()).sum()), op=MPI.SUM) / max(
             comm.allreduce(n_loc, op=MPI.SUM), 1)
         diag.destroy()
-        # work objects
         self.A = self.K.duplicate(copy=True)
         # MatZeroRows must keep the pattern: A is refilled from K each solve
         self.A.setOption(PETSc.Mat.Option.KEEP_NONZERO_PATTERN, True)
         self.b = self.A.createVecRight()
         self.r = self.A.createVecRight()
         self.ksp = PETSc.KSP().create(comm)
-        self._prefix = f"o2_{variant}_{id(self)}_"
         self.ksp.setOptionsPrefix(self._prefix)
-        _set_options(self._prefix, ksp_options(settings))
+        _set_options(self._prefix, ksp_options(self.settings))
         self.ksp.setFromOptions()
-        attach_monitor(self.ksp, f"O2 {variant}")
-        self._nl = None
-        self._law_used = None
+        attach_monitor(self.ksp, f"O2 {self.variant}")
         self._options_cleared = False
-        self._pc_freed = False
-        self._assemble_seconds = self._ksp_seconds = 0.0
 
     # ------------------------------------------------------------ helpers
 
@@ -384,6 +401,8 @@ class TransportProblem:
 
     def _operator(self, s: float) -> None:
         """A = K + s A_1 + S(s) (unconstrained), then Dirichlet rows; b = g on them."""
+        if self.K is None:
+            self._build_operators()
         self.scale.value = s
         self.K.copy(self.A, PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
         if self.advective:
@@ -455,11 +474,6 @@ class TransportProblem:
             self.c.x.array[dofs] = value
         self.c.x.scatter_forward()
         self.A.zeroRows(self._bc_rows, self._diag, x=x, b=self.b)
-        if self._pc_freed:
-            # KSPReset dropped the sub-solvers, whose options were cleared after the first solve
-            _set_options(self._prefix, ksp_options(self.settings))
-            self.ksp.setFromOptions()
-            self._options_cleared = self._pc_freed = False
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(self.settings.solver != "mumps")
         t1 = time.perf_counter()
@@ -508,21 +522,35 @@ class TransportProblem:
             self._set_c(c)
             self._law_used = law
             return self._nonlinear_fluxes(dP, 0, t0, 0)
-        s = dP / self.dP_ref
-        self._operator(s)  # sets the scale and assembles the SUPG matrix at s
+        self.scale.value = dP / self.dP_ref
         self._set_c(c)
-        residual = self._residual(self.c.x.petsc_vec, s)
+        residual = self._residual_vector()
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
         self._law_used = None  # the linear law (feat/transport's outlet_fluxes reads it)
-        return self._finish(dP, 0, t0, residual, N)
+        out = self._finish(dP, 0, t0, residual, N)
+        residual.destroy()
+        return out
 
-    def free_preconditioner(self) -> None:
-        """Free the Krylov solver's preconditioner (the ASM/ILU factors or
-        AMG hierarchy: the largest objects of a problem after its matrices)
-        and its work vectors, e.g. before post-processing, which only
-        evaluates fluxes.  A later :meth:`solve` sets them up again."""
-        self.ksp.reset()
-        self._pc_freed = True
+    def _residual_vector(self) -> PETSc.Vec:
+        """a(c, v) at the current c and scale, assembled as a vector (the
+        same residual as :meth:`_residual`'s matrix products, to round-off)."""
+        residual = fem_petsc.assemble_vector(self._a_c)
+        residual.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        return residual
+
+    def free_operators(self) -> None:
+        """Free the matrices and the Krylov solver with its preconditioner
+        (the ASM/ILU factors or AMG hierarchy), e.g. before post-processing,
+        which evaluates fluxes by vector assembly only.  A later
+        :meth:`solve` builds them again (collective)."""
+        for obj in (self.ksp, self.K, self.A1, self.S, self.A, self.b, self.r):
+            if obj is not None:
+                obj.destroy()
+        self.K = self.A1 = self.S = self.A = self.b = self.r = self.ksp = None
+        self._snes_problem = None  # its __del__ destroys its PETSc objects (the caller collects garbage)
+        from capillary.solvers import clear_options
+
+        clear_options(self._prefix, ksp_options(self.settings))
 
     def _set_c(self, c: fem.Function | np.ndarray) -> None:
         self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
@@ -530,14 +558,8 @@ class TransportProblem:
 
     def destroy(self) -> None:
         """Free the PETSc objects and clear this problem's PETSc options
-        (a problem that never solved, e.g. one only :meth:`evaluate` d,
-        would otherwise leave unused options behind)."""
-        for obj in (self.ksp, self.K, self.A1, self.S, self.A, self.b, self.r):
-            if obj is not None:
-                obj.destroy()
-        from capillary.solvers import clear_options
-
-        clear_options(self._prefix, ksp_options(self.settings))
+        (collective)."""
+        self.free_operators()
 
     # ------------------------------------------------------------ nonlinear solve
 
@@ -560,22 +582,33 @@ class TransportProblem:
             tau = 1.0 / ufl.sqrt((2.0 * bnorm / h) ** 2 + 9.0 * (4.0 * D / h**2) ** 2)
             r = s * ufl.div(u * q) - D * ufl.div(ufl.grad(c))
             F += tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
-        bcs = [fem.dirichletbc(self.g, dofs) for _, _, dofs in self._bcs]
-        opts = dict(ksp_options(self.settings))
-        # absolute tolerance: 1e-12 of the flux scale D c_mat V^(1/3) (ug/s): a residual entry is
-        # an O2 rate per dof, and Newton from the linearised solution stalls at round-off below it
-        vol = self.comm.allreduce(fem.assemble_scalar(fem.form(fem.Constant(self.mesh, 1.0) * dx)), op=MPI.SUM)
-        atol = 1e-12 * self.params.D * self.params.c_mat_ug_um3 * vol ** (1.0 / 3.0)
-        opts.update({"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
-                     "snes_atol": atol, "snes_stol": 0.0, "snes_max_it": 50})
-        prefix = f"o2nl_{self.variant}_{id(self)}_"
-        problem = fem_petsc.NonlinearProblem(F, c, bcs=bcs, petsc_options_prefix=prefix, petsc_options=opts)
-        self._nl = (law, problem, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
+        # the SNES problem (Jacobian matrix, Krylov solver) is built by the first solve_nonlinear:
+        # evaluate() needs the forms only
+        self._nl = (law, F, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
                     fem.form(beff * dx_adv(metadata=md)), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
+        self._snes_problem = None
+
+    def _nonlinear_problem(self):
+        """The SNES Newton problem of :meth:`_build_nonlinear`'s residual (built once; collective)."""
+        if self._snes_problem is None:
+            F = self._nl[1]
+            bcs = [fem.dirichletbc(self.g, dofs) for _, _, dofs in self._bcs]
+            opts = dict(ksp_options(self.settings))
+            # absolute tolerance: 1e-12 of the flux scale D c_mat V^(1/3) (ug/s): a residual entry is
+            # an O2 rate per dof, and Newton from the linearised solution stalls at round-off below it
+            dx = self._dx
+            vol = self.comm.allreduce(fem.assemble_scalar(fem.form(fem.Constant(self.mesh, 1.0) * dx)), op=MPI.SUM)
+            atol = 1e-12 * self.params.D * self.params.c_mat_ug_um3 * vol ** (1.0 / 3.0)
+            opts.update({"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
+                         "snes_atol": atol, "snes_stol": 0.0, "snes_max_it": 50})
+            prefix = f"o2nl_{self.variant}_{id(self)}_"
+            self._snes_problem = fem_petsc.NonlinearProblem(F, self.c, bcs=bcs, petsc_options_prefix=prefix,
+                                                            petsc_options=opts)
+        return self._snes_problem
 
     def _nonlinear_fluxes(self, dP: float, its: int, t0: float, newton: int | None) -> TransportResult:
         """N, the lumen-averaged enhancement and the residual fluxes of Eq (2) at the current c."""
-        _, _problem, F_form, N_form, enh_form, vol_form = self._nl
+        _, _F, F_form, N_form, enh_form, vol_form = self._nl
         residual = fem_petsc.assemble_vector(F_form)
         residual.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         N = flx.boundary_integral(N_form, self.comm)
@@ -599,7 +632,7 @@ class TransportProblem:
         t0 = time.perf_counter()
         if self._nl is None or self._nl[0] is not law:
             self._build_nonlinear(law)
-        problem = self._nl[1]
+        problem = self._nonlinear_problem()
         self.scale.value = dP / self.dP_ref
         start = self.comm.allreduce(float(np.abs(self.c.x.array).max(initial=0.0)), op=MPI.MAX)
         if not initial_guess or start == 0.0:

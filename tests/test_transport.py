@@ -143,15 +143,25 @@ def test_sweep_reuses_one_stokes_solve(straight):
     # the reused matrices (K + s A_1 + S(s), warm start) against a fresh assembly at u(8 Pa)
     fresh = tr.full_problem(vm, lumen, sol.scaled(8.0).u, 8.0, P, S).solve()
     assert abs(fresh.N / pts[-1].full.N - 1) < PATHS
-    # a freed preconditioner (post-processing frees it) is set up again, with the same options,
-    # by the next solve: the same solver, hence the same answer from a cold start
+    # freed matrices and solver (post-processing frees them) are built again, with the same
+    # options, by the next solve: the same solver, hence the same answer from a cold start
     cold = full.solve(2.0, initial_guess=False)
     its_cold = cold.iterations
-    full.free_preconditioner()
+    full.free_operators()
+    assert full.K is None and full.ksp is None
     again = full.solve(2.0, initial_guess=False)
     assert again.iterations == its_cold
     assert full.ksp.getPC().getType() == "asm"
     assert abs(again.N / cold.N - 1) < ROUNDOFF
+    # the fluxes of a given c by vector assembly (evaluate, on a problem that builds no matrix)
+    # against the solver's, from its matrices' products
+    other = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
+    ev = other.evaluate(cold.c, 2.0)
+    assert other.K is None and other.ksp is None
+    assert abs(ev.N / cold.N - 1) < ROUNDOFF
+    for name, flux in cold.inflow.items():
+        assert abs(ev.inflow[name] - flux) < ROUNDOFF * max(abs(flux), cold.N), name
+    other.destroy()
     # the blood leaves more saturated the smaller dP: N_flow / (B Q c_mat) -> 1 (Eq 13), and
     # equals 1 - theta_m(x*) of the Graetz series up to axial diffusion (Pe_eff = 32 at 0.5 Pa)
     sat = [p.flow.N / (P.B * p.flow.Q * C) for p in pts]
