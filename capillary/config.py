@@ -241,6 +241,10 @@ class TransportSettings:
     ilu_levels: int = _f(1, "ILU fill levels of the asm/bjacobi subdomain solves", check="nonnegative_int")
     asm_overlap: int = _f(1, "overlap (cell layers) of the asm subdomains", check="nonnegative_int")
     gmres_restart: int = _f(200, "GMRES restart length", check="positive_int")
+    pc_reuse_ratio: float = _f(3.0, "a sweep point at dP reuses the preconditioner set up at dP_pc while "
+                               "max(dP/dP_pc, dP_pc/dP) <= this (the operators differ only in the velocity "
+                               "scale; measured in docs/transport.md); 1: a fresh set-up at every point",
+                               check="positive")
     nonlinear: bool = _f(False, "use the nonlinear haemoglobin law (Eq 4) instead of the linear B (Eq 6)")
     hill_P50: float = _f(20.0, "P50 of the fetal Hill dissociation curve (nonlinear law)", "mmHg", "positive")
     hill_n: float = _f(2.6, "Hill coefficient of the fetal dissociation curve (nonlinear law)", check="positive")

@@ -492,16 +492,21 @@ def o2_problems(flow_dir: Path, comm: MPI.Comm, config):
     return vm, lumen, full, flw
 
 
-def _flow_problems(ctx: StageContext):
+def _flow_problems(ctx: StageContext, solve: bool = True):
     """:func:`o2_problems`, built once per process and run: the sweep's
     points reuse them, and so does the post-processing of the same run in the
-    same process (instead of building a second set beside the first)."""
+    same process (instead of building a second set beside the first).
+    ``solve``: with their matrices and Krylov solvers (the sweep), else the
+    forms only (post-processing evaluates residual vectors)."""
     key = (str(ctx.run_dir), ctx.manifest["stages"]["flow"].get("finished"),
            ctx.manifest["stages"]["transport"]["key"], ctx.comm.size)
     if key not in _CACHE:
         release(ctx.comm)
         t0 = time.perf_counter()
         _CACHE[key] = o2_problems(ctx.input("flow"), ctx.comm, ctx.config)
+        if solve:
+            for prob in _CACHE[key][2:4]:
+                prob.build_operators()
         _BUILD_TIME[key] = ctx.comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     return _CACHE[key]
 
@@ -554,8 +559,9 @@ def transport_stage(ctx: StageContext) -> dict:
             "newton_iterations": rf.newton_iterations, "newton_iterations_flow": rl.newton_iterations,
             "enhancement": rf.enhancement, "dofs": full.dofs, "dofs_flow": flw.dofs,
             "setup_time": setup, "solve_time": rf.seconds, "solve_time_flow": rl.seconds,
-            "assemble_time": rf.assemble_seconds, "ksp_time": rf.ksp_seconds,
-            "assemble_time_flow": rl.assemble_seconds, "ksp_time_flow": rl.ksp_seconds}
+            "assemble_time": rf.assemble_seconds, "ksp_time": rf.ksp_seconds, "pc_setup_time": rf.pc_setup_seconds,
+            "assemble_time_flow": rl.assemble_seconds, "ksp_time_flow": rl.ksp_seconds,
+            "pc_setup_time_flow": rl.pc_setup_seconds, "pc_reused": rf.pc_reused, "pc_reused_flow": rl.pc_reused}
 
 
 # --------------------------------------------------------------- postprocess
@@ -639,7 +645,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
     if points:
         # the transport stage's problems if this process built them (capillary run), else built now;
         # evaluate() assembles residual vectors: their matrices and solvers are freed (or never built)
-        vm, lumen, pf, pl = _flow_problems(ctx)
+        vm, lumen, pf, pl = _flow_problems(ctx, solve=False)
         for prob in (pf, pl):
             prob.free_operators()
         for point, d in points:

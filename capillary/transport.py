@@ -70,7 +70,9 @@ residual a(c, v) assembled as a vector: no matrix is built for them.
 Solvers
 -------
 Default: GMRES (right preconditioned, restart 200, rtol 1e-10 on the true
-residual) with additive Schwarz (overlap 1) and ILU(1) subdomain solves,
+residual) with additive Schwarz (overlap 1) and ILU(1) subdomain solves
+(set up again only when dP has moved by more than ``pc_reuse_ratio`` from
+the point that set it up: :func:`reuse_preconditioner`),
 chosen by benchmarks/bench_transport.py ``solvers`` (Pe_eff 12-1000, 1 and 2
 ranks; hypre is not in this PETSc).  ``bjacobi``, ``gamg`` (linear
 Richardson/SOR smoothers, since plain GMRES needs a fixed preconditioner)
@@ -106,7 +108,7 @@ from capillary.log import get_logger
 from capillary.mesh import SubDomain, VillusMesh, extract
 from capillary.params import PhysicalParams
 from capillary.scaling import peclet_eff
-from capillary.solvers import attach_monitor, check_converged, check_snes_converged
+from capillary.solvers import attach_monitor, check_converged, check_snes_converged, ksp_reason_name
 
 _log = get_logger("transport")
 
@@ -164,6 +166,8 @@ class TransportResult:
     pe_eff: float = float("nan")   #: Pe_eff = B u_max R0 / D if R0 was known (see TransportProblem.peclet)
     assemble_seconds: float = 0.0  #: of :attr:`seconds`: the operator's assembly (linear solve; rank 0's clock)
     ksp_seconds: float = 0.0       #: of :attr:`seconds`: the Krylov solve incl. the preconditioner's set-up
+    pc_setup_seconds: float = 0.0  #: of :attr:`ksp_seconds`: the preconditioner's set-up (ASM: overlap, ILU)
+    pc_reused: bool = False        #: the preconditioner of an earlier dP was reused (:func:`reuse_preconditioner`)
 
     @property
     def N_max(self) -> float:
@@ -213,6 +217,21 @@ def ksp_options(settings: TransportSettings) -> dict:
             opts.update({"pc_type": "sor"})
     opts.update(settings.petsc_options)
     return opts
+
+
+def reuse_preconditioner(dP: float, dP_pc: float | None, ratio: float) -> bool:
+    """Whether a sweep point at ``dP`` reuses the preconditioner set up at
+    ``dP_pc`` (None: there is none): while max(dP/dP_pc, dP_pc/dP) <= ``ratio``.
+
+    The sweep's operators K + s A_1 + S(s) differ only in the velocity scale
+    s, so a preconditioner stays good for nearby s.  Measured at 3.9e5
+    tetrahedra (docs/transport.md): ASM/ILU(1)'s set-up is 70 % of a fresh
+    point; reused over a dP ratio of 2.1 the iterations rise 1.35x (49 -> 66),
+    over 4.4x 2.1x, over 9x 3.2x.  The default ratio 3 reuses each
+    preconditioner once on the default sweep (dP ratio 2.09 between points)."""
+    if dP_pc is None or ratio <= 1.0:
+        return False
+    return max(dP / dP_pc, dP_pc / dP) <= ratio * (1.0 + 1e-12)
 
 
 def _set_options(prefix: str, opts: dict) -> None:
@@ -317,17 +336,23 @@ class TransportProblem:
         owned = np.concatenate(list(self.groups.values())) if self.groups else np.zeros(0, np.int32)
         self._bc_rows = V.dofmap.index_map.local_to_global(owned).astype(PETSc.IntType)
         self._prefix = f"o2_{variant}_{id(self)}_"
-        # the matrices and the Krylov solver, built by the first solve (_build_operators)
+        # the matrices and the Krylov solver, built by build_operators (or the first solve)
         self.K = self.A1 = self.S = self.A = self.b = self.r = self.ksp = None
         self._nl = None
         self._snes_problem = None
         self._law_used = None
         self._options_cleared = False
-        self._assemble_seconds = self._ksp_seconds = 0.0
+        self._assemble_seconds = self._ksp_seconds = self._pc_seconds = 0.0
+        self._pc_dP = None  # the dP at which the current preconditioner was set up
+        self._pc_its = 0    # and the iterations of that solve
+        self._pc_reused = False
 
-    def _build_operators(self) -> None:
+    def build_operators(self) -> None:
         """K and A_1 (assembled once), the pattern of S, the work matrix A
-        and the Krylov solver (collective; by the first :meth:`solve`)."""
+        and the Krylov solver (collective).  The first :meth:`solve` calls
+        it if no one has; :meth:`free_operators` undoes it."""
+        if self.K is not None:
+            return
         comm = self.comm
         self.K = fem_petsc.create_matrix(self._a_K)
         fem_petsc.assemble_matrix(self.K, self._a_K)
@@ -401,8 +426,7 @@ class TransportProblem:
 
     def _operator(self, s: float) -> None:
         """A = K + s A_1 + S(s) (unconstrained), then Dirichlet rows; b = g on them."""
-        if self.K is None:
-            self._build_operators()
+        self.build_operators()
         self.scale.value = s
         self.K.copy(self.A, PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
         if self.advective:
@@ -450,10 +474,12 @@ class TransportProblem:
         res = TransportResult(self.variant, float(dP), c, N, inflow, bal, its, time.perf_counter() - t0,
                               Q=self.Q(dP), u_max=self.u_max(dP), enhancement=enhancement,
                               newton_iterations=newton, outflow=self.outlet_fluxes(law=self._law_used),
-                              assemble_seconds=self._assemble_seconds, ksp_seconds=self._ksp_seconds)
-        self._assemble_seconds = self._ksp_seconds = 0.0
-        _log.info("O2 %-4s dP=%8.4g Pa  N=%.6e ug/s  balance %.2e  %d its  %.2f s", self.variant, dP, N,
-                  bal.error, its, res.seconds)
+                              assemble_seconds=self._assemble_seconds, ksp_seconds=self._ksp_seconds,
+                              pc_setup_seconds=self._pc_seconds, pc_reused=self._pc_reused)
+        self._assemble_seconds = self._ksp_seconds = self._pc_seconds = 0.0
+        self._pc_reused = False
+        _log.info("O2 %-4s dP=%8.4g Pa  N=%.6e ug/s  balance %.2e  %d its%s  %.2f s", self.variant, dP, N,
+                  bal.error, its, " (preconditioner reused)" if res.pc_reused else "", res.seconds)
         return res
 
     # ------------------------------------------------------------ linear solve
@@ -474,10 +500,43 @@ class TransportProblem:
             self.c.x.array[dofs] = value
         self.c.x.scatter_forward()
         self.A.zeroRows(self._bc_rows, self._diag, x=x, b=self.b)
+        iterative = self.settings.solver != "mumps"
+        reuse = iterative and reuse_preconditioner(dP, self._pc_dP, self.settings.pc_reuse_ratio)
+        pc = self.ksp.getPC()
+        pc.setReusePreconditioner(reuse)
+        if reuse:
+            # a reused preconditioner that needs 3x the iterations of its own point's is given up
+            self.ksp.setTolerances(max_it=min(self.settings.ksp_max_it, 3 * max(self._pc_its, 20)))
         self.ksp.setOperators(self.A)
-        self.ksp.setInitialGuessNonzero(self.settings.solver != "mumps")
+        self.ksp.setInitialGuessNonzero(iterative)
         t1 = time.perf_counter()
+        # the preconditioner's set-up (ASM: the overlapping blocks, then their ILU factors), timed
+        # apart; none when the previous point's is reused
+        self.ksp.setUp()
+        self.ksp.setUpOnBlocks()
+        self._pc_seconds = time.perf_counter() - t1
         self.ksp.solve(self.b, x)
+        its_reused = 0
+        if reuse and self.ksp.getConvergedReason() <= 0:
+            # the reused preconditioner did not reach the tolerance: set one up at this dP and go
+            # on from the current iterate (counted in the iterations)
+            its_reused = self.ksp.getIterationNumber()
+            _log.info("O2 %s dP=%g Pa: the preconditioner of dP=%g Pa did not converge (%s after %d its): "
+                      "a new one", self.variant, dP, self._pc_dP,
+                      ksp_reason_name(self.ksp.getConvergedReason()), its_reused)
+            pc.setReusePreconditioner(False)
+            reuse = False
+            self.ksp.setTolerances(max_it=self.settings.ksp_max_it)
+            self.ksp.setOperators(self.A)
+            t2 = time.perf_counter()
+            self.ksp.setUp()
+            self.ksp.setUpOnBlocks()
+            self._pc_seconds += time.perf_counter() - t2
+            self.ksp.solve(self.b, x)
+        self.ksp.setTolerances(max_it=self.settings.ksp_max_it)
+        if not reuse:
+            self._pc_dP, self._pc_its = dP, self.ksp.getIterationNumber()
+        self._pc_reused = reuse
         self._ksp_seconds = time.perf_counter() - t1
         if not self._options_cleared:
             # every option has been read (the ASM/ILU sub-solvers at the first PCSetUp)
@@ -486,7 +545,7 @@ class TransportProblem:
             self._options_cleared = True
         # the diffusion-limited (N_max) problem has no flow, hence no dP
         what = f"O2 transport ({self.variant}, dP = {dP:g} Pa)" if self.advective else f"O2 transport ({self.variant})"
-        its = check_converged(self.ksp, what)
+        its = check_converged(self.ksp, what) + its_reused
         self._check_true_residual(x, what, its)
         self.c.x.scatter_forward()
         residual = self._residual(x, s)
@@ -547,6 +606,7 @@ class TransportProblem:
             if obj is not None:
                 obj.destroy()
         self.K = self.A1 = self.S = self.A = self.b = self.r = self.ksp = None
+        self._pc_dP = None
         self._snes_problem = None  # its __del__ destroys its PETSc objects (the caller collects garbage)
         from capillary.solvers import clear_options
 

@@ -123,6 +123,44 @@ def test_linear_in_c_mat(straight):
     assert abs(b.inflow["VILLUS"] / (2 * a.inflow["VILLUS"]) - 1) < ROUNDOFF
 
 
+def test_reuse_preconditioner_rule():
+    """A point reuses the preconditioner of dP_pc while the dP ratio is within pc_reuse_ratio."""
+    assert tr.reuse_preconditioner(2.0, 1.0, 3.0) and tr.reuse_preconditioner(1.0 / 3.0, 1.0, 3.0)
+    assert tr.reuse_preconditioner(3.0, 1.0, 3.0)  # the limit is included
+    assert not tr.reuse_preconditioner(4.0, 1.0, 3.0) and not tr.reuse_preconditioner(0.25, 1.0, 3.0)
+    assert not tr.reuse_preconditioner(1.0, None, 3.0)  # none set up yet
+    assert not tr.reuse_preconditioner(1.0, 1.0, 1.0)  # ratio 1: a fresh set-up every point
+
+
+def test_sweep_reuses_preconditioner(straight):
+    """dP = 1, 2, 6 Pa (default ratio 3): 2 Pa reuses the preconditioner of 1 Pa, 6 Pa sets up its own;
+    a reused preconditioner that does not converge within 3x the iterations (a 1e4 dP jump with the
+    ratio unlimited) is replaced; every N equals a fresh problem's to the solver tolerance."""
+    vm, lumen, sol = straight
+    prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings())
+
+    def fresh(dP):
+        other = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings())
+        res = other.solve(dP)
+        other.destroy()
+        return res
+
+    got = [prob.solve(dP) for dP in (1.0, 2.0, 6.0)]
+    assert [r.pc_reused for r in got] == [False, True, False]
+    for r in got:
+        assert abs(r.N / fresh(r.dP).N - 1) < PATHS
+        assert r.balance.error < BALANCE
+    prob.destroy()
+    prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings(pc_reuse_ratio=1e6))
+    first = prob.solve(0.05)
+    jump = prob.solve(500.0)
+    ref = fresh(500.0)
+    assert not jump.pc_reused  # given up, then set up at 500 Pa
+    assert jump.iterations > 3 * max(first.iterations, 20)  # the abandoned attempt is counted
+    assert abs(jump.N / ref.N - 1) < PATHS and jump.balance.error < BALANCE
+    prob.destroy()
+
+
 def test_sweep_reuses_one_stokes_solve(straight):
     """Sweep on one problem == a fresh problem built on sol.scaled(dP); the
     regimes' ordering N < N_flow, N < N_max; every solve closes its balance;

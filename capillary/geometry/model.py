@@ -274,8 +274,10 @@ def generate(order: int = 1, algorithm3d: int = 1, steps=None) -> int:
         finally:
             gmsh.option.setNumber("Mesh.Optimize", optimize)
         if optimize:
-            with steps("optimise the tetrahedra"):
+            # the optimiser's edge and face swaps change the number of tetrahedra: log the final count
+            with steps("optimise the tetrahedra") as d:
                 gmsh.model.mesh.optimize("")
+                d.append(f"{_count(3)} tetrahedra")
     if order > 1:
         gmsh.model.mesh.setOrder(order)
     return _count(3)
