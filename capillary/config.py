@@ -193,6 +193,9 @@ class MeshSettings:
     curvature: int = _f(30, "elements per 2 pi on curved surfaces (bounds the faceting error of volumes and "
                         "areas; 0: off)", check="nonnegative_int")
     order: int = _f(1, "geometry order of the mesh (1: straight-sided tetrahedra)", choices=(1, 2))
+    algorithm: str = _f("delaunay", "Gmsh 3D algorithm: delaunay, or hxt (2.6x faster at 1e6 tetrahedra, "
+                        "better minimum quality, about 15 % fewer tetrahedra for the same sizes; "
+                        "docs/geometry.md)", choices=("delaunay", "hxt"))
 
 
 @dataclass(frozen=True)

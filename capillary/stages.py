@@ -283,7 +283,7 @@ def geometry_stage(ctx: StageContext) -> dict:
         elif g.kind in villi.GENERATORS:
             built, n = villi.generate_msh(g.kind, target, g.generator_params(), seed=g.seed, size=m.size,
                                           wall_size=m.wall_size, wall_distance=m.wall_distance, order=m.order,
-                                          curvature=m.curvature)
+                                          curvature=m.curvature, algorithm=m.algorithm)
             rec = {"kind": g.kind, "seed": g.seed, "n_tets": int(n), "exact": _jsonable(built.exact),
                    "z_planes": list(built.z_planes), "inlet_point": list(built.inlet_point)}
         else:

@@ -151,6 +151,26 @@ def test_msh_written_whole(tmp_path):
         assert sorted(p.name for p in tmp_path.iterdir()) == ["v.msh"]
 
 
+def test_hxt_algorithm_same_surfaces_reproducible(tmp_path):
+    """mesh.algorithm = "hxt": the same surface mesh (so the same tagged volumes and areas to
+    round-off: the tetrahedra fill the same closed triangulations), another volume mesh, the same
+    file twice (one thread); a name Gmsh does not have is refused before any work."""
+    if MPI.COMM_WORLD.rank != 0:
+        return
+    paths = {}
+    for name in ("delaunay", "hxt", "hxt-again"):
+        paths[name] = tmp_path / f"{name}.msh"
+        villi.generate_msh("branched", paths[name], algorithm=name.split("-")[0], **COARSE)
+    assert paths["hxt"].read_bytes() == paths["hxt-again"].read_bytes()
+    a, b = (cm.load_msh(paths[k], MPI.COMM_SELF) for k in ("delaunay", "hxt"))
+    assert cm.num_cells(a.mesh) != cm.num_cells(b.mesh)
+    for tag in (tags.LUMEN, tags.TISSUE):
+        assert math.isclose(cm.volume(b.mesh, b.cell_tags, tag), cm.volume(a.mesh, a.cell_tags, tag), rel_tol=ROUNDOFF)
+    with pytest.raises(GeometryError, match="mesh algorithm"):
+        villi.generate_msh("straight", tmp_path / "x.msh", algorithm="frontal", **COARSE)
+    assert not (tmp_path / "x.msh").exists()
+
+
 @pytest.mark.parametrize("kind", ["straight", "branched"])
 def test_lumen_submesh_keeps_facet_tags(coarse, comm, kind):
     """The LUMEN submesh has the parent's LUMEN volume and its WALL (now exterior), INLET

@@ -245,12 +245,31 @@ def _count(dim: int) -> int:
     return int(sum(len(e) for e in elems))
 
 
-def generate(order: int = 1, algorithm3d: int = 1, steps=None) -> int:
+#: Gmsh's Mesh.Algorithm3D of each ``mesh.algorithm``
+ALGORITHMS_3D = {"delaunay": 1, "hxt": 10}
+
+
+def algorithm_3d(name: str) -> int:
+    """Gmsh's 3D algorithm number of ``name`` (:data:`ALGORITHMS_3D`)."""
+    try:
+        return ALGORITHMS_3D[name]
+    except KeyError:
+        raise GeometryError(f"mesh algorithm must be one of {', '.join(ALGORITHMS_3D)}, got {name!r}") from None
+
+
+def generate(order: int = 1, algorithm3d: int | str = 1, steps=None) -> int:
     """Mesh the current model (dim 3); returns the number of tetrahedra.
+
+    ``algorithm3d``: Gmsh's number, or a name of :data:`ALGORITHMS_3D`.  HXT
+    runs on one thread here too: measured at 1e6 tetrahedra, one thread gave
+    the same mesh every time (23 s), two threads a different one each time
+    (19-21 s).
 
     ``steps`` (a :class:`capillary.log.Steps`): mesh the surfaces, the
     volumes and optimise the tetrahedra as three logged steps (Gmsh's
     ``Mesh.Optimize`` pass run explicitly after the 3D mesh)."""
+    if isinstance(algorithm3d, str):
+        algorithm3d = algorithm_3d(algorithm3d)
     gmsh.option.setNumber("Mesh.Algorithm3D", algorithm3d)
     # one thread: Gmsh meshes surfaces in parallel otherwise, and the mesh
     # then depends on the thread schedule (measured: the same straight villus

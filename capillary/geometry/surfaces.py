@@ -903,7 +903,8 @@ def _tag_pieces(lumen, tissue, patches, openings, inlet_index, of) -> tuple[dict
 
 def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, size: float = 4.0,
                     wall_size: float = 1.0, wall_distance: float = 6.0, order: int = 1, curvature: int = 30,
-                    repair: bool = False, steps: Steps | None = None, remesh: float | str | None = "auto") -> dict:
+                    repair: bool = False, steps: Steps | None = None, remesh: float | str | None = "auto",
+                    algorithm: str = "delaunay") -> dict:
     """Build, mesh and write ``out_dir/villus.msh`` and ``out_dir/surfaces.json``.
 
     Every step (loading and checks, cut, caps, inlet, classification, mesh
@@ -924,6 +925,7 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
     from capillary.geometry.villi import gmsh_session
 
     check_mesh_sizes(size, wall_size, wall_distance, order, curvature)
+    gm.algorithm_3d(algorithm)  # a bad name is refused before any work
     if inlet is not None:
         inlet = tuple(float(x) for x in inlet)
         if len(inlet) != 3 or not all(math.isfinite(x) for x in inlet):
@@ -945,13 +947,13 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
                                        "about one element across")
             gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"], curvature=curvature)
             gmsh.option.setNumber("Mesh.MeshSizeMin", min_size(wall_size))
-            n_tets = gm.generate(order=order, steps=steps)
+            n_tets = gm.generate(order=order, algorithm3d=algorithm, steps=steps)
             with steps("write the mesh"):
                 out_dir.mkdir(parents=True, exist_ok=True)
                 gm.write_msh(tmp)
         record = _record(sm, planes, inlet, villus, capillary, n_tets,
                          dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order,
-                              curvature=curvature, min_size=min_size(wall_size), remesh=remesh or None,
+                              curvature=curvature, algorithm=algorithm, min_size=min_size(wall_size), remesh=remesh or None,
                               repair=bool(repair), step_seconds=dict(steps.times)))
         jtmp.write_text(json.dumps(record, indent=2))
         tmp.replace(msh)
@@ -980,7 +982,8 @@ def pipeline_geometry(surfaces_cfg, mesh_cfg, out_dir: str | Path) -> dict:
     inlet = tuple(float(x) for x in surfaces_cfg.inlet) if surfaces_cfg.inlet else None
     rec = surfaces_to_msh(surfaces_cfg.villus, surfaces_cfg.capillary, planes, out_dir, inlet=inlet,
                           size=mesh_cfg.size, wall_size=mesh_cfg.wall_size, wall_distance=mesh_cfg.wall_distance,
-                          order=mesh_cfg.order, curvature=mesh_cfg.curvature)
+                          order=mesh_cfg.order, curvature=mesh_cfg.curvature,
+                          algorithm=getattr(mesh_cfg, "algorithm", "delaunay"))
     sha = {k: hashlib.sha256(Path(getattr(surfaces_cfg, k)).read_bytes()).hexdigest() for k in ("villus", "capillary")}
     return {"kind": "surfaces", "n_tets": rec["mesh"]["tetrahedra"], "z_planes": rec["z_planes_model"],
             "inlet_point": rec["openings"][0]["centre_model"], "inlet_rule": rec["inlet_rule"],

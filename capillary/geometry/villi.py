@@ -867,7 +867,8 @@ def build_model(kind: str, params: GeneratorParams | None = None, seed: int = 0)
 
 def generate_msh(kind: str, path: str | Path, params: GeneratorParams | None = None, seed: int = 0,
                  size: float = 4.0, wall_size: float = 1.0, wall_distance: float = 6.0,
-                 order: int = 1, scale: float = 1.0, curvature: int = 30) -> tuple[BuiltVillus, int]:
+                 order: int = 1, scale: float = 1.0, curvature: int = 30,
+                 algorithm: str = "delaunay") -> tuple[BuiltVillus, int]:
     """Build, mesh and save villus ``kind`` as a .msh; returns (built, n_tets).
 
     Run on ONE rank (rank 0).  Sizes: ``size`` far from the wall,
@@ -882,10 +883,11 @@ def generate_msh(kind: str, path: str | Path, params: GeneratorParams | None = N
         raise GeometryError(f"scale must be a finite number > 0, got {scale!r}")
     if order not in (1, 2):
         raise GeometryError(f"order must be 1 or 2, got {order!r}")
+    gm.algorithm_3d(algorithm)  # a bad name is refused before any work
     with gmsh_session():
         built, groups = build_model(kind, params, seed)
         gm.set_mesh_size(size, wall_size, wall_distance, groups["WALL"], curvature=curvature)
-        n = gm.generate(order=order)
+        n = gm.generate(order=order, algorithm3d=algorithm)
         if scale != 1.0:
             gmsh.model.mesh.affineTransform([scale, 0, 0, 0, 0, scale, 0, 0, 0, 0, scale, 0])
             built = dataclasses.replace(built, transform=built.transform.scaled(scale))
