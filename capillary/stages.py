@@ -538,7 +538,8 @@ def transport_stage(ctx: StageContext) -> dict:
             checkpoint.write_vtx(ctx.out / "vtx" / "c_max.bp", res.c)
         prob.destroy()
         return {"variant": "max", "N_max": res.N_max, "inflow": res.inflow, "balance_error": res.balance.error,
-                "iterations": res.iterations, "dofs": prob.dofs, "setup_time": setup, "solve_time": res.seconds}
+                "iterations": res.iterations, "dofs": prob.dofs, "setup_time": setup, "solve_time": res.seconds,
+                "assemble_time": res.assemble_seconds, "ksp_time": res.ksp_seconds, "pc_setup_time": res.pc_setup_seconds}
     dP = float(ctx.point.params["dP"])
     vm, lumen, full, flw = _flow_problems(ctx)
     setup = _BUILD_TIME.pop(next(k for k, v in _CACHE.items() if v[2] is full), 0.0)
