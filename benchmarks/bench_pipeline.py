@@ -53,20 +53,17 @@ MPIRUN = str(Path(PY).with_name("mpirun"))
 
 def write_config(path: Path, h: float, bulk: float, out: Path, msh: Path | None, extra: dict) -> None:
     """A run configuration of the branched villus at wall size h (TOML)."""
-    lines = ["[geometry]"]
-    if msh is None:
-        lines += ['kind = "branched"', "seed = 0"]
-    else:
-        lines += ['kind = "msh"', f'msh = "{msh}"']
-    lines += ["", "[mesh]", f"wall_size = {h!r}", f"size = {bulk * h!r}", "wall_distance = 6.0", "curvature = 0",
-              "", "[output]", f'directory = "{out}"', "vtx = false"]
-    sections: dict[str, list[str]] = {}
-    for key, value in extra.items():
+    geometry = {"kind": "branched", "seed": 0} if msh is None else {"kind": "msh", "msh": str(msh)}
+    sections: dict[str, dict] = {"geometry": geometry,
+                                 "mesh": {"wall_size": h, "size": bulk * h, "wall_distance": 6.0, "curvature": 0},
+                                 "output": {"directory": str(out), "vtx": False}}
+    for key, value in extra.items():  # --set mesh.algorithm='"hxt"' joins the [mesh] table
         sec, name = key.rsplit(".", 1)
-        sections.setdefault(sec, []).append(f"{name} = {json.dumps(value)}")
+        sections.setdefault(sec, {})[name] = value
+    lines = []
     for sec, body in sections.items():
-        lines += ["", f"[{sec}]"] + body
-    path.write_text("\n".join(lines) + "\n")
+        lines += [f"[{sec}]"] + [f"{k} = {json.dumps(v)}" for k, v in body.items()] + [""]
+    path.write_text("\n".join(lines))
 
 
 def run_case(cfg: Path, ranks: int, log: Path, until: str | None = None, timeout: float = 7200) -> float:
