@@ -672,15 +672,9 @@ def collect_garbage(comm: MPI.Comm) -> None:
     PETSc objects of more than one rank, which petsc4py does not destroy when
     their last reference goes but keeps until ``PETSc.garbage_cleanup`` (a
     stage's matrices and preconditioners would otherwise stay allocated
-    through the next stages on every rank of a parallel run)."""
-    import gc
-
-    gc.collect()
-    try:
-        from petsc4py import PETSc
-    except ImportError:  # pragma: no cover - the pipeline without the solver stack
-        return
-    PETSc.garbage_cleanup(comm)
+    through the next stages on every rank of a parallel run), then the heap's
+    free pages."""
+    free_petsc_garbage(comm)
     release_free_memory()
 
 

@@ -447,12 +447,7 @@ def release(comm: MPI.Comm = MPI.COMM_WORLD) -> None:
     _BUILD_TIME.clear()
     gc.collect()
     comm.barrier()
-    try:
-        from petsc4py import PETSc
-
-        PETSc.garbage_cleanup(comm)
-    except (ImportError, AttributeError):  # pragma: no cover
-        pass
+    free_petsc_garbage(comm)
 
 
 def haemoglobin_law(config):

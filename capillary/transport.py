@@ -510,11 +510,7 @@ class TransportProblem:
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(iterative)
         t1 = time.perf_counter()
-        # the preconditioner's set-up (ASM: the overlapping blocks, then their ILU factors), timed
-        # apart; none when the previous point's is reused
-        self.ksp.setUp()
-        self.ksp.setUpOnBlocks()
-        self._pc_seconds = time.perf_counter() - t1
+        self._pc_seconds = self._setup_preconditioner()  # ~0 when the previous point's is reused
         self.ksp.solve(self.b, x)
         its_reused = 0
         if reuse and self.ksp.getConvergedReason() <= 0:
@@ -528,10 +524,7 @@ class TransportProblem:
             reuse = False
             self.ksp.setTolerances(max_it=self.settings.ksp_max_it)
             self.ksp.setOperators(self.A)
-            t2 = time.perf_counter()
-            self.ksp.setUp()
-            self.ksp.setUpOnBlocks()
-            self._pc_seconds += time.perf_counter() - t2
+            self._pc_seconds += self._setup_preconditioner()
             self.ksp.solve(self.b, x)
         self.ksp.setTolerances(max_it=self.settings.ksp_max_it)
         if not reuse:
@@ -552,6 +545,14 @@ class TransportProblem:
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
         self._law_used = None
         return self._finish(dP, its, t0, residual, N)
+
+    def _setup_preconditioner(self) -> float:
+        """Set the preconditioner up for the current operator (ASM: the
+        overlapping blocks, then their ILU factors); returns the seconds."""
+        t0 = time.perf_counter()
+        self.ksp.setUp()
+        self.ksp.setUpOnBlocks()
+        return time.perf_counter() - t0
 
     def solve_point(self, dP: float, law=None) -> TransportResult:
         """One point of a dP sweep: the linear solve of Eq (6) (warm-started
