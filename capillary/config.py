@@ -212,9 +212,10 @@ class FlowSettings:
     preconditioner: str = _f("diagonal", "fieldsplit block preconditioner: block-diagonal (SPD, for minres) or "
                              "block upper-triangular (Schur 'upper', for fgmres/gmres)",
                              choices=("diagonal", "triangular"))
-    velocity_operator: str = _f("strain", "operator the velocity-block AMG is built on: the Stokes block "
-                                "2 mu eps(u):eps(v) itself, or the vector Laplacian mu grad(u):grad(v) "
-                                "(decoupled components, 1/3 of the non-zeros)", choices=("strain", "laplacian"))
+    velocity_operator: str = _f("laplacian", "operator the velocity-block AMG is built on: the vector "
+                                "Laplacian mu grad(u):grad(v) (default: decoupled components, 1/3 of the "
+                                "non-zeros; more iterations, each 2.2x cheaper, docs/flow.md), or the Stokes "
+                                "block 2 mu eps(u):eps(v) itself", choices=("laplacian", "strain"))
     velocity_sweeps: int = _f(1, "SSOR sweeps before and after the coarse correction on every level of the "
                               "velocity AMG: 1 is the fastest; 2 takes 15-25 % fewer MINRES iterations for "
                               "about 25 % more time (docs/flow.md)", check="positive_int")
@@ -242,12 +243,17 @@ class TransportSettings:
                              "iterations nearly independent of h (docs/transport.md); "
                              "sor)", choices=("asm", "bjacobi", "gamg", "sor"))
     ilu_levels: int = _f(1, "ILU fill levels of the asm/bjacobi subdomain solves", check="nonnegative_int")
+    ilu_ordering: str = _f("rcm", "ordering of the rows before the ILU factorisation of the asm/bjacobi "
+                           "subdomains (PETSc MatOrderingType; rcm: reverse Cuthill-McKee, 6x fewer "
+                           "flops than the dof order at 3.9e5 tetrahedra, docs/transport.md)",
+                           choices=("rcm", "natural", "nd", "qmd", "1wd"))
     asm_overlap: int = _f(1, "overlap (cell layers) of the asm subdomains", check="nonnegative_int")
     gmres_restart: int = _f(200, "GMRES restart length", check="positive_int")
-    pc_reuse_ratio: float = _f(3.0, "a sweep point at dP reuses the preconditioner set up at dP_pc while "
+    pc_reuse_ratio: float = _f(1.0, "a sweep point at dP reuses the preconditioner set up at dP_pc while "
                                "max(dP/dP_pc, dP_pc/dP) <= this (the operators differ only in the velocity "
-                               "scale; measured in docs/transport.md); 1: a fresh set-up at every point",
-                               check="positive")
+                               "scale); 1 (default): a fresh set-up at every point, which the RCM-ordered "
+                               "ILU makes cheaper than the extra iterations of a reused one "
+                               "(docs/transport.md)", check="positive")
     nonlinear: bool = _f(False, "use the nonlinear haemoglobin law (Eq 4) instead of the linear B (Eq 6)")
     hill_P50: float = _f(20.0, "P50 of the fetal Hill dissociation curve (nonlinear law)", "mmHg", "positive")
     hill_n: float = _f(2.6, "Hill coefficient of the fetal dissociation curve (nonlinear law)", check="positive")

@@ -78,6 +78,7 @@ import dolfinx.fem.petsc as fpetsc
 from dolfinx import fem, la
 from dolfinx import mesh as dmesh
 
+from capillary import forms
 from capillary import mesh as cmesh
 from capillary import solvers
 from capillary.config import FlowSettings
@@ -226,6 +227,25 @@ def rigid_body_modes(V, rotations: bool = True) -> tuple[PETSc.NullSpace, list]:
     return PETSc.NullSpace().create(vectors=vecs, comm=V.mesh.comm), (basis, vecs)
 
 
+def without_stored_zeros(A: PETSc.Mat) -> PETSc.Mat:
+    """A copy of the assembled AIJ matrix ``A`` without the zeros it stores.
+
+    DOLFINx builds a vector space's sparsity from its blocked dofmap, so the
+    vector Laplacian mu grad(u):grad(v), whose components are decoupled,
+    stores every 3x3 block in full: two thirds of its entries are zeros,
+    which a smoother and the AMG set-up would still traverse.  Dropping them
+    changes no product of the matrix (local CSR rows, global columns)."""
+    indptr, indices, data = A.getValuesCSR()
+    keep = data != 0.0
+    rows = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))[keep]
+    ptr = np.zeros(len(indptr), dtype=indptr.dtype)
+    np.cumsum(np.bincount(rows, minlength=len(indptr) - 1), out=ptr[1:])
+    B = PETSc.Mat().createAIJ(A.getSizes(), bsize=A.getBlockSize(), comm=A.comm,
+                              csr=(ptr, indices[keep].astype(indptr.dtype), data[keep]))
+    B.assemble()
+    return B
+
+
 # ------------------------------------------------------------------ solve
 
 _COUNTER = [0]
@@ -263,7 +283,7 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     block = settings.solver == "fieldsplit"
     triangular = block and settings.preconditioner == "triangular"
     a_ufl, L_ufl, a_pp_ufl = stokes_forms(V, Q, mu, dP_c, ds, inlet, symmetric=not triangular)
-    a, L = fem.form(a_ufl), fem.form(L_ufl)
+    a, L = forms.form(a_ufl), forms.form(L_ufl)
     bcs = dirichlet_bcs(V, lumen, openings)
     u, p = fem.Function(V, name="u"), fem.Function(Q, name="p")
 
@@ -277,23 +297,29 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type,
                                                     settings.preconditioner, settings.velocity_sweeps)
         options.update(settings.petsc_options)
-        A = fpetsc.assemble_matrix(a, bcs=bcs, kind="nest")
+        laplacian = settings.velocity_operator == "laplacian"
+        # the velocity block in 3x3-block storage (BAIJ: one column index per block, a faster
+        # MINRES mat-vec and less memory) when the AMG is built on a separate matrix; GAMG itself
+        # needs AIJ ("No method creategraph for Mat of type seqbaij")
+        kind = [["baij", "aij"], ["aij", "aij"]] if laplacian else "nest"
+        A = fpetsc.assemble_matrix(a, bcs=bcs, kind=kind)
         A.assemble()
         # (1/mu) M_p: spectrally equivalent to the Schur complement B A^-1 B^T (SPD in both variants:
         # MINRES's block-diagonal preconditioner must be SPD; with s = -1 the Schur complement is +B A^-1 B^T)
-        Mp = fpetsc.assemble_matrix(fem.form(a_pp_ufl), bcs=[])
+        Mp = fpetsc.assemble_matrix(forms.form(a_pp_ufl), bcs=[])
         Mp.assemble()
         Mp.setOption(PETSc.Mat.Option.SPD, True)
         A00 = A.getNestSubMatrix(0, 0)
         A00.setOption(PETSc.Mat.Option.SPD, True)
-        laplacian = settings.velocity_operator == "laplacian"
         if laplacian:
             # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
             # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros
             w, z = ufl.TrialFunction(V), ufl.TestFunction(V)
             mu_c = fem.Constant(msh, PETSc.ScalarType(mu))
-            P00 = fpetsc.assemble_matrix(fem.form(mu_c * ufl.inner(ufl.grad(w), ufl.grad(z)) * ufl.dx), bcs=bcs)
-            P00.assemble()
+            L00 = fpetsc.assemble_matrix(forms.form(mu_c * ufl.inner(ufl.grad(w), ufl.grad(z)) * ufl.dx), bcs=bcs)
+            L00.assemble()
+            P00 = without_stored_zeros(L00)
+            L00.destroy()
             P00.setOption(PETSc.Mat.Option.SPD, True)
             keep.append(P00)
         else:
@@ -399,7 +425,7 @@ def _name(tag: int) -> str:
 
 
 def _scalar(form, comm) -> float:
-    return comm.allreduce(fem.assemble_scalar(fem.form(form)), op=MPI.SUM)
+    return comm.allreduce(fem.assemble_scalar(forms.form(form)), op=MPI.SUM)
 
 
 def flow_rates(sol: StokesSolution) -> dict[str, float]:
@@ -464,8 +490,8 @@ def wall_shear_stress(sol: StokesSolution, percentiles=(5, 25, 50, 75, 95)) -> t
     wss = ufl.sqrt(ufl.inner(t_tan, t_tan) + 1e-300)
     W = fem.functionspace(msh, ("DG", 0))
     w = ufl.TestFunction(W)
-    num = fpetsc.assemble_vector(fem.form(wss * w * ds(tags.WALL)))
-    den = fpetsc.assemble_vector(fem.form(w * ds(tags.WALL)))
+    num = fpetsc.assemble_vector(forms.form(wss * w * ds(tags.WALL)))
+    den = fpetsc.assemble_vector(forms.form(w * ds(tags.WALL)))
     for v in (num, den):
         v.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
     nl = W.dofmap.index_map.size_local

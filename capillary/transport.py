@@ -102,6 +102,7 @@ from dolfinx import fem
 from dolfinx.fem import petsc as fem_petsc
 
 from capillary import fluxes as flx
+from capillary import forms
 from capillary.config import TransportSettings
 from capillary.geometry import tags
 from capillary.log import get_logger
@@ -198,10 +199,12 @@ def ksp_options(settings: TransportSettings) -> dict:
         pc = settings.preconditioner
         if pc == "asm":
             opts.update({"pc_type": "asm", "pc_asm_overlap": settings.asm_overlap, "sub_ksp_type": "preonly",
-                         "sub_pc_type": "ilu", "sub_pc_factor_levels": settings.ilu_levels})
+                         "sub_pc_type": "ilu", "sub_pc_factor_levels": settings.ilu_levels,
+                         "sub_pc_factor_mat_ordering_type": settings.ilu_ordering})
         elif pc == "bjacobi":
             opts.update({"pc_type": "bjacobi", "sub_ksp_type": "preonly", "sub_pc_type": "ilu",
-                         "sub_pc_factor_levels": settings.ilu_levels})
+                         "sub_pc_factor_levels": settings.ilu_levels,
+                         "sub_pc_factor_mat_ordering_type": settings.ilu_ordering})
         elif pc == "gamg":
             # smoothers must be *linear* (fixed) operators: GMRES is not flexible
             # unsmoothed aggregation: smoothed aggregation broke down (DIVERGED_BREAKDOWN) at
@@ -283,7 +286,7 @@ class TransportProblem:
 
         # Eq (6), diffusion everywhere:  int D grad c . grad v dx
         a_K = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx
-        self._a_K = fem.form(a_K)
+        self._a_K = forms.form(a_K)
         a = a_K  # the whole bilinear form at the current scale s, for the residual vector
         self._a_S = None
         self.advective = u_ref is not None
@@ -294,7 +297,7 @@ class TransportProblem:
             a_A = -B * c * ufl.dot(u, ufl.grad(v)) * dx_adv
             if self.io_ids:
                 a_A += B * c * ufl.dot(u, n) * v * ds(self.io_ids)
-            self._a_A = fem.form(a_A)
+            self._a_A = forms.form(a_A)
             a = a + self.scale * a_A
             if settings.supg:
                 # SUPG on the consistent residual r(c) = B div(s u c) - D lap c
@@ -304,12 +307,12 @@ class TransportProblem:
                 tau = 1.0 / ufl.sqrt((2.0 * bnorm / h) ** 2 + 9.0 * (4.0 * D / h**2) ** 2)
                 r = s * B * ufl.div(u * c) - D * ufl.div(ufl.grad(c))
                 a_S = tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
-                self._a_S = fem.form(a_S)
+                self._a_S = forms.form(a_S)
                 a = a + a_S
             # advective outflow N = int_out B c u.n ds (Methods), at u = s u_ref
             self.c = fem.Function(V, name="c")
-            self._N_form = fem.form(self.scale * B * self.c * ufl.dot(u, n) * ds(self.outlet_ids))
-            self._Q_ref = flx.boundary_integral(fem.form(ufl.dot(u, n) * ds(self.outlet_ids)), comm)
+            self._N_form = forms.form(self.scale * B * self.c * ufl.dot(u, n) * ds(self.outlet_ids))
+            self._Q_ref = flx.boundary_integral(forms.form(ufl.dot(u, n) * ds(self.outlet_ids)), comm)
             self._umax_ref = max_speed(u)
         else:
             self.c = fem.Function(V, name="c")
@@ -319,7 +322,7 @@ class TransportProblem:
         # the unconstrained residual of the current c, a(c, v) at s (no source term): the vector
         # whose Dirichlet-row entries are the consistent fluxes (capillary.fluxes); assembled as a
         # vector, it needs none of the matrices (post-processing evaluates fluxes only)
-        self._a_c = fem.form(ufl.action(a, self.c))
+        self._a_c = forms.form(ufl.action(a, self.c))
 
         # Dirichlet data (Eq 7d and the variants): later entries win on shared dofs
         order = [t for t, _ in self.dirichlet]
@@ -342,6 +345,7 @@ class TransportProblem:
         self._snes_problem = None
         self._law_used = None
         self._options_cleared = False
+        self.unused_options: list[str] = []  # the solver options PETSc never read (after the first solve)
         self._assemble_seconds = self._ksp_seconds = self._pc_seconds = 0.0
         self._pc_dP = None  # the dP at which the current preconditioner was set up
         self._pc_its = 0    # and the iterations of that solve
@@ -418,7 +422,7 @@ class TransportProblem:
             mt = dolfinx.mesh.meshtags(self.mesh, fdim, facets, np.ones(len(facets), dtype=np.int32))
             ds1 = ufl.Measure("ds", domain=self.mesh, subdomain_data=mt)
             out[tags.facet_name(t)] = flx.boundary_integral(
-                fem.form(self.scale * q * ufl.dot(self.u_ref, self._n) * ds1(1, metadata={"quadrature_degree": self._qdeg})), self.comm)
+                forms.form(self.scale * q * ufl.dot(self.u_ref, self._n) * ds1(1, metadata={"quadrature_degree": self._qdeg})), self.comm)
         return out
 
     def _names(self) -> dict[int, str]:
@@ -532,9 +536,14 @@ class TransportProblem:
         self._pc_reused = reuse
         self._ksp_seconds = time.perf_counter() - t1
         if not self._options_cleared:
-            # every option has been read (the ASM/ILU sub-solvers at the first PCSetUp)
-            from capillary.solvers import clear_options
-            clear_options(self._prefix, ksp_options(self.settings))
+            # every option has been read (the ASM/ILU sub-solvers at the first PCSetUp): those PETSc
+            # never queried (misspelt, or not applicable to the method) are reported, then cleared
+            from capillary.solvers import clear_options, unused_options
+            opts = ksp_options(self.settings)
+            self.unused_options = unused_options(self._prefix, opts)
+            if self.unused_options:
+                _log.warning("O2 %s: PETSc options never used: %s", self.variant, ", ".join(self.unused_options))
+            clear_options(self._prefix, opts)
             self._options_cleared = True
         # the diffusion-limited (N_max) problem has no flow, hence no dP
         what = f"O2 transport ({self.variant}, dP = {dP:g} Pa)" if self.advective else f"O2 transport ({self.variant})"
@@ -645,8 +654,8 @@ class TransportProblem:
             F += tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
         # the SNES problem (Jacobian matrix, Krylov solver) is built by the first solve_nonlinear:
         # evaluate() needs the forms only
-        self._nl = (law, F, fem.form(F), fem.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
-                    fem.form(beff * dx_adv(metadata=md)), fem.form(fem.Constant(self.mesh, 1.0) * dx_adv))
+        self._nl = (law, F, forms.form(F), forms.form(s * q * ufl.dot(u, n) * ds(self.outlet_ids, metadata=md)),
+                    forms.form(beff * dx_adv(metadata=md)), forms.form(fem.Constant(self.mesh, 1.0) * dx_adv))
         self._snes_problem = None
 
     def _nonlinear_problem(self):
@@ -658,13 +667,13 @@ class TransportProblem:
             # absolute tolerance: 1e-12 of the flux scale D c_mat V^(1/3) (ug/s): a residual entry is
             # an O2 rate per dof, and Newton from the linearised solution stalls at round-off below it
             dx = self._dx
-            vol = self.comm.allreduce(fem.assemble_scalar(fem.form(fem.Constant(self.mesh, 1.0) * dx)), op=MPI.SUM)
+            vol = self.comm.allreduce(fem.assemble_scalar(forms.form(fem.Constant(self.mesh, 1.0) * dx)), op=MPI.SUM)
             atol = 1e-12 * self.params.D * self.params.c_mat_ug_um3 * vol ** (1.0 / 3.0)
             opts.update({"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
                          "snes_atol": atol, "snes_stol": 0.0, "snes_max_it": 50})
             prefix = f"o2nl_{self.variant}_{id(self)}_"
             self._snes_problem = fem_petsc.NonlinearProblem(F, self.c, bcs=bcs, petsc_options_prefix=prefix,
-                                                            petsc_options=opts)
+                                                            petsc_options=opts, jit_options=forms.JIT_OPTIONS)
         return self._snes_problem
 
     def _nonlinear_fluxes(self, dP: float, its: int, t0: float, newton: int | None) -> TransportResult:

@@ -24,7 +24,11 @@ import math
 
 import numpy as np
 import pytest
+import ufl
 from mpi4py import MPI
+
+import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
+from dolfinx import fem
 
 from capillary import flow
 from capillary import mesh as cmesh
@@ -206,8 +210,12 @@ def test_branched_balance(branched_direct, branched_fs):
 
 
 def test_triangular_preconditioner(branched, branched_direct):
-    """Block upper-triangular (Schur) preconditioner + FGMRES gives the same R as MUMPS."""
-    tri = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_type="fgmres", preconditioner="triangular"))
+    """Block upper-triangular (Schur) preconditioner + FGMRES gives the same R as MUMPS
+    (AMG on the strain operator, the variant these bounds were measured with; with the
+    default Laplacian AMG the true residual on this mesh was 2.3e-8 at rtol 1e-8,
+    docs/flow.md)."""
+    tri = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_type="fgmres", preconditioner="triangular",
+                                                           velocity_operator="strain"))
     assert tri.info["sub_pc"] == {"u": "gamg", "p": "ksp"}
     # FGMRES stops on the true residual (rtol 1e-8); its R error is ~0.05 of that
     assert tri.info["true_residual"] < TRI_RES_TOL
@@ -223,9 +231,34 @@ def test_fieldsplit_matches_mumps(lumen, sol, direct):
     assert abs(flow.u_max(sol) / flow.u_max(direct) - 1) < FS_UMAX_TOL
     assert sol.info["sub_pc"] == {"u": "gamg", "p": "jacobi"}
     assert direct.info["sub_pc"] == {"pc": "lu", "factor": "mumps"}
-    # AMG built on the vector Laplacian instead of the strain operator: same discrete solution
-    lap = flow.solve_stokes(lumen, DP, MU, FlowSettings(velocity_operator="laplacian"))
-    assert abs(flow.resistance(lap) / flow.resistance(direct) - 1) < FS_R_TOL
+    # AMG built on the strain operator itself instead of the vector Laplacian: same discrete solution
+    strain = flow.solve_stokes(lumen, DP, MU, FlowSettings(velocity_operator="strain"))
+    assert abs(flow.resistance(strain) / flow.resistance(direct) - 1) < FS_R_TOL
+    assert abs(flow.u_max(strain) / flow.u_max(direct) - 1) < FS_UMAX_TOL
+    assert strain.info["sub_pc"] == {"u": "gamg", "p": "jacobi"}
+
+
+def test_without_stored_zeros(lumen, comm):
+    """The vector Laplacian's AMG matrix without the zero couplings DOLFINx's blocked
+    sparsity stores between components: a third of the entries (plus the Dirichlet
+    rows' diagonals), the same products, exactly."""
+    V = fem.functionspace(lumen.mesh, ("Lagrange", 2, (3,)))
+    w, z = ufl.TrialFunction(V), ufl.TestFunction(V)
+    bcs = flow.dirichlet_bcs(V, lumen, flow._openings(lumen))
+    A = fem.petsc.assemble_matrix(fem.form(ufl.inner(ufl.grad(w), ufl.grad(z)) * ufl.dx), bcs=bcs)
+    A.assemble()
+    B = flow.without_stored_zeros(A)
+    nz_a, nz_b = A.getInfo()["nz_used"], B.getInfo()["nz_used"]
+    assert nz_b < 0.34 * nz_a and B.getBlockSize() == 3 and B.getSizes() == A.getSizes()
+    x = A.createVecRight()
+    x.setArray(np.random.default_rng(comm.rank).standard_normal(x.getLocalSize()))
+    ya, yb = A.createVecLeft(), B.createVecLeft()
+    A.mult(x, ya)
+    B.mult(x, yb)
+    yb.axpy(-1.0, ya)
+    assert yb.norm() == 0.0  # the dropped entries are exact zeros: the same sums
+    for obj in (A, B, x, ya, yb):
+        obj.destroy()
 
 
 def test_velocity_sweeps_stronger_smoother(branched, branched_fs, branched_direct):

@@ -133,11 +133,11 @@ def test_reuse_preconditioner_rule():
 
 
 def test_sweep_reuses_preconditioner(straight):
-    """dP = 1, 2, 6 Pa (default ratio 3): 2 Pa reuses the preconditioner of 1 Pa, 6 Pa sets up its own;
+    """dP = 1, 2, 6 Pa (ratio 3): 2 Pa reuses the preconditioner of 1 Pa, 6 Pa sets up its own;
     a reused preconditioner that does not converge within 3x the iterations (a 1e4 dP jump with the
     ratio unlimited) is replaced; every N equals a fresh problem's to the solver tolerance."""
     vm, lumen, sol = straight
-    prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings())
+    prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings(pc_reuse_ratio=3.0))
 
     def fresh(dP):
         other = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings())
@@ -264,7 +264,7 @@ def test_mumps_matches_iterative(straight):
     it = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings()).solve(4.0)
     lu = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings(solver="mumps")).solve(4.0)
     assert abs(lu.N / it.N - 1) < PATHS
-    ASM_ITS = bound("transport.gmres_asm.iterations", 13, measured=11, kind="count")
+    ASM_ITS = bound("transport.gmres_asm.iterations", 20, measured=16, kind="count")  # RCM-ordered ILU(1)
     assert 1 < it.iterations <= ASM_ITS and lu.iterations == 1
 
 
