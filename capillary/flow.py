@@ -44,12 +44,17 @@ independent of dP.
 
 Solvers (``FlowSettings.solver``, ``.preconditioner``, ``.ksp_type``)
     ``fieldsplit`` + ``diagonal`` (default): MINRES with the additive
-    (block-diagonal) fieldsplit preconditioner diag(A_uu, (1/mu) M_p):
-    smoothed-aggregation GAMG (block size 3, rigid-body-mode near-nullspace,
-    threshold 0.02, two aggressive levels, one SSOR sweep as smoother, MUMPS
-    on the coarsest level) on the velocity block and 6 Chebyshev-Jacobi steps
-    on the viscosity-scaled pressure mass matrix, which is spectrally
-    equivalent to the Schur complement B A^-1 B^T.  Nest matrices.
+    (block-diagonal) fieldsplit preconditioner diag(L_uu, (1/mu) M_p):
+    smoothed-aggregation GAMG (block size 3, threshold 0.02, two aggressive
+    levels, one SSOR sweep as smoother, MUMPS on the coarsest level) built on
+    the vector Laplacian L_uu = mu grad(u):grad(v) without the zero couplings
+    between components that DOLFINx stores (:func:`without_stored_zeros`;
+    near-nullspace: the 3 translations), spectrally equivalent to the
+    strain-rate block A_uu (Korn), and 6 Chebyshev-Jacobi steps on the
+    viscosity-scaled pressure mass matrix, which is spectrally equivalent to
+    the Schur complement B A^-1 B^T.  Nest matrices, A_uu in BAIJ (3x3
+    blocks).  ``velocity_operator = "strain"``: GAMG on A_uu itself with the
+    six rigid-body modes (fewer iterations, each 2.2x dearer; docs/flow.md).
     ``fieldsplit`` + ``triangular``: (F)GMRES with the block upper-triangular (Schur ``upper``)
     preconditioner, the same blocks; the matrix is then assembled with
     +q div u (see :func:`stokes_forms`).  ``mumps``: direct LU of the
@@ -246,6 +251,65 @@ def without_stored_zeros(A: PETSc.Mat) -> PETSc.Mat:
     return B
 
 
+def vector_laplacian(V, mu: float, bcs: list[fem.DirichletBC]) -> PETSc.Mat:
+    r"""The vector Laplacian :math:`\int \mu \nabla u : \nabla v\,dx` on the blocked
+    space ``V`` (block size 3) with the Dirichlet rows and columns of ``bcs``
+    (identity rows, zero columns, as DOLFINx assembles them), storing only its
+    non-zeros: the three components are decoupled, so it is kron(L, I_3) of the
+    scalar Laplacian L on the same nodes, assembled once (1/9 of the entries)
+    and expanded row by row.  DOLFINx's own assembly on ``V`` would store every
+    3x3 block in full, two thirds of it zeros, and would need that much memory
+    transiently; :func:`without_stored_zeros` is the fallback should the scalar
+    space's dof numbering ever differ from the blocked one's."""
+    msh = V.mesh
+    bs = V.dofmap.index_map_bs
+    Vs = fem.functionspace(msh, ("Lagrange", V.ufl_element().embedded_superdegree))
+    w, z = ufl.TrialFunction(Vs), ufl.TestFunction(Vs)
+    a = forms.form(fem.Constant(msh, PETSc.ScalarType(mu)) * ufl.inner(ufl.grad(w), ufl.grad(z)) * ufl.dx)
+    same = (np.array_equal(V.dofmap.list, Vs.dofmap.list)
+            and V.dofmap.index_map.size_local == Vs.dofmap.index_map.size_local)
+    if not msh.comm.allreduce(same, op=MPI.LAND):
+        vt, vz = ufl.TrialFunction(V), ufl.TestFunction(V)
+        a_v = forms.form(fem.Constant(msh, PETSc.ScalarType(mu)) * ufl.inner(ufl.grad(vt), ufl.grad(vz)) * ufl.dx)
+        full = fpetsc.assemble_matrix(a_v, bcs=bcs)
+        full.assemble()
+        B = without_stored_zeros(full)
+        full.destroy()
+        return B
+    Ls = fpetsc.assemble_matrix(a)
+    Ls.assemble()
+    indptr, indices, data = Ls.getValuesCSR()  # owned rows, global columns
+    (n_loc, n_glob), _ = Ls.getSizes()
+    Ls.destroy()
+    counts = np.diff(indptr)
+    ptr = np.zeros(bs * n_loc + 1, dtype=indptr.dtype)
+    np.cumsum(np.repeat(counts, bs), out=ptr[1:])
+    # entry k of scalar row i goes to vector row bs*i + c at bs*indptr[i] + c*counts[i] + (k - indptr[i])
+    k = np.arange(len(indices), dtype=np.int64)
+    start = np.repeat(indptr[:-1].astype(np.int64), counts)
+    rowcount = np.repeat(counts.astype(np.int64), counts)
+    cols = np.empty(bs * len(indices), dtype=indptr.dtype)
+    vals = np.empty(bs * len(indices), dtype=data.dtype)
+    for c in range(bs):
+        pos = (bs - 1) * start + k + c * rowcount
+        cols[pos] = bs * indices + c
+        vals[pos] = data
+    del k, start, rowcount, indices, data
+    B = PETSc.Mat().createAIJ(((bs * n_loc, bs * n_glob), (bs * n_loc, bs * n_glob)), bsize=bs, comm=msh.comm,
+                              csr=(ptr, cols, vals))
+    B.assemble()
+    del ptr, cols, vals
+    # Dirichlet rows and columns: identity rows, zero columns (owned dofs, global indices)
+    imap = V.dofmap.index_map
+    owned = bs * imap.size_local
+    rows = [bc.dof_indices()[0] for bc in bcs]
+    local = np.unique(np.concatenate(rows)) if rows else np.zeros(0, np.int32)
+    local = local[local < owned]
+    glob = (bs * imap.local_to_global(local // bs) + local % bs).astype(PETSc.IntType)
+    B.zeroRowsColumns(glob, diag=1.0)
+    return B
+
+
 # ------------------------------------------------------------------ solve
 
 _COUNTER = [0]
@@ -314,12 +378,7 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         if laplacian:
             # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
             # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros
-            w, z = ufl.TrialFunction(V), ufl.TestFunction(V)
-            mu_c = fem.Constant(msh, PETSc.ScalarType(mu))
-            L00 = fpetsc.assemble_matrix(forms.form(mu_c * ufl.inner(ufl.grad(w), ufl.grad(z)) * ufl.dx), bcs=bcs)
-            L00.assemble()
-            P00 = without_stored_zeros(L00)
-            L00.destroy()
+            P00 = vector_laplacian(V, mu, bcs)
             P00.setOption(PETSc.Mat.Option.SPD, True)
             keep.append(P00)
         else:

@@ -70,9 +70,11 @@ residual a(c, v) assembled as a vector: no matrix is built for them.
 Solvers
 -------
 Default: GMRES (right preconditioned, restart 200, rtol 1e-10 on the true
-residual) with additive Schwarz (overlap 1) and ILU(1) subdomain solves
-(set up again only when dP has moved by more than ``pc_reuse_ratio`` from
-the point that set it up: :func:`reuse_preconditioner`),
+residual) with additive Schwarz (overlap 1) and ILU(1) subdomain solves on
+rows in reverse Cuthill-McKee order (``ilu_ordering``: a sixth of the
+factorisation flops of the dof order), set up afresh at every point
+(``pc_reuse_ratio`` > 1 reuses one while dP stays within that ratio of the
+point that set it up: :func:`reuse_preconditioner`),
 chosen by benchmarks/bench_transport.py ``solvers`` (Pe_eff 12-1000, 1 and 2
 ranks; hypre is not in this PETSc).  ``bjacobi``, ``gamg`` (linear
 Richardson/SOR smoothers, since plain GMRES needs a fixed preconditioner)
@@ -230,8 +232,9 @@ def reuse_preconditioner(dP: float, dP_pc: float | None, ratio: float) -> bool:
     s, so a preconditioner stays good for nearby s.  Measured at 3.9e5
     tetrahedra (docs/transport.md): ASM/ILU(1)'s set-up is 70 % of a fresh
     point; reused over a dP ratio of 2.1 the iterations rise 1.35x (49 -> 66),
-    over 4.4x 2.1x, over 9x 3.2x.  The default ratio 3 reuses each
-    preconditioner once on the default sweep (dP ratio 2.09 between points)."""
+    over 4.4x 2.1x, over 9x 3.2x.  A ratio of 3 reuses each preconditioner
+    once on the default sweep (dP ratio 2.09 between points); with the
+    RCM-ordered ILU the set-up is cheap enough that the default is 1 (never)."""
     if dP_pc is None or ratio <= 1.0:
         return False
     return max(dP / dP_pc, dP_pc / dP) <= ratio * (1.0 + 1e-12)

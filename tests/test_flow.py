@@ -238,6 +238,9 @@ def test_fieldsplit_matches_mumps(lumen, sol, direct):
     assert strain.info["sub_pc"] == {"u": "gamg", "p": "jacobi"}
 
 
+ROUNDOFF_PRODUCT = bound("flow.vector_laplacian.product", 1e-12, measured=1.95e-16)
+
+
 def test_without_stored_zeros(lumen, comm):
     """The vector Laplacian's AMG matrix without the zero couplings DOLFINx's blocked
     sparsity stores between components: a third of the entries (plus the Dirichlet
@@ -257,7 +260,17 @@ def test_without_stored_zeros(lumen, comm):
     B.mult(x, yb)
     yb.axpy(-1.0, ya)
     assert yb.norm() == 0.0  # the dropped entries are exact zeros: the same sums
-    for obj in (A, B, x, ya, yb):
+    # kron(L, I_3) of the scalar Laplacian, with the Dirichlet rows and columns: the same matrix
+    # (its own element sums: equal to round-off), a third of the blocked pattern's entries (the
+    # Dirichlet columns' zeros stay stored, unlike in without_stored_zeros)
+    C = flow.vector_laplacian(V, 1.0, bcs)
+    assert 3 * C.getInfo()["nz_used"] == nz_a and C.getBlockSize() == 3 and C.getSizes() == A.getSizes()
+    yc = A.createVecLeft()
+    C.mult(x, yc)
+    A.mult(x, ya)
+    yc.axpy(-1.0, ya)
+    assert yc.norm() < ROUNDOFF_PRODUCT * ya.norm()
+    for obj in (A, B, C, x, ya, yb, yc):
         obj.destroy()
 
 
