@@ -48,7 +48,7 @@ Solvers (``FlowSettings.solver``, ``.preconditioner``, ``.ksp_type``)
     smoothed-aggregation GAMG (block size 3, threshold 0.02, two aggressive
     levels, one SSOR sweep as smoother, MUMPS on the coarsest level) built on
     the vector Laplacian L_uu = mu grad(u):grad(v) without the zero couplings
-    between components that DOLFINx stores (:func:`without_stored_zeros`;
+    between components that DOLFINx would store (:func:`vector_laplacian`;
     near-nullspace: the 3 translations), spectrally equivalent to the
     strain-rate block A_uu (Korn), and 6 Chebyshev-Jacobi steps on the
     viscosity-scaled pressure mass matrix, which is spectrally equivalent to

@@ -172,6 +172,9 @@ def test_sweep_reuses_one_stokes_solve(straight):
     nmax = tr.diffusion_limited_problem(vm, P, S).solve().N_max
     pressures = [0.5, 2.0, 8.0]
     pts = tr.sweep([full, flow], pressures, _R0("straight"), progress=False)
+    # PETSc read every solver option, the RCM ordering of the ILU factors among them
+    assert "sub_pc_factor_mat_ordering_type" in tr.ksp_options(S)
+    assert full.unused_options == [] and flow.unused_options == []
     Ns = [p.full.N for p in pts]
     assert all(np.diff(Ns) > 0)
     for p in pts:
