@@ -232,25 +232,6 @@ def rigid_body_modes(V, rotations: bool = True) -> tuple[PETSc.NullSpace, list]:
     return PETSc.NullSpace().create(vectors=vecs, comm=V.mesh.comm), (basis, vecs)
 
 
-def without_stored_zeros(A: PETSc.Mat) -> PETSc.Mat:
-    """A copy of the assembled AIJ matrix ``A`` without the zeros it stores.
-
-    DOLFINx builds a vector space's sparsity from its blocked dofmap, so the
-    vector Laplacian mu grad(u):grad(v), whose components are decoupled,
-    stores every 3x3 block in full: two thirds of its entries are zeros,
-    which a smoother and the AMG set-up would still traverse.  Dropping them
-    changes no product of the matrix (local CSR rows, global columns)."""
-    indptr, indices, data = A.getValuesCSR()
-    keep = data != 0.0
-    rows = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))[keep]
-    ptr = np.zeros(len(indptr), dtype=indptr.dtype)
-    np.cumsum(np.bincount(rows, minlength=len(indptr) - 1), out=ptr[1:])
-    B = PETSc.Mat().createAIJ(A.getSizes(), bsize=A.getBlockSize(), comm=A.comm,
-                              csr=(ptr, indices[keep].astype(indptr.dtype), data[keep]))
-    B.assemble()
-    return B
-
-
 def vector_laplacian(V, mu: float, bcs: list[fem.DirichletBC]) -> PETSc.Mat:
     r"""The vector Laplacian :math:`\int \mu \nabla u : \nabla v\,dx` on the blocked
     space ``V`` (block size 3) with the Dirichlet rows and columns of ``bcs``
@@ -258,9 +239,10 @@ def vector_laplacian(V, mu: float, bcs: list[fem.DirichletBC]) -> PETSc.Mat:
     non-zeros: the three components are decoupled, so it is kron(L, I_3) of the
     scalar Laplacian L on the same nodes, assembled once (1/9 of the entries)
     and expanded row by row.  DOLFINx's own assembly on ``V`` would store every
-    3x3 block in full, two thirds of it zeros, and would need that much memory
-    transiently; :func:`without_stored_zeros` is the fallback should the scalar
-    space's dof numbering ever differ from the blocked one's."""
+    3x3 block in full (its sparsity comes from the blocked dofmap), two thirds
+    of it zeros, which the smoother and the AMG set-up would still traverse.
+    The expansion needs the scalar space to number the nodes as the blocked
+    one does (DOLFINx builds both from the same element layout; checked)."""
     msh = V.mesh
     bs = V.dofmap.index_map_bs
     Vs = fem.functionspace(msh, ("Lagrange", V.ufl_element().embedded_superdegree))
@@ -269,13 +251,8 @@ def vector_laplacian(V, mu: float, bcs: list[fem.DirichletBC]) -> PETSc.Mat:
     same = (np.array_equal(V.dofmap.list, Vs.dofmap.list)
             and V.dofmap.index_map.size_local == Vs.dofmap.index_map.size_local)
     if not msh.comm.allreduce(same, op=MPI.LAND):
-        vt, vz = ufl.TrialFunction(V), ufl.TestFunction(V)
-        a_v = forms.form(fem.Constant(msh, PETSc.ScalarType(mu)) * ufl.inner(ufl.grad(vt), ufl.grad(vz)) * ufl.dx)
-        full = fpetsc.assemble_matrix(a_v, bcs=bcs)
-        full.assemble()
-        B = without_stored_zeros(full)
-        full.destroy()
-        return B
+        raise RuntimeError("the scalar P2 space numbers its nodes unlike the velocity space: "
+                           "use flow.velocity_operator = 'strain'")
     Ls = fpetsc.assemble_matrix(a)
     Ls.assemble()
     indptr, indices, data = Ls.getValuesCSR()  # owned rows, global columns

@@ -241,36 +241,26 @@ def test_fieldsplit_matches_mumps(lumen, sol, direct):
 ROUNDOFF_PRODUCT = bound("flow.vector_laplacian.product", 1e-12, measured=1.95e-16)
 
 
-def test_without_stored_zeros(lumen, comm):
-    """The vector Laplacian's AMG matrix without the zero couplings DOLFINx's blocked
-    sparsity stores between components: a third of the entries (plus the Dirichlet
-    rows' diagonals), the same products, exactly."""
+def test_vector_laplacian(lumen, comm):
+    """The Laplacian AMG matrix kron(L, I_3), with the Dirichlet rows and columns, against
+    DOLFINx's assembly on the blocked space: a third of its stored entries (DOLFINx stores the
+    zero couplings between components), the same products to round-off."""
     V = fem.functionspace(lumen.mesh, ("Lagrange", 2, (3,)))
     w, z = ufl.TrialFunction(V), ufl.TestFunction(V)
     bcs = flow.dirichlet_bcs(V, lumen, flow._openings(lumen))
     A = fem.petsc.assemble_matrix(fem.form(ufl.inner(ufl.grad(w), ufl.grad(z)) * ufl.dx), bcs=bcs)
     A.assemble()
-    B = flow.without_stored_zeros(A)
-    nz_a, nz_b = A.getInfo()["nz_used"], B.getInfo()["nz_used"]
-    assert nz_b < 0.34 * nz_a and B.getBlockSize() == 3 and B.getSizes() == A.getSizes()
+    C = flow.vector_laplacian(V, 1.0, bcs)
+    assert 3 * C.getInfo()["nz_used"] == A.getInfo()["nz_used"]
+    assert C.getBlockSize() == 3 and C.getSizes() == A.getSizes()
     x = A.createVecRight()
     x.setArray(np.random.default_rng(comm.rank).standard_normal(x.getLocalSize()))
-    ya, yb = A.createVecLeft(), B.createVecLeft()
+    ya, yc = A.createVecLeft(), A.createVecLeft()
     A.mult(x, ya)
-    B.mult(x, yb)
-    yb.axpy(-1.0, ya)
-    assert yb.norm() == 0.0  # the dropped entries are exact zeros: the same sums
-    # kron(L, I_3) of the scalar Laplacian, with the Dirichlet rows and columns: the same matrix
-    # (its own element sums: equal to round-off), a third of the blocked pattern's entries (the
-    # Dirichlet columns' zeros stay stored, unlike in without_stored_zeros)
-    C = flow.vector_laplacian(V, 1.0, bcs)
-    assert 3 * C.getInfo()["nz_used"] == nz_a and C.getBlockSize() == 3 and C.getSizes() == A.getSizes()
-    yc = A.createVecLeft()
     C.mult(x, yc)
-    A.mult(x, ya)
     yc.axpy(-1.0, ya)
     assert yc.norm() < ROUNDOFF_PRODUCT * ya.norm()
-    for obj in (A, B, C, x, ya, yb, yc):
+    for obj in (A, C, x, ya, yc):
         obj.destroy()
 
 
