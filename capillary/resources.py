@@ -176,24 +176,26 @@ def size_factor(model: MemoryModel, dofs: float, ranks: int, node_ranks: int, av
     return max(1.0, (dofs / fit) ** (1.0 / 3.0))
 
 
-# Fitted 2026-12-16 (last) on this 2-core / 24 GB machine (DOLFINx 0.11, PETSc 3.25, MPICH), with the
+# Fitted 2026-12-16 on this 2-core / 24 GB machine (DOLFINx 0.11, PETSc 3.25, MPICH), with the
 # RCM-ordered ILU, a fresh O2 preconditioner per point and the Laplacian AMG of the Stokes velocity, from
 # benchmarks/bench_pipeline.py (the branched villus, mesh.wall_size 1.48 ... 0.37 um, 2.1e4 ... 1.04e6
 # tetrahedra, 1 and 2 ranks): each rank's peak_rss_mb of the manifest (VmHWM, reset when the stage or point
 # starts) minus its start_rss_mb; each coefficient 4-6 % above the largest that the 3.9e5 and 1.04e6
-# levels need (smaller meshes: more, the base term); docs/pipeline.md, "Memory and disk".
+# levels need (smaller meshes: more, the base term).  The O2 models were refitted the same day (last)
+# when each problem stopped keeping A_1 and S (the first dP point needs 17-18 % less; the 3.9e5 level
+# at 1 and 2 ranks and the 1.04e6 level at 2 ranks re-run); docs/pipeline.md, "Memory and disk".
 #: (problem, solver) -> model; problems: "stokes" (the flow stage: Stokes dofs), "o2" (the first dP
 #: point of a process, which builds the full and flow-limited problems: their dofs added), "o2_reuse"
 #: (a later dP point, which reuses them), "o2_max" (the point max: its dofs)
 MEMORY: dict[tuple[str, str], MemoryModel] = {
     ("stokes", "fieldsplit"): MemoryModel("Stokes P2-P1 (MINRES + GAMG)", 1900.0, 4150.0, 1.1),
     ("stokes", "mumps"): MemoryModel("Stokes P2-P1 (MUMPS)", 23000.0, 27500.0, 4.0 / 3.0),
-    ("o2", "iterative"): MemoryModel("O2 full + flow-limited (GMRES + ASM/ILU)", 4100.0, 4300.0, 1.05),
+    ("o2", "iterative"): MemoryModel("O2 full + flow-limited (GMRES + ASM/ILU)", 3400.0, 3550.0, 1.05),
     ("o2", "mumps"): MemoryModel("O2 full + flow-limited (MUMPS)", 15100.0, 18000.0, 4.0 / 3.0),
     ("o2_reuse", "iterative"): MemoryModel("O2 full + flow-limited, reused (GMRES + ASM/ILU)", 520.0, 540.0,
                                            base=0.0),
     ("o2_reuse", "mumps"): MemoryModel("O2 full + flow-limited, reused (MUMPS)", 650.0, 650.0, base=0.0),
-    ("o2_max", "iterative"): MemoryModel("O2 N_max (GMRES + ASM/ILU)", 2950.0, 3100.0, 1.1),
+    ("o2_max", "iterative"): MemoryModel("O2 N_max (GMRES + ASM/ILU)", 3050.0, 3200.0, 1.1),
     ("o2_max", "mumps"): MemoryModel("O2 N_max (MUMPS)", 13500.0, 16100.0, 4.0 / 3.0),
 }
 

@@ -58,14 +58,17 @@ The three problems (Results, Table 3)
 
 dP sweeps
 ---------
-Stokes is linear: u(dP) = (dP/dP_ref) u_ref.  The diffusion matrix K and
-the Galerkin advection matrix A_1 (at u_ref) are assembled once; for each
-dP the operator is K + s A_1 + S(s), s = dP/dP_ref, where only the SUPG
-matrix S is re-assembled (tau depends on |u| nonlinearly).  The Dirichlet
-rows are imposed by MatZeroRows on a copy, so the unconstrained K, A_1, S
-also give the residual for the consistent fluxes (capillary.fluxes).  The
-fluxes of a given c (post-processing from checkpoints) come from the same
-residual a(c, v) assembled as a vector: no matrix is built for them.
+Stokes is linear: u(dP) = (dP/dP_ref) u_ref.  The diffusion matrix K is
+assembled once; for each dP the operator K + s A_1 + S(s), s = dP/dP_ref,
+is K copied into the work matrix A plus the advective part s A_1 + S(s)
+(Galerkin advection at u_ref and SUPG, one compiled form over the lumen)
+assembled into it; the Dirichlet rows are then imposed by MatZeroRows.
+Two matrices of the operator's size, not four: A_1 and S are not kept
+(a fifth less memory per dP point than with them, the same time; measured
+at 3.9e5 tetrahedra, docs/transport.md).  The consistent fluxes
+(capillary.fluxes) come from the unconstrained residual a(c, v) assembled
+as a vector, at a solution or at a given c (post-processing from
+checkpoints): no matrix is built for them.
 
 Solvers
 -------
@@ -291,7 +294,7 @@ class TransportProblem:
         a_K = D * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx
         self._a_K = forms.form(a_K)
         a = a_K  # the whole bilinear form at the current scale s, for the residual vector
-        self._a_S = None
+        a_adv = None  # its advective part s A_1 + S(s)
         self.advective = u_ref is not None
         if self.advective:
             u = u_ref
@@ -300,8 +303,7 @@ class TransportProblem:
             a_A = -B * c * ufl.dot(u, ufl.grad(v)) * dx_adv
             if self.io_ids:
                 a_A += B * c * ufl.dot(u, n) * v * ds(self.io_ids)
-            self._a_A = forms.form(a_A)
-            a = a + self.scale * a_A
+            a_adv = self.scale * a_A
             if settings.supg:
                 # SUPG on the consistent residual r(c) = B div(s u c) - D lap c
                 s = self.scale
@@ -310,8 +312,8 @@ class TransportProblem:
                 tau = 1.0 / ufl.sqrt((2.0 * bnorm / h) ** 2 + 9.0 * (4.0 * D / h**2) ** 2)
                 r = s * B * ufl.div(u * c) - D * ufl.div(ufl.grad(c))
                 a_S = tau * ufl.dot(b, ufl.grad(v)) * r * dx_adv(metadata={"quadrature_degree": self._qdeg})
-                self._a_S = forms.form(a_S)
-                a = a + a_S
+                a_adv = a_adv + a_S
+            a = a + a_adv
             # advective outflow N = int_out B c u.n ds (Methods), at u = s u_ref
             self.c = fem.Function(V, name="c")
             self._N_form = forms.form(self.scale * B * self.c * ufl.dot(u, n) * ds(self.outlet_ids))
@@ -322,6 +324,9 @@ class TransportProblem:
             self._Q_ref = 0.0
             self._umax_ref = 0.0
         self.c.name = f"c_{variant}"
+        # the whole operator (its sparsity: the union of the integrals') and its advective part
+        self._a = forms.form(a)
+        self._a_adv = forms.form(a_adv) if a_adv is not None else None
         # the unconstrained residual of the current c, a(c, v) at s (no source term): the vector
         # whose Dirichlet-row entries are the consistent fluxes (capillary.fluxes); assembled as a
         # vector, it needs none of the matrices (post-processing evaluates fluxes only)
@@ -343,7 +348,7 @@ class TransportProblem:
         self._bc_rows = V.dofmap.index_map.local_to_global(owned).astype(PETSc.IntType)
         self._prefix = f"o2_{variant}_{id(self)}_"
         # the matrices and the Krylov solver, built by build_operators (or the first solve)
-        self.K = self.A1 = self.S = self.A = self.b = self.r = self.ksp = None
+        self.K = self.A = self.b = self.ksp = None
         self._nl = None
         self._snes_problem = None
         self._law_used = None
@@ -355,21 +360,15 @@ class TransportProblem:
         self._pc_reused = False
 
     def build_operators(self) -> None:
-        """K and A_1 (assembled once), the pattern of S, the work matrix A
-        and the Krylov solver (collective).  The first :meth:`solve` calls
-        it if no one has; :meth:`free_operators` undoes it."""
+        """K (assembled once, in the sparsity of the whole operator), the work
+        matrix A and the Krylov solver (collective).  The first :meth:`solve`
+        calls it if no one has; :meth:`free_operators` undoes it."""
         if self.K is not None:
             return
         comm = self.comm
-        self.K = fem_petsc.create_matrix(self._a_K)
+        self.K = fem_petsc.create_matrix(self._a)
         fem_petsc.assemble_matrix(self.K, self._a_K)
         self.K.assemble()
-        if self.advective:
-            self.A1 = fem_petsc.create_matrix(self._a_K)
-            self.A1.zeroEntries()
-            fem_petsc.assemble_matrix(self.A1, self._a_A)
-            self.A1.assemble()
-            self.S = fem_petsc.create_matrix(self._a_K) if self._a_S is not None else None
         # Dirichlet rows get a diagonal of the size of K's (not 1): keeps the
         # operator well scaled for the Krylov solver and its convergence test
         diag = self.K.getDiagonal()
@@ -381,7 +380,6 @@ class TransportProblem:
         # MatZeroRows must keep the pattern: A is refilled from K each solve
         self.A.setOption(PETSc.Mat.Option.KEEP_NONZERO_PATTERN, True)
         self.b = self.A.createVecRight()
-        self.r = self.A.createVecRight()
         self.ksp = PETSc.KSP().create(comm)
         self.ksp.setOptionsPrefix(self._prefix)
         _set_options(self._prefix, ksp_options(self.settings))
@@ -432,17 +430,14 @@ class TransportProblem:
         return {t: tags.facet_name(t) for t in self.groups}
 
     def _operator(self, s: float) -> None:
-        """A = K + s A_1 + S(s) (unconstrained), then Dirichlet rows; b = g on them."""
+        """A = K + s A_1 + S(s) (unconstrained; the caller imposes the Dirichlet rows):
+        K copied, then the advective part assembled into A (DOLFINx adds to the values)."""
         self.build_operators()
         self.scale.value = s
         self.K.copy(self.A, PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-        if self.advective:
-            self.A.axpy(s, self.A1, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-            if self.S is not None:
-                self.S.zeroEntries()
-                fem_petsc.assemble_matrix(self.S, self._a_S)
-                self.S.assemble()
-                self.A.axpy(1.0, self.S, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        if self._a_adv is not None:
+            fem_petsc.assemble_matrix(self.A, self._a_adv)
+            self.A.assemble()
 
     def _check_true_residual(self, x: PETSc.Vec, what: str, its: int) -> None:
         """Guard against a Krylov 'convergence' that is not one (e.g. a
@@ -457,19 +452,6 @@ class TransportProblem:
         if rn > 1e3 * self.settings.ksp_rtol * bn:
             from capillary.solvers import SolverError
             raise SolverError(what, f"TRUE_RESIDUAL_TOO_LARGE (|b - Ax|/|b| = {rn / bn:.1e})", its, rn)
-
-    def _residual(self, x: PETSc.Vec, s: float) -> PETSc.Vec:
-        """r = (K + s A_1 + S(s)) x, the unconstrained residual (no source term)."""
-        self.K.mult(x, self.r)
-        if self.advective:
-            tmp = self.r.duplicate()
-            self.A1.mult(x, tmp)
-            self.r.axpy(s, tmp)
-            if self.S is not None:
-                self.S.mult(x, tmp)
-                self.r.axpy(1.0, tmp)
-            tmp.destroy()
-        return self.r
 
     def _finish(self, dP, its, t0, residual, N, enhancement=None, newton=0) -> TransportResult:
         inflow_t = flx.residual_fluxes(residual, self.groups, self.comm)
@@ -553,10 +535,12 @@ class TransportProblem:
         its = check_converged(self.ksp, what) + its_reused
         self._check_true_residual(x, what, its)
         self.c.x.scatter_forward()
-        residual = self._residual(x, s)
+        residual = self._residual_vector()
         N = flx.boundary_integral(self._N_form, self.comm) if self.advective else 0.0
         self._law_used = None
-        return self._finish(dP, its, t0, residual, N)
+        out = self._finish(dP, its, t0, residual, N)
+        residual.destroy()
+        return out
 
     def _setup_preconditioner(self) -> float:
         """Set the preconditioner up for the current operator (ASM: the
@@ -605,7 +589,7 @@ class TransportProblem:
 
     def _residual_vector(self) -> PETSc.Vec:
         """a(c, v) at the current c and scale, assembled as a vector (the
-        same residual as :meth:`_residual`'s matrix products, to round-off)."""
+        residual :meth:`solve` uses)."""
         residual = fem_petsc.assemble_vector(self._a_c)
         residual.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         return residual
@@ -615,10 +599,10 @@ class TransportProblem:
         (the ASM/ILU factors or AMG hierarchy), e.g. before post-processing,
         which evaluates fluxes by vector assembly only.  A later
         :meth:`solve` builds them again (collective)."""
-        for obj in (self.ksp, self.K, self.A1, self.S, self.A, self.b, self.r):
+        for obj in (self.ksp, self.K, self.A, self.b):
             if obj is not None:
                 obj.destroy()
-        self.K = self.A1 = self.S = self.A = self.b = self.r = self.ksp = None
+        self.K = self.A = self.b = self.ksp = None
         self._pc_dP = None
         self._snes_problem = None  # its __del__ destroys its PETSc objects (the caller collects garbage)
         from capillary.solvers import clear_options
