@@ -183,14 +183,16 @@ def size_factor(model: MemoryModel, dofs: float, ranks: int, node_ranks: int, av
 # starts) minus its start_rss_mb; each coefficient 4-6 % above the largest that the 3.9e5 and 1.04e6
 # levels need (smaller meshes: more, the base term).  The O2 models were refitted the same day (last)
 # when each problem stopped keeping A_1 and S (the first dP point needs 17-18 % less; the 3.9e5 level
-# at 1 and 2 ranks and the 1.04e6 level at 2 ranks re-run); docs/pipeline.md, "Memory and disk".
+# at 1 and 2 ranks and the 1.04e6 level at 2 ranks re-run), and the Stokes model to the 2.94e6-tetrahedron
+# run (4.7e6 dofs, 2 ranks: 10288 MB a rank, 9 % below the model then, power 1.1 -> 1.05);
+# docs/pipeline.md, "Memory and disk".
 #: (problem, solver) -> model; problems: "stokes" (the flow stage: Stokes dofs), "o2" (the first dP
 #: point of a process, which builds the full and flow-limited problems: their dofs added), "o2_reuse"
 #: (a later dP point, which reuses them), "o2_max" (the point max: its dofs)
 MEMORY: dict[tuple[str, str], MemoryModel] = {
-    ("stokes", "fieldsplit"): MemoryModel("Stokes P2-P1 (MINRES + GAMG)", 1900.0, 4150.0, 1.1),
+    ("stokes", "fieldsplit"): MemoryModel("Stokes P2-P1 (MINRES + GAMG)", 1870.0, 4270.0, 1.05),
     ("stokes", "mumps"): MemoryModel("Stokes P2-P1 (MUMPS)", 23000.0, 27500.0, 4.0 / 3.0),
-    ("o2", "iterative"): MemoryModel("O2 full + flow-limited (GMRES + ASM/ILU)", 3400.0, 3550.0, 1.05),
+    ("o2", "iterative"): MemoryModel("O2 full + flow-limited (GMRES + ASM/ILU)", 3400.0, 3500.0, 1.1),
     ("o2", "mumps"): MemoryModel("O2 full + flow-limited (MUMPS)", 15100.0, 18000.0, 4.0 / 3.0),
     ("o2_reuse", "iterative"): MemoryModel("O2 full + flow-limited, reused (GMRES + ASM/ILU)", 520.0, 540.0,
                                            base=0.0),
