@@ -184,7 +184,7 @@ def size_factor(model: MemoryModel, dofs: float, ranks: int, node_ranks: int, av
 # levels need (smaller meshes: more, the base term).  The O2 models were refitted the same day (last)
 # when each problem stopped keeping A_1 and S (the first dP point needs 17-18 % less; the 3.9e5 level
 # at 1 and 2 ranks and the 1.04e6 level at 2 ranks re-run), and the Stokes model to the 2.94e6-tetrahedron
-# run (4.7e6 dofs, 2 ranks: 10288 MB a rank, 9 % below the model then, power 1.1 -> 1.05);
+# run (4.7e6 dofs, 2 ranks: 10288 MB a rank, the model then 12 % above it; power 1.1 -> 1.05);
 # docs/pipeline.md, "Memory and disk".
 #: (problem, solver) -> model; problems: "stokes" (the flow stage: Stokes dofs), "o2" (the first dP
 #: point of a process, which builds the full and flow-limited problems: their dofs added), "o2_reuse"

@@ -64,8 +64,8 @@ is K copied into the work matrix A plus the advective part s A_1 + S(s)
 (Galerkin advection at u_ref and SUPG, one compiled form over the lumen)
 assembled into it; the Dirichlet rows are then imposed by MatZeroRows.
 Two matrices of the operator's size, not four: A_1 and S are not kept
-(a fifth less memory per dP point than with them, the same time; measured
-at 3.9e5 tetrahedra, docs/transport.md).  The consistent fluxes
+(17-18 % less memory at the first dP point than with them, the same time;
+measured at 3.9e5 and 1e6 tetrahedra, docs/transport.md).  The consistent fluxes
 (capillary.fluxes) come from the unconstrained residual a(c, v) assembled
 as a vector, at a solution or at a given c (post-processing from
 checkpoints): no matrix is built for them.
