@@ -324,8 +324,7 @@ class TransportProblem:
             self._Q_ref = 0.0
             self._umax_ref = 0.0
         self.c.name = f"c_{variant}"
-        # the whole operator (its sparsity: the union of the integrals') and its advective part
-        self._a = forms.form(a)
+        # the operator's advective part; its sparsity is within K's (lumen cells and their facets)
         self._a_adv = forms.form(a_adv) if a_adv is not None else None
         # the unconstrained residual of the current c, a(c, v) at s (no source term): the vector
         # whose Dirichlet-row entries are the consistent fluxes (capillary.fluxes); assembled as a
@@ -360,13 +359,13 @@ class TransportProblem:
         self._pc_reused = False
 
     def build_operators(self) -> None:
-        """K (assembled once, in the sparsity of the whole operator), the work
-        matrix A and the Krylov solver (collective).  The first :meth:`solve`
+        """K (assembled once; its sparsity holds the advective part's too), the
+        work matrix A and the Krylov solver (collective).  The first :meth:`solve`
         calls it if no one has; :meth:`free_operators` undoes it."""
         if self.K is not None:
             return
         comm = self.comm
-        self.K = fem_petsc.create_matrix(self._a)
+        self.K = fem_petsc.create_matrix(self._a_K)
         fem_petsc.assemble_matrix(self.K, self._a_K)
         self.K.assemble()
         # Dirichlet rows get a diagonal of the size of K's (not 1): keeps the
