@@ -12,6 +12,7 @@ Model building runs on rank 0, as in the CLI; the tests are rank-agnostic.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -98,6 +99,94 @@ def test_border_rule_open_capillary_only_through_a_plane():
         im.check_border(vil, cap, g, planes[:1])
 
 
+#: the 24 rotations that map the axes of a stack onto its axes: R[a, perm[a]] = signs[a], (x, y, z) order
+ROTATIONS = [(perm, signs) for perm in itertools.permutations(range(3)) for signs in itertools.product((1, -1), repeat=3)
+             if np.linalg.det(np.eye(3)[list(perm)] * np.asarray(signs)[:, None]) > 0]
+
+
+def _rotation(perm, signs) -> np.ndarray:
+    R = np.zeros((3, 3))
+    R[range(3), perm] = signs
+    return R
+
+
+def _rotate_stack(lab, grid, perm, signs):
+    """The stack moved rigidly by p' = R p (:func:`_rotation`): the voxel
+    whose centre is p on ``grid`` has its centre at R p on the returned
+    grid.  Returns (labels (z, y, x), Grid)."""
+    a = lab.transpose(2, 1, 0).transpose(perm)                 # (x, y, z) order, then the axes permuted
+    for ax, s in enumerate(signs):
+        if s < 0:
+            a = np.flip(a, ax)
+    n, d, o = np.array(lab.shape[::-1]), np.array(grid.spacing), np.array(grid.origin)
+    o2 = [o[b] if s > 0 else -o[b] - d[b] * (n[b] - 1) for b, s in zip(perm, signs)]
+    return (np.ascontiguousarray(a.transpose(2, 1, 0)),
+            im.Grid(tuple(int(x) for x in a.shape[::-1]), tuple(float(x) for x in d[list(perm)]),
+                    tuple(float(x) for x in o2)))
+
+
+def _plane_equation(p, R=np.eye(3)):
+    """(unit normal, offset n . x) of [PX, PY, PZ, NX, NY, NZ], moved back by R^T."""
+    n = R.T @ np.asarray(p[3:], float)
+    return tuple(np.round(n, 12)) + (round(float(np.asarray(p[3:]) @ np.asarray(p[:3])), 9),)
+
+
+def test_rotated_stack_helper_moves_every_voxel_rigidly():
+    """Every lumen voxel's centre moves to R times it (the same set of points,
+    to round-off: measured 0): the helper the rotated-copy tests below rely on."""
+    lab, g = _cylinders(spacing=(0.5, 0.75, 1.0), z=(0.0, 6.0))
+    lab[:3] = np.where(lab[:3] == 2, 1, lab[:3])               # not symmetric in z
+    lab[:, :, -5:] = np.where(lab[:, :, -5:] == 1, 0, lab[:, :, -5:])   # nor in x
+
+    def points(lab, g):
+        return g.to_physical(np.argwhere(lab == 2))
+
+    x = points(lab, g)
+    for perm, signs in ROTATIONS:
+        R = _rotation(perm, signs)
+        y, xr = points(*_rotate_stack(lab, g, perm, signs)), x @ R.T
+        assert len(y) == len(x)
+        y, xr = (a[np.lexsort(np.round(a, 6).T)] for a in (y, xr))
+        assert np.abs(y - xr).max() <= ROUNDOFF * np.abs(xr).max(), (perm, signs)
+
+
+def test_section_faces_are_found_on_any_face_of_a_rotated_stack():
+    """Default cut planes on the 24 axis-aligned rotations of a stack: the
+    faces the capillary touches (both, or one when it ends inside the stack),
+    the same planes moved with the stack; the border check's verdict and counts
+    the same.  A capillary touching faces of two axes, or none, is refused in
+    every orientation (which faces are the section's is then not in the image)."""
+    lab, g = _cylinders(spacing=(0.5, 0.5, 1.0), z=(0.0, 12.0))
+    one = lab.copy()
+    one[8:] = np.where(one[8:] == 2, 1, one[8:])               # the lumen ends inside: only the z_min face
+    side = lab.copy()
+    side[5, lab.shape[1] // 2, :] = 2                          # a lumen channel out through x_min and x_max
+    none = one.copy()
+    none[0] = np.where(none[0] == 2, 1, none[0])
+    for case, labels, faces in (("both", lab, ["z_min", "z_max"]), ("one", one, ["z_min"])):
+        base = im.section_planes(g, labels == 2)
+        assert [im._face_name(p) for p in base] == faces
+        assert base[0] == [g.origin[0], g.origin[1], 0.0, 0.0, 0.0, 1.0]
+        ref = sorted(_plane_equation(p) for p in base)
+        w0, t0 = im.check_border(labels > 0, labels == 2, g, base)
+        for perm, signs in ROTATIONS:
+            R = _rotation(perm, signs)
+            lab2, g2 = _rotate_stack(labels, g, perm, signs)
+            planes = im.section_planes(g2, lab2 == 2)
+            assert sorted(_plane_equation(p, R) for p in planes) == ref, (case, perm, signs, planes)
+            w, t = im.check_border(lab2 > 0, lab2 == 2, g2, planes)
+            assert len(w) == len(w0) and sorted(t.values()) == sorted(t0.values()), (case, perm, signs)
+    for labels, match in ((side, r"cut open by the image border at faces of more than one axis \(z_min: \d+ voxels, "
+                                 r"z_max: \d+ voxels, x_min: 1 voxels, x_max: 1 voxels\)"),
+                          (none, "touches none of the six faces")):
+        with pytest.raises(GeometryError, match=match):
+            im.section_planes(g, labels == 2)
+        for perm, signs in ROTATIONS:
+            lab2, g2 = _rotate_stack(labels, g, perm, signs)
+            with pytest.raises(GeometryError, match=match.split(" \\(")[0]):
+                im.section_planes(g2, lab2 == 2)
+
+
 @pytest.mark.parametrize("r", [6.0, 3.0])
 def test_surface_of_a_ball_against_its_exact_volume_and_area(r):
     """A voxelised ball (0.5 um voxels) through the surface steps (Gaussian
@@ -173,10 +262,14 @@ def straight_stack(tmp_path_factory):
     return path
 
 
-def _meshed_what_was_written(out, n_cells):
+def _meshed_what_was_written(out, n_cells, far=False):
     """The STL files are the surfaces image.json describes (their volumes, to
-    the float32 rounding of an STL: measured 3.9e-9), and surfaces.json counts
-    the tetrahedra of the mesh that was loaded."""
+    the float32 rounding of an STL: measured 3.9e-9 near the origin), and
+    surfaces.json counts the tetrahedra of the mesh that was loaded.  ``far``:
+    a stack hundreds of um from the origin, where float32 vertices move by up
+    to delta = sqrt(3) ulp(max |x|) / 2; the volume then moves by at most
+    A delta / V (first order), the bound used (measured 1.4e-7 and 8.0e-7
+    against 1.3e-5 and 2.8e-5 at 545 um)."""
     import json
 
     import trimesh
@@ -185,32 +278,58 @@ def _meshed_what_was_written(out, n_cells):
     for what in ("villus", "capillary"):
         m = trimesh.load(str(out / f"{what}.stl"), force="mesh")
         assert m.is_watertight
-        assert abs(m.volume / rec["surfaces"][what]["volume_um3"] - 1) < STL_ROUNDING, what
+        s = rec["surfaces"][what]
+        tol = STL_ROUNDING
+        if far:
+            delta = math.sqrt(3) * float(np.spacing(np.float32(np.abs(m.vertices).max()))) / 2
+            tol = s["area_um2"] * delta / s["volume_um3"]
+        err = abs(m.volume / s["volume_um3"] - 1)
+        print(f"  {what}.stl: volume {err:.2e} from the record (bound {tol:.2e})")
+        assert err < tol, what
     srec = json.loads((out / "surfaces.json").read_text())
     assert srec["mesh"]["tetrahedra"] == n_cells > 0
 
 
-def test_image_to_mesh_against_the_exact_straight_villus(straight_stack, shared_tmp, comm):
+@pytest.mark.parametrize("rotated", [False, True], ids=["as-cut", "rotated"])
+def test_image_to_mesh_against_the_exact_straight_villus(straight_stack, rotated, shared_tmp, comm):
     """``capillary image`` on the stack: the mesh's volumes between the
     section faces against pi R0^2 L and pi Rv^2 L (measured: lumen -0.60 %,
-    villus -0.42 .. -0.44 %: the voxels' own sampling error and the mesh's
+    villus -0.39 .. -0.44 %: the voxels' own sampling error and the mesh's
     faceting at size 3, wall 1, curvature 20); the written surfaces are the
-    ones meshed.  R and the four villi are in benchmarks/bench_image.py."""
+    ones meshed.  The same on a rigidly moved copy of the stack (z -> x,
+    x -> -z, shifted: its section faces are x_min and x_max, found without
+    being given; measured: lumen -0.59 %, villus -0.43 %).  R and the four
+    villi are in benchmarks/bench_image.py."""
+    import json
+
     from capillary import mesh as cm
     from capillary.geometry import tags
 
-    out = shared_tmp / "straight-image"
-    argv = ["image", str(straight_stack), "--out", str(out)] + sum(
+    stack, faces = straight_stack, "z_min, z_max"
+    if rotated:
+        perm, signs = (2, 1, 0), (1, 1, -1)
+        stack = shared_tmp / "straight-rotated.tif"
+        img = imageio.read_image(straight_stack)
+        lab, g = _rotate_stack(img.data, im.Grid(img.data.shape, img.spacing, img.origin), perm, signs)
+        g = im.Grid(g.shape, g.spacing, tuple(np.asarray(g.origin) + [500.0, -300.0, 200.0]))
+        if comm.rank == 0:
+            imageio.write_label_tiff(stack, lab, g.spacing, g.origin)
+        comm.barrier()
+        faces = "x_min, x_max"
+    out = shared_tmp / f"straight-image{'-rotated' if rotated else ''}"
+    argv = ["image", str(stack), "--out", str(out)] + sum(
         ([f"--{k.replace('_', '-')}", str(v)] for k, v in SIZES.items()), [])
     assert main(argv) == 0
+    rec = json.loads((out / "image.json").read_text())
+    assert rec["plane_source"] == f"section faces ({faces})"
     vm = cm.load_msh(out / "villus.msh", comm)
     lumen = cm.volume(vm.mesh, vm.cell_tags, tags.LUMEN)
     villus = lumen + cm.volume(vm.mesh, vm.cell_tags, tags.TISSUE)
     e_l = lumen / (math.pi * R0**2 * LEN) - 1
     e_v = villus / (math.pi * RV**2 * LEN) - 1
-    print(f"straight from image: lumen {100 * e_l:+.3f} %, villus {100 * e_v:+.3f} %")
+    print(f"straight from image{' (rotated)' if rotated else ''}: lumen {100 * e_l:+.3f} %, villus {100 * e_v:+.3f} %")
     assert abs(e_l) < LUMEN_ERR and abs(e_v) < VILLUS_ERR
-    _meshed_what_was_written(out, cm.num_cells(vm.mesh))
+    _meshed_what_was_written(out, cm.num_cells(vm.mesh), far=rotated)
 
 
 def test_two_masks_and_other_formats_give_the_same_surfaces(tmp_path, comm):
@@ -271,6 +390,15 @@ def test_bad_image_input(tmp_path, capsys):
     _bad(tmp_path, [_write(tmp_path, "leave.tif", leaving)], "the capillary leaves the villus", capsys)
     _bad(tmp_path, [_write(tmp_path, "l2.tif", lab), "--plane", "0,0,0,0,0,1"],
          "cut open by the image border at the z_max face", capsys)
+    side = lab.copy()
+    mid = lab.shape[1] // 2
+    side[4:8, mid - 2:mid + 3, :] = np.maximum(side[4:8, mid - 2:mid + 3, :], 1)   # tissue out to x_min, x_max
+    side[5:7, mid - 1:mid + 1, :] = 2                                             # and a lumen inside it
+    _bad(tmp_path, [_write(tmp_path, "side.tif", side)],
+         "cut open by the image border at faces of more than one axis (z_min: ", capsys)
+    inside = np.where(lab == 2, 1, lab)
+    inside[2:-2][lab[2:-2] == 2] = 2                                              # the lumen ends inside
+    _bad(tmp_path, [_write(tmp_path, "inside.tif", inside)], "touches none of the six faces", capsys)
     _bad(tmp_path, [_write(tmp_path, "l.npy", lab)], "voxel size", capsys)
     _bad(tmp_path, [_write(tmp_path, "l3.tif", lab), "--voxel-size", "0.5,0,1"], "voxel", capsys)
     junk = tmp_path / "junk.tif"

@@ -11,7 +11,8 @@ isosurfaces, for ParaView or MeshLab), ``DIR/image.json`` (every step: voxels
 filled, dropped and clipped, the planes, the surfaces, times) and, unless
 ``--surfaces-only``, ``DIR/villus.msh`` and ``DIR/surfaces.json`` as
 ``capillary surfaces`` does.  Without ``--plane`` the cut planes are the faces
-of the thick section (the stack's first and last slices).  Bad input (no
+of the thick section: the faces of the stack that the capillary touches (two
+opposite faces, or one; x, y or z).  Bad input (no
 voxel size, an empty or missing label, a capillary leaving the villus or cut
 open by the image border where no plane is, a 2D image, a file that is not an
 image) prints one message, exits 2 and writes nothing.  Runs on rank 0.
@@ -93,7 +94,7 @@ def register(sub) -> None:
     p.add_argument("--max-clip", type=float, default=0.05,
                    help="largest fraction of the capillary outside the villus that is clipped, not refused [0.05]")
     p.add_argument("--plane", action="append", metavar="PX,PY,PZ,NX,NY,NZ",
-                   help="a cut plane (um; repeat for two); default: the stack's first and last slices")
+                   help="a cut plane (um; repeat for two); default: the stack's faces the capillary touches")
     p.add_argument("--inlet", metavar="X,Y,Z", help="a point nearest to the inlet opening (um)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--surfaces-only", action="store_true", help="write the surfaces and image.json, do not mesh")

@@ -51,9 +51,11 @@ elapsed time and reported in the returned record:
    :mod:`capillary.geometry.checks` (closed, one piece, no
    self-intersection, no crossing).
 8. **cut planes**: given by the user, or, by default, the faces of the thick
-   section (the stack's first and last slices, z = const, normals into the
-   stack; only the faces that the capillary reaches), which is what the
-   paper's sections were.
+   section, which is what the paper's sections were: the faces of the stack
+   that the capillary reaches (planes through their voxels' centres, normals
+   into the stack), which must be the two faces of one axis or one of them,
+   whichever axis that is (a stack resliced so that the sections are x or y
+   faces gives the same planes).
 
 The surfaces are written as ``villus.stl`` and ``capillary.stl`` (for
 inspection in ParaView or MeshLab) and meshed by
@@ -246,21 +248,42 @@ def clean(villus: np.ndarray, capillary: np.ndarray, voxel: float, max_clip: flo
     return vil, cap, rep
 
 
+def _face_plane(grid: Grid, axis: int, side: int) -> list[float]:
+    """The plane through the centres of the voxels of one face of the stack
+    (``axis`` in (z, y, x) order, ``side`` 0 = first slice, 1 = last), its
+    normal pointing into the stack: [PX, PY, PZ, NX, NY, NZ] (input frame)."""
+    a = 2 - axis                                   # the axis in (x, y, z) order
+    point = [float(x) for x in grid.origin]
+    point[a] = float(grid.centres(axis)[-1 if side else 0])
+    normal = [0.0, 0.0, 0.0]
+    normal[a] = -1.0 if side else 1.0
+    return point + normal
+
+
 def section_planes(grid: Grid, capillary: np.ndarray | None = None) -> list[list[float]]:
-    """The faces of a thick section: planes through the centres of the stack's
-    first and last slices, normals pointing into the stack (input frame);
-    given the ``capillary`` mask, only the faces it touches (a villus that
-    ends inside the stack is not cut by the far face)."""
-    z = grid.centres(0)
-    x0, y0 = grid.origin[0], grid.origin[1]
-    planes = [[x0, y0, float(z[0]), 0.0, 0.0, 1.0], [x0, y0, float(z[-1]), 0.0, 0.0, -1.0]]
+    """The faces of a thick section: planes through the centres of the voxels
+    of two opposite faces of the stack, normals pointing into the stack (input
+    frame).  Without the ``capillary`` mask: the first and last slices (z).
+    Given it: the faces it touches, which must be faces of one axis, whichever
+    that is (a stack resliced or rotated so that the section faces are x or y
+    gives the same planes, moved with it); one face if the capillary ends
+    inside the stack (a villus that ends inside is not cut by the far face).
+    A capillary touching faces of two axes, or none, is refused: which faces
+    are the section's is then not in the image."""
     if capillary is None:
-        return planes
-    keep = [p for p, sl in zip(planes, (capillary[0], capillary[-1])) if sl.any()]
-    if not keep:
-        raise GeometryError("the capillary touches neither the first nor the last slice of the stack, so the "
-                            "section's faces do not cut it open; give the cut plane(s) (--plane)")
-    return keep
+        return [_face_plane(grid, 0, 0), _face_plane(grid, 0, 1)]
+    counts = {(name, axis, side): int(np.count_nonzero(np.take(capillary, -1 if side else 0, axis=axis)))
+              for name, axis, side in _FACES}
+    touched = [face for face, n in counts.items() if n]
+    axes = sorted({axis for _, axis, _ in touched})
+    if not axes:
+        raise GeometryError("the capillary touches none of the six faces of the stack, so no face of the section "
+                            "cuts it open; give the cut plane(s) (--plane)")
+    if len(axes) > 1:
+        raise GeometryError("the capillary is cut open by the image border at faces of more than one axis ("
+                            + ", ".join(f"{f[0]}: {counts[f]} voxels" for f in touched) + "), so which are the "
+                            "section's faces is not in the image; crop the image, or give the cut plane(s) (--plane)")
+    return [_face_plane(grid, axis, side) for _, axis, side in touched]
 
 
 def _face_voxels(mask: np.ndarray, axis: int, side: int) -> np.ndarray:
@@ -272,6 +295,12 @@ def _face_voxels(mask: np.ndarray, axis: int, side: int) -> np.ndarray:
     full[:, other[0]], full[:, other[1]] = idx[:, 0], idx[:, 1]
     full[:, axis] = mask.shape[axis] - 1 if side else 0
     return full
+
+
+def _face_name(plane) -> str:
+    """'x_min' for the plane of :func:`_face_plane` on the first x slice, etc."""
+    a = int(np.argmax(np.abs(plane[3:])))
+    return "xyz"[a] + ("_min" if plane[3 + a] > 0 else "_max")
 
 
 def check_border(villus: np.ndarray, capillary: np.ndarray, grid: Grid, planes) -> tuple[list[str], dict]:
@@ -499,7 +528,7 @@ def image_to_surfaces(villus_mask: np.ndarray, capillary_mask: np.ndarray, grid:
         rec.steps.update(rep)
     if planes is None:
         planes = section_planes(grid, cap)
-        rec.plane_source = f"section faces ({'first and last slices' if len(planes) == 2 else 'one slice'})"
+        rec.plane_source = "section faces (" + ", ".join(_face_name(p) for p in planes) + ")"
     else:
         planes, rec.plane_source = [list(map(float, p)) for p in planes], "given"
     rec.planes = planes
