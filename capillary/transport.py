@@ -216,8 +216,10 @@ def ksp_options(settings: TransportSettings) -> dict:
             # Pe_eff 1032 on the straight villus, unsmoothed took 42-52 iterations over Pe_eff
             # 13-1032 there (docs/transport.md).  The sweep's operators differ only in the velocity
             # scale: the first point's aggregates and prolongator are kept and only the Galerkin
-            # coarse operators redone (the same iterations as a fresh set-up)
-            opts.update({"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_sym_graph": True,
+            # coarse operators redone (the same iterations as a fresh set-up).  The SUPG operator is not
+            # symmetric: its graph is symmetrised for the aggregation (PETSc 3.25's name of the option;
+            # the older -pc_gamg_sym_graph is never read, and the iterations are the same either way)
+            opts.update({"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_graph_symmetrize": True,
                          "pc_gamg_agg_nsmooths": 0, "pc_gamg_reuse_interpolation": True,
                          "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2,
                          "mg_levels_pc_type": "sor"})
@@ -466,7 +468,9 @@ class TransportProblem:
                               pc_setup_seconds=self._pc_seconds, pc_reused=self._pc_reused)
         self._assemble_seconds = self._ksp_seconds = self._pc_seconds = 0.0
         self._pc_reused = False
-        _log.info("O2 %-4s dP=%8.4g Pa  N=%.6e ug/s  balance %.2e  %d its%s  %.2f s", self.variant, dP, N,
+        # the diffusion-limited problem has no flow: its result is N_max (the villous inflow), not N = 0
+        what = (f"dP={dP:8.4g} Pa  N={N:.6e}" if self.advective else f"{'':14s}N_max={res.N_max:.6e}")
+        _log.info("O2 %-4s %s ug/s  balance %.2e  %d its%s  %.2f s", self.variant, what,
                   bal.error, its, " (preconditioner reused)" if res.pc_reused else "", res.seconds)
         return res
 
