@@ -119,7 +119,7 @@ class ImageConfig:
     smooth: int = _f(10, "Taubin smoothing steps of the isosurface", check="nonnegative_int")
     max_clip: float = _f(0.05, "largest fraction of the capillary outside the villus that is clipped, not refused",
                          check="fraction")
-    planes: list = _f([], "cut planes [PX, PY, PZ, NX, NY, NZ] (um); empty: the faces of the stack the capillary touches")
+    planes: list = _f([], "cut planes [PX, PY, PZ, NX, NY, NZ] (um); empty: the stack's faces the capillary touches")
     inlet: list = _f([], "a point [X, Y, Z] nearest to the inlet opening (um); empty: the branching-angle rule")
 
     def __post_init__(self):

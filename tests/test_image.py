@@ -100,8 +100,8 @@ def test_border_rule_open_capillary_only_through_a_plane():
 
 
 #: the 24 rotations that map the axes of a stack onto its axes: R[a, perm[a]] = signs[a], (x, y, z) order
-ROTATIONS = [(perm, signs) for perm in itertools.permutations(range(3)) for signs in itertools.product((1, -1), repeat=3)
-             if np.linalg.det(np.eye(3)[list(perm)] * np.asarray(signs)[:, None]) > 0]
+ROTATIONS = [(perm, signs) for perm in itertools.permutations(range(3))
+             for signs in itertools.product((1, -1), repeat=3) if np.linalg.det(np.eye(3)[list(perm)] * np.asarray(signs)[:, None]) > 0]
 
 
 def _rotation(perm, signs) -> np.ndarray:
