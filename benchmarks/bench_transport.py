@@ -289,7 +289,7 @@ PC_VARIANTS: dict[str, tuple[str, dict]] = {
     # multiplicative composite: a smoothed-aggregation GAMG V-cycle (the diffusive, low-frequency
     # error), then the default ASM/ILU(1) with RCM (the advective error); the GAMG interpolation of
     # the first dP reused ("...-fresh": set up again at every dP)
-    "composite-sgamg-asm": ("gamg", {
+    "composite-sgamg-asm": ("sor", {  # (the base "sor" only sets pc_type, which this replaces)
         "pc_type": "composite", "pc_composite_type": "multiplicative", "pc_composite_pcs": "gamg,asm",
         "sub_0_pc_gamg_type": "agg", "sub_0_pc_gamg_graph_symmetrize": True, "sub_0_pc_gamg_agg_nsmooths": 1,
         "sub_0_pc_gamg_reuse_interpolation": True, "sub_0_mg_levels_ksp_type": "richardson",
@@ -297,7 +297,7 @@ PC_VARIANTS: dict[str, tuple[str, dict]] = {
         "sub_1_pc_asm_overlap": 1, "sub_1_sub_ksp_type": "preonly", "sub_1_sub_pc_type": "ilu",
         "sub_1_sub_pc_factor_levels": 1, "sub_1_sub_pc_factor_mat_ordering_type": "rcm"}),
 }
-PC_VARIANTS["composite-sgamg-asm-fresh"] = ("gamg", dict(PC_VARIANTS["composite-sgamg-asm"][1],
+PC_VARIANTS["composite-sgamg-asm-fresh"] = ("sor", dict(PC_VARIANTS["composite-sgamg-asm"][1],
                                                          sub_0_pc_gamg_reuse_interpolation=False))
 
 
