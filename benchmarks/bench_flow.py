@@ -91,7 +91,8 @@ def worker(args) -> None:
     opts = json.loads(args.petsc_options) if args.petsc_options else {}
     settings = FlowSettings(solver=args.solver, ksp_rtol=args.rtol, petsc_options=opts,
                             ksp_type=args.ksp_type, preconditioner=args.preconditioner,
-                            velocity_operator=args.velocity_operator)
+                            velocity_operator=args.velocity_operator, velocity_smoother=args.velocity_smoother,
+                            velocity_sweeps=args.velocity_sweeps)
     row = {"mesh": Path(args.mesh).name, "solver": args.solver, "ranks": comm.size,
            "villus_cells": n_villus, "load_time": load_time}
     try:
@@ -113,10 +114,12 @@ def worker(args) -> None:
 
 def run_worker(mesh: Path, solver: str, ranks: int, rtol: float, mu: float, petsc_options: str = "",
                timeout: float = 1800, ksp_type: str = "minres", preconditioner: str = "diagonal",
-               velocity_operator: str = "strain") -> dict:
+               velocity_operator: str = "strain", velocity_smoother: str = "chebyshev",
+               velocity_sweeps: int = 2) -> dict:
     cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh),
            "--solver", solver, "--rtol", str(rtol), "--mu", str(mu), "--ksp-type", ksp_type,
-           "--preconditioner", preconditioner, "--velocity-operator", velocity_operator]
+           "--preconditioner", preconditioner, "--velocity-operator", velocity_operator,
+           "--velocity-smoother", velocity_smoother, "--velocity-sweeps", str(velocity_sweeps)]
     if petsc_options:
         cmd += ["--petsc-options", petsc_options]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -152,8 +155,8 @@ HEADER = ("| mesh                       | solver     | np | villus cells | lumen
 
 def _wargs(args) -> dict:
     return dict(petsc_options=args.petsc_options, ksp_type=args.ksp_type, preconditioner=args.preconditioner,
-                velocity_operator=args.velocity_operator,
-                timeout=args.timeout)
+                velocity_operator=args.velocity_operator, velocity_smoother=args.velocity_smoother,
+                velocity_sweeps=args.velocity_sweeps, timeout=args.timeout)
 
 
 def table(args) -> None:
@@ -265,6 +268,8 @@ def main(argv=None) -> None:
         p.add_argument("--ksp-type", default="minres")
         p.add_argument("--preconditioner", default="diagonal")
         p.add_argument("--velocity-operator", default="laplacian", choices=("laplacian", "strain"))
+        p.add_argument("--velocity-smoother", default="chebyshev", choices=("chebyshev", "sor"))
+        p.add_argument("--velocity-sweeps", type=int, default=2)
         p.add_argument("--rtol", type=float, default=1e-8)
         p.add_argument("--mu", type=float, default=1e-3)
         p.add_argument("--mumps-max-dofs", type=int, default=2_000_000)
@@ -279,6 +284,8 @@ def main(argv=None) -> None:
     w.add_argument("--ksp-type", default="minres")
     w.add_argument("--preconditioner", default="diagonal")
     w.add_argument("--velocity-operator", default="laplacian", choices=("laplacian", "strain"))
+    w.add_argument("--velocity-smoother", default="chebyshev", choices=("chebyshev", "sor"))
+    w.add_argument("--velocity-sweeps", type=int, default=2)
     w.add_argument("--rtol", type=float, default=1e-8)
     w.add_argument("--mu", type=float, default=1e-3)
     w.add_argument("--petsc-options", default="")

@@ -216,9 +216,12 @@ class FlowSettings:
                                 "Laplacian mu grad(u):grad(v) (default: decoupled components, 1/3 of the "
                                 "non-zeros; more iterations, each 2.2x cheaper, docs/flow.md), or the Stokes "
                                 "block 2 mu eps(u):eps(v) itself", choices=("laplacian", "strain"))
-    velocity_sweeps: int = _f(1, "SSOR sweeps before and after the coarse correction on every level of the "
-                              "velocity AMG: 1 is the fastest; 2 takes 15-25 % fewer MINRES iterations for "
-                              "about 25 % more time (docs/flow.md)", check="positive_int")
+    velocity_smoother: str = _f("chebyshev", "smoother on every level of the velocity AMG: Chebyshev-Jacobi "
+                                "(mat-vecs only), or local symmetric SOR (docs/flow.md)",
+                                choices=("chebyshev", "sor"))
+    velocity_sweeps: int = _f(2, "smoothing steps before and after the coarse correction on every level of "
+                              "the velocity AMG: the Chebyshev degree, or the SSOR sweeps (docs/flow.md)",
+                              check="positive_int")
     petsc_options: dict = _f({}, "extra PETSc options passed through verbatim (name = value; the "
                              "fieldsplit blocks are fieldsplit_u_ and fieldsplit_p_)")
 

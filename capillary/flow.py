@@ -44,17 +44,21 @@ independent of dP.
 
 Solvers (``FlowSettings.solver``, ``.preconditioner``, ``.ksp_type``)
     ``fieldsplit`` + ``diagonal`` (default): MINRES with the additive
-    (block-diagonal) fieldsplit preconditioner diag(L_uu, (1/mu) M_p):
-    smoothed-aggregation GAMG (block size 3, threshold 0.02, two aggressive
-    levels, one SSOR sweep as smoother, MUMPS on the coarsest level) built on
-    the vector Laplacian L_uu = mu grad(u):grad(v) without the zero couplings
-    between components that DOLFINx would store (:func:`vector_laplacian`;
-    near-nullspace: the 3 translations), spectrally equivalent to the
-    strain-rate block A_uu (Korn), and 6 Chebyshev-Jacobi steps on the
-    viscosity-scaled pressure mass matrix, which is spectrally equivalent to
-    the Schur complement B A^-1 B^T.  Nest matrices, A_uu in BAIJ (3x3
-    blocks).  ``velocity_operator = "strain"``: GAMG on A_uu itself with the
-    six rigid-body modes (fewer iterations, each 2.2x dearer; docs/flow.md).
+    (block-diagonal) fieldsplit preconditioner diag(L_uu, (1/mu) M_p).
+    L_uu is the vector Laplacian mu grad(u):grad(v), stored without the zero
+    couplings between components that DOLFINx would store
+    (:func:`vector_laplacian`), spectrally equivalent to the strain-rate block
+    A_uu (Korn).  Its AMG is PCHMG: smoothed-aggregation GAMG (threshold 0.05,
+    two aggressive levels) coarsens the scalar problem of one component, the
+    interpolation is applied to the three components at once (MAIJ), 2
+    Chebyshev-Jacobi steps smooth every level, MUMPS solves the coarsest
+    (``capillary.solvers.STOKES_VELOCITY_HMG``).  The pressure block takes 6
+    Chebyshev-Jacobi steps on the viscosity-scaled pressure mass matrix, which
+    is spectrally equivalent to the Schur complement B A^-1 B^T.  Nest
+    matrices, A_uu in BAIJ (3x3 blocks).  ``velocity_operator = "strain"``:
+    GAMG on A_uu itself with the six rigid-body modes (fewer iterations, each
+    dearer; docs/flow.md).  ``velocity_smoother = "sor"``: SSOR sweeps instead
+    of Chebyshev steps (``velocity_sweeps`` of either).
     ``fieldsplit`` + ``triangular``: (F)GMRES with the block upper-triangular (Schur ``upper``)
     preconditioner, the same blocks; the matrix is then assembled with
     +q div u (see :func:`stokes_forms`).  ``mumps``: direct LU of the
@@ -336,7 +340,8 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
 
     if block:
         options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type,
-                                                    settings.preconditioner, settings.velocity_sweeps)
+                                                    settings.preconditioner, settings.velocity_sweeps,
+                                                    settings.velocity_operator, settings.velocity_smoother)
         options.update(settings.petsc_options)
         laplacian = settings.velocity_operator == "laplacian"
         # the velocity block in 3x3-block storage (BAIJ: one column index per block, a faster
@@ -355,14 +360,15 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         if laplacian:
             # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
             # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros
+            # (PCHMG coarsens its scalar component problem, whose near-nullspace is the constant)
             P00 = vector_laplacian(V, mu, bcs)
             P00.setOption(PETSc.Mat.Option.SPD, True)
             keep.append(P00)
         else:
             P00 = A00
-        nsp, held = rigid_body_modes(V, rotations=not laplacian)
-        P00.setNearNullSpace(nsp)
-        keep += [nsp, held]
+            nsp, held = rigid_body_modes(V)
+            P00.setNearNullSpace(nsp)
+            keep += [nsp, *held[1]]
         P = PETSc.Mat().createNest([[P00, None], [None, Mp]], comm=comm)  # comm: petsc4py defaults to WORLD
         P.assemble()
         b = fpetsc.assemble_vector(L, kind="nest")
@@ -384,7 +390,8 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         pc.setUp()
         for sub in pc.getFieldSplitSubKSP():
             sub.setUp()
-        expected = {"u": str(options.get("fieldsplit_u_pc_type", "gamg")),
+            sub.destroy()  # this Python handle only; the PC keeps its sub-KSPs
+        expected = {"u": str(options["fieldsplit_u_pc_type"]),
                     "p": str(options.get("fieldsplit_p_pc_type", "jacobi"))}
         sub_types = solvers.check_pc_types(ksp, expected, "Stokes (fieldsplit)")
         keep += [A, P, Mp, b, x]
@@ -432,6 +439,10 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
             p.x.array[: x.getLocalSize() - nu] = x.array_r[nu:]
             u.x.scatter_forward()
             p.x.scatter_forward()
+        if block:
+            # the Python handle of the fieldsplit PC goes first: released after the KSP, the PC
+            # and its blocks stayed allocated (docs/flow.md, "Repeated solves")
+            pc.destroy()
         ksp.destroy()
         for obj in keep:
             if hasattr(obj, "destroy"):

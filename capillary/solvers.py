@@ -84,10 +84,10 @@ def attach_monitor(ksp: PETSc.KSP, what: str) -> None:
 # :func:`check_pc_types` verifies after set-up that the sub-PCs really are
 # what the options asked for.
 
-#: velocity block: smoothed-aggregation AMG (block size 3, rigid-body
-#: near-nullspace set by the caller), one V-cycle per application, one local
-#: symmetric SOR sweep (SSOR) before and after the coarse correction (adjoint
-#: pair: the V-cycle is a fixed SPD operator, as MINRES needs), MUMPS on the
+#: velocity block on the strain operator (``velocity_operator = "strain"``):
+#: smoothed-aggregation AMG (block size 3, rigid-body near-nullspace set by the
+#: caller), one V-cycle per application, the smoother of
+#: :data:`STOKES_VELOCITY_SMOOTHERS` (tuned with one SSOR sweep), MUMPS on the
 #: coarsest level.  Tuned on the branched villus on the idle machine
 #: (2026-12-15, MINRES rtol 1e-8, docs/flow.md has the table): against the
 #: previous defaults (threshold 0.05, one aggressive level, 3 pressure steps:
@@ -107,11 +107,52 @@ STOKES_VELOCITY_GAMG: dict[str, object] = {
     "pc_gamg_threshold": 0.02,
     "pc_gamg_aggressive_coarsening": 2,
     "pc_gamg_coarse_eq_limit": 1000,
-    "mg_levels_ksp_type": "richardson",  # sweeps per level: stokes_fieldsplit_options(velocity_sweeps=)
-    "mg_levels_pc_type": "sor",
     "mg_coarse_ksp_type": "preonly",
     "mg_coarse_pc_type": "lu",
     "mg_coarse_pc_factor_mat_solver_type": "mumps",
+}
+
+#: velocity block on the vector Laplacian kron(L, I_3) (``velocity_operator =
+#: "laplacian"``, the default): PCHMG.  The aggregation hierarchy is built by
+#: smoothed-aggregation GAMG on one component's matrix, the scalar P2 Laplacian
+#: L (``pc_hmg_use_subspace_coarsening``; component 2, u_z, the one that is
+#: free on the openings; component 0 made no measurable difference), and each
+#: interpolation P is applied to the three interleaved components as kron(P,
+#: I_3) without forming it (MAIJ: the scalar P is read once for the three).
+#: The Galerkin coarse operators are then kron(P^T L P, I_3), the same
+#: hierarchy vector GAMG builds on kron(L, I_3) for the same aggregates, but
+#: set up on a third of the rows.  Measured (2026-12-17, docs/flow.md): at
+#: 6.6e5 dofs the AMG set-up takes 4 s instead of 10 s; the threshold 0.05
+#: (fewer iterations, affordable on the scalar matrix) gives 200 MINRES
+#: iterations instead of 206.
+STOKES_VELOCITY_HMG: dict[str, object] = {
+    "ksp_type": "preonly",
+    "pc_type": "hmg",
+    "pc_hmg_use_subspace_coarsening": True,
+    "pc_hmg_coarsening_component": 2,
+    "pc_hmg_use_matmaij": True,
+    "hmg_inner_pc_type": "gamg",
+    "hmg_inner_pc_gamg_type": "agg",
+    "hmg_inner_pc_gamg_agg_nsmooths": 1,
+    "hmg_inner_pc_gamg_threshold": 0.05,
+    "hmg_inner_pc_gamg_aggressive_coarsening": 2,
+    "hmg_inner_pc_gamg_coarse_eq_limit": 333,  # 1000 rows of the vector problem
+    "mg_coarse_ksp_type": "preonly",
+    "mg_coarse_pc_type": "lu",
+    "mg_coarse_pc_factor_mat_solver_type": "mumps",
+}
+
+#: smoother on every level of the velocity AMG (``FlowSettings.velocity_smoother``;
+#: ``velocity_sweeps`` steps before and after the coarse correction, the same
+#: operator both times, so the V-cycle is a fixed SPD operator as MINRES needs).
+#: ``chebyshev``: the Chebyshev polynomial of the Jacobi-preconditioned level
+#: matrix on [0.1, 1.1] x its largest eigenvalue (estimated by 10 GMRES steps at
+#: set-up), mat-vecs only; ``sor``: local symmetric SOR sweeps, a sequential
+#: triangular solve that PETSc cannot vectorise: 2 Chebyshev steps cost less
+#: than 1 SSOR sweep (docs/flow.md).
+STOKES_VELOCITY_SMOOTHERS: dict[str, dict[str, object]] = {
+    "chebyshev": {"mg_levels_ksp_type": "chebyshev", "mg_levels_pc_type": "jacobi"},
+    "sor": {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"},
 }
 
 #: pressure block: the viscosity-scaled pressure mass matrix (1/mu) M_p,
@@ -132,8 +173,10 @@ STOKES_PRESSURE_MASS: dict[str, object] = {
 
 
 def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres",
-                              preconditioner: str = "diagonal", velocity_sweeps: int = 1) -> dict[str, object]:
-    """Krylov method + fieldsplit block preconditioner: GAMG on u, (1/mu) M_p on p.
+                              preconditioner: str = "diagonal", velocity_sweeps: int = 2,
+                              velocity_operator: str = "laplacian",
+                              velocity_smoother: str = "chebyshev") -> dict[str, object]:
+    """Krylov method + fieldsplit block preconditioner: AMG on u, (1/mu) M_p on p.
 
     ``diagonal``: the additive (block-diagonal) preconditioner diag(A, (1/mu) M_p),
     symmetric positive definite, for MINRES on the symmetric saddle-point matrix.
@@ -145,8 +188,13 @@ def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres"
     S~^-1 S (pressure), one cluster instead of MINRES's two intervals on
     either side of zero, hence about half the iterations for the same blocks.
 
-    ``velocity_sweeps``: SSOR sweeps per smoothing step on every AMG level of
-    the velocity block (``fieldsplit_u_mg_levels_ksp_max_it``).
+    The velocity block: :data:`STOKES_VELOCITY_HMG` for ``velocity_operator =
+    "laplacian"`` (the AMG matrix is the vector Laplacian, whose components are
+    decoupled), :data:`STOKES_VELOCITY_GAMG` for ``"strain"`` (the caller sets
+    the rigid-body near-nullspace); ``velocity_smoother`` picks one of
+    :data:`STOKES_VELOCITY_SMOOTHERS` and ``velocity_sweeps`` its steps per
+    smoothing (the Chebyshev degree, or the SSOR sweeps;
+    ``fieldsplit_u_mg_levels_ksp_max_it``).
 
     Keys are relative to the KSP's prefix.  With an inner Krylov solve that is
     not a fixed linear operator (e.g. ``fieldsplit_p_ksp_type = cg``) the outer
@@ -180,7 +228,14 @@ def stokes_fieldsplit_options(rtol: float, max_it: int, ksp_type: str = "minres"
         pressure.update({f"fieldsplit_p_ksp_{k}": v for k, v in STOKES_PRESSURE_MASS.items()})
     if int(velocity_sweeps) < 1:
         raise ValueError(f"velocity_sweeps must be a positive integer, got {velocity_sweeps!r}")
-    opts.update({f"fieldsplit_u_{k}": v for k, v in STOKES_VELOCITY_GAMG.items()})
+    amg = {"laplacian": STOKES_VELOCITY_HMG, "strain": STOKES_VELOCITY_GAMG}
+    if velocity_operator not in amg:
+        raise ValueError(f"velocity_operator must be one of {', '.join(amg)}, got {velocity_operator!r}")
+    if velocity_smoother not in STOKES_VELOCITY_SMOOTHERS:
+        raise ValueError(f"velocity_smoother must be one of {', '.join(STOKES_VELOCITY_SMOOTHERS)}, "
+                         f"got {velocity_smoother!r}")
+    opts.update({f"fieldsplit_u_{k}": v for k, v in amg[velocity_operator].items()})
+    opts.update({f"fieldsplit_u_{k}": v for k, v in STOKES_VELOCITY_SMOOTHERS[velocity_smoother].items()})
     opts["fieldsplit_u_mg_levels_ksp_max_it"] = int(velocity_sweeps)
     opts.update(pressure)
     return opts

@@ -61,9 +61,9 @@ RANKS_TOL = bound("flow.R.ranks", 1e-12, measured=3.1e-15)
 # solvers against each other: R from MINRES to ~1e-13, the velocity and the R of FGMRES
 # (non-symmetric) to the solver tolerance (module docstring); they scatter over a decade
 # between meshes and runs
-FS_R_TOL = bound("flow.R.fieldsplit_vs_mumps", 1e-12, measured=1.04e-13)
+FS_R_TOL = bound("flow.R.fieldsplit_vs_mumps", 1e-12, measured=1.56e-13)
 FS_UMAX_TOL = bound("flow.u_max.fieldsplit_vs_mumps", 3.3e-8, measured=1.12e-8)
-SWEEPS_R_TOL = bound("flow.R.sweeps", 1e-12, measured=1.2e-14)
+SWEEPS_R_TOL = bound("flow.R.sweeps", 1e-12, measured=3.35e-14)
 TRI_RES_TOL = bound("flow.triangular.true_residual", 1.5e-8, measured=9.87e-9)
 TRI_R_TOL = bound("flow.R.triangular_vs_mumps", 1.4e-9, measured=4.81e-10)
 RATIO_TOL = bound("flow.branched.daughters", 1.5e-2, measured=5.17e-3)
@@ -229,7 +229,7 @@ def test_fieldsplit_matches_mumps(lumen, sol, direct):
     assert abs(flow.resistance(sol) / flow.resistance(direct) - 1) < FS_R_TOL
     # the velocity is linear in the solver error: rtol 1e-8 of the preconditioned residual
     assert abs(flow.u_max(sol) / flow.u_max(direct) - 1) < FS_UMAX_TOL
-    assert sol.info["sub_pc"] == {"u": "gamg", "p": "jacobi"}
+    assert sol.info["sub_pc"] == {"u": "hmg", "p": "jacobi"}
     assert direct.info["sub_pc"] == {"pc": "lu", "factor": "mumps"}
     # AMG built on the strain operator itself instead of the vector Laplacian: same discrete solution
     strain = flow.solve_stokes(lumen, DP, MU, FlowSettings(velocity_operator="strain"))
@@ -264,15 +264,25 @@ def test_vector_laplacian(lumen, comm):
         obj.destroy()
 
 
-def test_velocity_sweeps_stronger_smoother(branched, branched_fs, branched_direct):
-    """Two SSOR sweeps per AMG level: a stronger velocity block (fewer MINRES
-    iterations), the same discrete solution; the setting reaches PETSc."""
-    two = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_rtol=1e-10, velocity_sweeps=2))
-    assert two.iterations < branched_fs.iterations
+def test_velocity_smoothers(branched, branched_fs, branched_direct):
+    """The velocity AMG's smoothing: a Chebyshev polynomial of degree 3 instead of the default
+    2 is a stronger velocity block (fewer MINRES iterations); SSOR sweeps instead of Chebyshev
+    steps, with either AMG, reach PETSc (every option read); all give the same discrete
+    solution."""
     R = flow.resistance(branched_direct)
     assert abs(flow.resistance(branched_fs) / R - 1) < SWEEPS_R_TOL
-    assert abs(flow.resistance(two) / R - 1) < SWEEPS_R_TOL
-    assert two.info["unused_options"] == []
+    three = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_rtol=1e-10, velocity_sweeps=3))
+    assert three.iterations < branched_fs.iterations
+    runs = [three]
+    for operator in ("laplacian", "strain"):
+        runs.append(flow.solve_stokes(branched, DP, MU, FlowSettings(
+            ksp_rtol=1e-10, velocity_operator=operator, velocity_smoother="sor", velocity_sweeps=1)))
+    for run in runs:
+        assert abs(flow.resistance(run) / R - 1) < SWEEPS_R_TOL
+        assert run.info["unused_options"] == []
+    assert [run.info["sub_pc"]["u"] for run in runs] == ["hmg", "hmg", "gamg"]
+    with pytest.raises(ConfigError, match="velocity_smoother"):
+        parse_config('[flow]\nvelocity_smoother = "jacobi"\n')
     with pytest.raises(ConfigError, match="velocity_sweeps"):
         parse_config("[flow]\nvelocity_sweeps = 0\n")
     assert parse_config("[flow]\nvelocity_sweeps = 2\n").flow.velocity_sweeps == 2
