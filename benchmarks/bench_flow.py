@@ -114,7 +114,7 @@ def worker(args) -> None:
 
 def run_worker(mesh: Path, solver: str, ranks: int, rtol: float, mu: float, petsc_options: str = "",
                timeout: float = 1800, ksp_type: str = "minres", preconditioner: str = "diagonal",
-               velocity_operator: str = "strain", velocity_smoother: str = "chebyshev",
+               velocity_operator: str = "laplacian", velocity_smoother: str = "chebyshev",
                velocity_sweeps: int = 2) -> dict:
     cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh),
            "--solver", solver, "--rtol", str(rtol), "--mu", str(mu), "--ksp-type", ksp_type,

@@ -212,25 +212,21 @@ def dirichlet_bcs(V, lumen: cmesh.SubDomain, openings: tuple[int, ...]) -> list[
     return bcs
 
 
-def rigid_body_modes(V, rotations: bool = True) -> tuple[PETSc.NullSpace, list]:
-    """Near-nullspace of 2 mu eps(u):eps(v): 3 translations + 3 rotations (orthonormal).
-
-    ``rotations=False``: the 3 translations only (the near-nullspace of the
-    vector Laplacian, whose components are decoupled)."""
+def rigid_body_modes(V) -> tuple[PETSc.NullSpace, list]:
+    """Near-nullspace of 2 mu eps(u):eps(v): 3 translations + 3 rotations (orthonormal)."""
     index_map, bs = V.dofmap.index_map, V.dofmap.index_map_bs
     n_local = index_map.size_local
-    basis = [la.vector(index_map, bs=bs, dtype=PETSc.ScalarType) for _ in range(6 if rotations else 3)]
+    basis = [la.vector(index_map, bs=bs, dtype=PETSc.ScalarType) for _ in range(6)]
     b = [v.array for v in basis]
     x = V.tabulate_dof_coordinates()
     centre = V.mesh.comm.allreduce(x[:n_local].sum(axis=0), op=MPI.SUM) / index_map.size_global
     x = x - centre
     for i in range(3):
         b[i][i::3] = 1.0
-    if rotations:
-        x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
-        b[3][0::3], b[3][1::3] = -x1, x0
-        b[4][0::3], b[4][2::3] = x2, -x0
-        b[5][2::3], b[5][1::3] = x1, -x2
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    b[3][0::3], b[3][1::3] = -x1, x0
+    b[4][0::3], b[4][2::3] = x2, -x0
+    b[5][2::3], b[5][1::3] = x1, -x2
     la.orthonormalize(basis)
     vecs = [PETSc.Vec().createWithArray(v[: bs * n_local], bsize=bs, comm=V.mesh.comm) for v in b]
     return PETSc.NullSpace().create(vectors=vecs, comm=V.mesh.comm), (basis, vecs)
