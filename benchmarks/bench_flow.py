@@ -92,7 +92,7 @@ def worker(args) -> None:
     settings = FlowSettings(solver=args.solver, ksp_rtol=args.rtol, petsc_options=opts,
                             ksp_type=args.ksp_type, preconditioner=args.preconditioner,
                             velocity_operator=args.velocity_operator, velocity_smoother=args.velocity_smoother,
-                            velocity_sweeps=args.velocity_sweeps)
+                            velocity_sweeps=args.velocity_sweeps, viscous_form=args.viscous_form)
     row = {"mesh": Path(args.mesh).name, "solver": args.solver, "ranks": comm.size,
            "villus_cells": n_villus, "load_time": load_time}
     try:
@@ -115,11 +115,12 @@ def worker(args) -> None:
 def run_worker(mesh: Path, solver: str, ranks: int, rtol: float, mu: float, petsc_options: str = "",
                timeout: float = 1800, ksp_type: str = "minres", preconditioner: str = "diagonal",
                velocity_operator: str = "laplacian", velocity_smoother: str = "chebyshev",
-               velocity_sweeps: int = 2) -> dict:
+               velocity_sweeps: int = 2, viscous_form: str = "gradient") -> dict:
     cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh),
            "--solver", solver, "--rtol", str(rtol), "--mu", str(mu), "--ksp-type", ksp_type,
            "--preconditioner", preconditioner, "--velocity-operator", velocity_operator,
-           "--velocity-smoother", velocity_smoother, "--velocity-sweeps", str(velocity_sweeps)]
+           "--velocity-smoother", velocity_smoother, "--velocity-sweeps", str(velocity_sweeps),
+           "--viscous-form", viscous_form]
     if petsc_options:
         cmd += ["--petsc-options", petsc_options]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -156,7 +157,7 @@ HEADER = ("| mesh                       | solver     | np | villus cells | lumen
 def _wargs(args) -> dict:
     return dict(petsc_options=args.petsc_options, ksp_type=args.ksp_type, preconditioner=args.preconditioner,
                 velocity_operator=args.velocity_operator, velocity_smoother=args.velocity_smoother,
-                velocity_sweeps=args.velocity_sweeps, timeout=args.timeout)
+                velocity_sweeps=args.velocity_sweeps, viscous_form=args.viscous_form, timeout=args.timeout)
 
 
 def table(args) -> None:
@@ -270,6 +271,7 @@ def main(argv=None) -> None:
         p.add_argument("--velocity-operator", default="laplacian", choices=("laplacian", "strain"))
         p.add_argument("--velocity-smoother", default="chebyshev", choices=("chebyshev", "sor"))
         p.add_argument("--velocity-sweeps", type=int, default=2)
+        p.add_argument("--viscous-form", default="gradient", choices=("gradient", "strain"))
         p.add_argument("--rtol", type=float, default=1e-8)
         p.add_argument("--mu", type=float, default=1e-3)
         p.add_argument("--mumps-max-dofs", type=int, default=2_000_000)
@@ -286,6 +288,7 @@ def main(argv=None) -> None:
     w.add_argument("--velocity-operator", default="laplacian", choices=("laplacian", "strain"))
     w.add_argument("--velocity-smoother", default="chebyshev", choices=("chebyshev", "sor"))
     w.add_argument("--velocity-sweeps", type=int, default=2)
+    w.add_argument("--viscous-form", default="gradient", choices=("gradient", "strain"))
     w.add_argument("--rtol", type=float, default=1e-8)
     w.add_argument("--mu", type=float, default=1e-3)
     w.add_argument("--petsc-options", default="")

@@ -212,10 +212,16 @@ class FlowSettings:
     preconditioner: str = _f("diagonal", "fieldsplit block preconditioner: block-diagonal (SPD, for minres) or "
                              "block upper-triangular (Schur 'upper', for fgmres/gmres)",
                              choices=("diagonal", "triangular"))
+    viscous_form: str = _f("gradient", "viscous term of Eq 1: mu grad(u):grad(v) (the paper's mu lap u; the "
+                           "same exact solution under Eq 7's u_t = 0 on planar openings, R within 0.1-0.15 of "
+                           "the strain form's discretisation error, and 1.3x faster: docs/flow.md), or "
+                           "2 mu eps(u):eps(v), whose natural condition is n.sigma.n itself",
+                           choices=("gradient", "strain"))
     velocity_operator: str = _f("laplacian", "operator the velocity-block AMG is built on: the vector "
                                 "Laplacian mu grad(u):grad(v) (default: decoupled components, 1/3 of the "
-                                "non-zeros; more iterations, each 2.2x cheaper, docs/flow.md), or the Stokes "
-                                "block 2 mu eps(u):eps(v) itself", choices=("laplacian", "strain"))
+                                "non-zeros; with viscous_form = 'strain' more iterations, each 2.2x cheaper, "
+                                "docs/flow.md), or the strain block 2 mu eps(u):eps(v) itself (viscous_form = "
+                                "'strain' only)", choices=("laplacian", "strain"))
     velocity_smoother: str = _f("chebyshev", "smoother on every level of the velocity AMG: Chebyshev-Jacobi "
                                 "(mat-vecs only), or local symmetric SOR (docs/flow.md)",
                                 choices=("chebyshev", "sor"))
@@ -226,6 +232,10 @@ class FlowSettings:
                              "fieldsplit blocks are fieldsplit_u_ and fieldsplit_p_)")
 
     def __post_init__(self):
+        if self.viscous_form == "gradient" and self.velocity_operator == "strain":
+            raise ConfigError("flow.velocity_operator = 'strain' builds the AMG on 2 mu eps(u):eps(v), which "
+                              "needs flow.viscous_form = 'strain' (with the gradient form the velocity block "
+                              "is the vector Laplacian itself)")
         if self.solver == "fieldsplit" and self.preconditioner == "triangular" and self.ksp_type == "minres":
             raise ConfigError("flow.preconditioner = 'triangular' is not symmetric: MINRES needs the SPD "
                               "'diagonal' one; use flow.ksp_type = 'fgmres' (or 'gmres') with it")

@@ -13,30 +13,39 @@ Strong form (Pearce et al. 2016, Eq 1 and 7), with the stress tensor
     u = 0 \ \text{on } \Gamma_{cap}\ (\text{no slip}).
 
 Weak form: multiply by v (v = 0 on the wall, v_t = 0 on the openings) and
-integrate by parts,
+integrate by parts.  Two forms of the viscous term (``FlowSettings.viscous_form``):
 
 .. math::
 
-    \int 2\mu\,\varepsilon(u):\varepsilon(v) - p\,\nabla\cdot v\,dx
+    \text{gradient (default):}\quad \int \mu\,\nabla u:\nabla v - p\,\nabla\cdot v\,dx
+      - \int q\,\nabla\cdot u\,dx = \int_{\partial\Omega} (\mu (\nabla u) n - p n)\cdot v\,ds
+
+    \text{strain:}\quad \int 2\mu\,\varepsilon(u):\varepsilon(v) - p\,\nabla\cdot v\,dx
       - \int q\,\nabla\cdot u\,dx = \int_{\partial\Omega} (\sigma n)\cdot v\,ds .
 
-Why this prescribes exactly the normal stress: on an opening the test
-function has v = (v.n) n (its tangential part vanishes because u_t = 0 is
-imposed strongly there; the cut planes are normal to z, so u_t = 0 is the
-Dirichlet condition u_x = u_y = 0 with u_z free).  Hence
-(sigma n).v = (n.sigma.n)(v.n): the boundary term is the *normal stress*
-alone, and prescribing n.sigma.n = -dP on Gamma_in and 0 on Gamma_out gives
-the right-hand side ``-dP * inner(n, v) * ds(INLET)``; the tangential
-traction (unknown) is the reaction of the Dirichlet condition and never
-enters.  This uses the symmetric-gradient form 2 mu eps(u):eps(v), whose
-natural boundary quantity is the full traction sigma n = -p n + 2 mu eps(u) n.
-With the "Laplacian" form mu grad(u):grad(v) the natural quantity would be
--p n + mu (grad u) n, whose normal component -p + mu du_n/dn differs from
-n.sigma.n = -p + 2 mu du_n/dn; the two agree only where du_n/dn = 0, which
-holds for the exact solution on a plane with u_t = 0 (div u = 0 gives
-du_n/dn = -div_t u_t = 0) but not for the discrete one.  The ``-p n`` part of
-the traction comes from integrating ``-p div v`` by parts; it is why the
-pressure is pinned by the natural condition (no pressure null space).
+Both are Eq 1 (the paper writes it as grad p = mu lap u; -div sigma = -mu lap u
++ grad p when div u = 0).  On an opening the test function has v = (v.n) n
+(its tangential part vanishes because u_t = 0 is imposed strongly there; the
+cut planes are normal to z, so u_t = 0 is the Dirichlet condition
+u_x = u_y = 0 with u_z free), so the boundary term is the normal component
+of the natural boundary quantity alone, and the right-hand side is
+``-dP * inner(n, v) * ds(INLET)``; the tangential traction (unknown) is the
+reaction of the Dirichlet condition and never enters.  With the strain form
+that normal component is n.sigma.n = -p + 2 mu du_n/dn itself, Eq 7's
+quantity.  With the gradient form it is -p + mu du_n/dn.  The two agree
+wherever du_n/dn = 0, and that holds for the exact solution: on a plane with
+u_t = 0, div u = 0 gives du_n/dn = -div_t u_t = 0.  So both forms have the
+same exact solution, and their discrete solutions converge to it at the same
+rate; they differ by the weak residual of du_n/dn = 0 on the openings.
+Measured on the branched villus at five mesh levels (docs/flow.md, "The
+gradient form"): R of the two forms differs by 1.7e-3 at h = 1.48 um down to
+1.3e-4 at 0.37 um (order ~2 in h), 0.10-0.15 of the strain form's own
+change to the next finer level.  The gradient form's velocity block is the vector
+Laplacian kron(L, I_3): decoupled components, a third of the non-zeros, and
+the same matrix serves as its own AMG operator, which makes the solve 1.3x
+faster at 1e6 tetrahedra and takes 24 % less memory.  The ``-p n`` part of
+the natural quantity comes from integrating ``-p div v`` by parts; it is why
+the pressure is pinned by the natural condition (no pressure null space).
 
 Stokes is linear: (u, p) for dP is dP/dP_0 times the solution for dP_0, so
 one solve serves every dP (:meth:`StokesSolution.scaled`) and R = dP/Q is
@@ -47,16 +56,17 @@ Solvers (``FlowSettings.solver``, ``.preconditioner``, ``.ksp_type``)
     (block-diagonal) fieldsplit preconditioner diag(L_uu, (1/mu) M_p).
     L_uu is the vector Laplacian mu grad(u):grad(v), stored without the zero
     couplings between components that DOLFINx would store
-    (:func:`vector_laplacian`), spectrally equivalent to the strain-rate block
-    A_uu (Korn).  Its AMG is PCHMG: smoothed-aggregation GAMG (threshold 0.05,
+    (:func:`vector_laplacian`): with the gradient form it is the velocity
+    block itself; with the strain form it is spectrally equivalent to the
+    strain-rate block A_uu (Korn), which is stored apart.  Its AMG is PCHMG: smoothed-aggregation GAMG (threshold 0.05,
     two aggressive levels) coarsens the scalar problem of one component, the
     interpolation is applied to the three components at once (MAIJ), 2
     Chebyshev-Jacobi steps smooth every level, MUMPS solves the coarsest
     (``capillary.solvers.STOKES_VELOCITY_HMG``).  The pressure block takes 6
     Chebyshev-Jacobi steps on the viscosity-scaled pressure mass matrix, which
     is spectrally equivalent to the Schur complement B A^-1 B^T.  Nest
-    matrices, A_uu in BAIJ (3x3 blocks).  ``velocity_operator = "strain"``:
-    GAMG on A_uu itself with the six rigid-body modes (fewer iterations, each
+    matrices (the strain form's A_uu in BAIJ, 3x3 blocks).  ``velocity_operator
+    = "strain"`` (strain form only): GAMG on A_uu itself with the six rigid-body modes (fewer iterations, each
     dearer; docs/flow.md).  ``velocity_smoother = "sor"``: SSOR sweeps instead
     of Chebyshev steps (``velocity_sweeps`` of either).
     ``fieldsplit`` + ``triangular``: (F)GMRES with the block upper-triangular (Schur ``upper``)
@@ -154,11 +164,15 @@ def _facets(lumen: cmesh.SubDomain, tag: int) -> np.ndarray:
     return lumen.facet_tags.find(tag)
 
 
-def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int, symmetric: bool = True):
+def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int, symmetric: bool = True,
+                 viscous: str = "strain"):
     r"""Blocked bilinear and linear forms of Eq 1 with Eq 7 (see module docstring).
 
     a((u, p), (v, q)) = \int 2 mu eps(u):eps(v) dx - \int p div v dx - s \int q div u dx
     L((v, q))         = -\int_{Gamma_in} dP n.v ds
+
+    ``viscous = "gradient"``: mu grad(u):grad(v) in place of 2 mu eps(u):eps(v)
+    (Eq 1's mu lap u; the same exact solution, see the module docstring).
 
     ``symmetric`` (s = 1): the symmetric saddle-point matrix [[A, -B^T], [-B, 0]]
     that MINRES needs.  Otherwise s = -1: [[A, -B^T], [B, 0]], the same
@@ -177,7 +191,12 @@ def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int,
 
     # 2 mu eps(u):eps(v) dx          - p div v dx
     # - q div u dx                     0
-    a = [[2 * mu_c * ufl.inner(eps(u), eps(v)) * ufl.dx, -ufl.inner(p, ufl.div(v)) * ufl.dx],
+    if viscous not in ("strain", "gradient"):
+        raise ValueError(f"viscous must be 'strain' or 'gradient', got {viscous!r}")
+    # 2 mu eps(u):eps(v) dx, or mu grad(u):grad(v) dx
+    a_uu = (2 * mu_c * ufl.inner(eps(u), eps(v)) if viscous == "strain"
+            else mu_c * ufl.inner(ufl.grad(u), ufl.grad(v))) * ufl.dx
+    a = [[a_uu, -ufl.inner(p, ufl.div(v)) * ufl.dx],
          [(-1.0 if symmetric else 1.0) * ufl.inner(ufl.div(u), q) * ufl.dx, None]]
     # (sigma n).v = (n.sigma.n)(n.v) on the openings; n.sigma.n = -dP on Gamma_in, 0 on Gamma_out
     L = [-dP * ufl.inner(n, v) * ds(inlet), ufl.ZeroBaseForm((q,))]
@@ -323,7 +342,9 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     dP_c = fem.Constant(msh, PETSc.ScalarType(dP))
     block = settings.solver == "fieldsplit"
     triangular = block and settings.preconditioner == "triangular"
-    a_ufl, L_ufl, a_pp_ufl = stokes_forms(V, Q, mu, dP_c, ds, inlet, symmetric=not triangular)
+    gradient = settings.viscous_form == "gradient"
+    a_ufl, L_ufl, a_pp_ufl = stokes_forms(V, Q, mu, dP_c, ds, inlet, symmetric=not triangular,
+                                          viscous=settings.viscous_form)
     a, L = forms.form(a_ufl), forms.form(L_ufl)
     bcs = dirichlet_bcs(V, lumen, openings)
     u, p = fem.Function(V, name="u"), fem.Function(Q, name="p")
@@ -340,20 +361,34 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
                                                     settings.velocity_operator, settings.velocity_smoother)
         options.update(settings.petsc_options)
         laplacian = settings.velocity_operator == "laplacian"
-        # the velocity block in 3x3-block storage (BAIJ: one column index per block, a faster
-        # MINRES mat-vec and less memory) when the AMG is built on a separate matrix; GAMG itself
-        # needs AIJ ("No method creategraph for Mat of type seqbaij")
-        kind = [["baij", "aij"], ["aij", "aij"]] if laplacian else "nest"
-        A = fpetsc.assemble_matrix(a, bcs=bcs, kind=kind)
-        A.assemble()
+        if gradient:
+            # the velocity block mu grad(u):grad(v) is kron(L, I_3): stored without the zero couplings
+            # between components (vector_laplacian), once, as the operator's block and as the AMG's
+            P00 = vector_laplacian(V, mu, bcs)
+            P00.setOption(PETSc.Mat.Option.SPD, True)
+            A01, A10 = (fpetsc.assemble_matrix(a[i][j], bcs=bcs) for i, j in ((0, 1), (1, 0)))
+            for m in (A01, A10):
+                m.assemble()
+            A = PETSc.Mat().createNest([[P00, A01], [A10, None]], comm=comm)
+            A.assemble()
+            keep += [P00, A01, A10]
+        else:
+            # the velocity block in 3x3-block storage (BAIJ: one column index per block, a faster
+            # MINRES mat-vec and less memory) when the AMG is built on a separate matrix; GAMG itself
+            # needs AIJ ("No method creategraph for Mat of type seqbaij")
+            kind = [["baij", "aij"], ["aij", "aij"]] if laplacian else "nest"
+            A = fpetsc.assemble_matrix(a, bcs=bcs, kind=kind)
+            A.assemble()
         # (1/mu) M_p: spectrally equivalent to the Schur complement B A^-1 B^T (SPD in both variants:
         # MINRES's block-diagonal preconditioner must be SPD; with s = -1 the Schur complement is +B A^-1 B^T)
         Mp = fpetsc.assemble_matrix(forms.form(a_pp_ufl), bcs=[])
         Mp.assemble()
         Mp.setOption(PETSc.Mat.Option.SPD, True)
-        A00 = A.getNestSubMatrix(0, 0)
-        A00.setOption(PETSc.Mat.Option.SPD, True)
-        if laplacian:
+        if not gradient:
+            A.getNestSubMatrix(0, 0).setOption(PETSc.Mat.Option.SPD, True)
+        if gradient:
+            pass  # P00 is the operator's own velocity block
+        elif laplacian:
             # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
             # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros
             # (PCHMG coarsens its scalar component problem, whose near-nullspace is the constant)
@@ -361,7 +396,7 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
             P00.setOption(PETSc.Mat.Option.SPD, True)
             keep.append(P00)
         else:
-            P00 = A00
+            P00 = A.getNestSubMatrix(0, 0)
             nsp, held = rigid_body_modes(V)
             P00.setNearNullSpace(nsp)
             keep += [nsp, *held[1]]

@@ -47,7 +47,7 @@ SIZE = dict(size=4.0, wall_size=1.5, wall_distance=6.0)
 R_TOL = bound("flow.R.tube", 1.6e-2, measured=1.205e-2)              # R / R_exact - 1 > 0
 UMAX_TOL = bound("flow.u_max.tube", 9e-3, measured=6.05e-3)          # 1 - u_max / exact > 0
 WSS_MEAN_TOL = bound("flow.wss.mean", 4e-3, measured=2.1e-3)
-WSS_P50_TOL = bound("flow.wss.p50", 4e-3, measured=1.63e-3)
+WSS_P50_TOL = bound("flow.wss.p50", 4e-3, measured=1.79e-3)
 WSS_CELL_TOL = bound("flow.wss.cells", 1.2e-1, measured=6.02e-2)    # worst wall cell
 AREA_TOL = bound("flow.wall_area.tube", 2e-3, measured=1.343e-3)     # 1 - A / (2 pi R0 L) > 0
 VOL_TOL = bound("flow.volume.tube", 8e-3, measured=5.39e-3)         # 1 - V / (pi R0^2 L) > 0
@@ -67,6 +67,11 @@ SWEEPS_R_TOL = bound("flow.R.sweeps", 1e-12, measured=3.35e-14)
 TRI_RES_TOL = bound("flow.triangular.true_residual", 1.5e-8, measured=9.87e-9)
 TRI_R_TOL = bound("flow.R.triangular_vs_mumps", 1.4e-9, measured=4.81e-10)
 RATIO_TOL = bound("flow.branched.daughters", 1.5e-2, measured=5.17e-3)
+# the gradient and strain forms of the viscous term (the same exact solution): R of the two LU
+# solutions on the branched villus at wall size 2 and 1.41 (1 and 2 ranks, one mesh each)
+FORMS_R_TOL = bound("flow.viscous_forms.R", 4.5e-3, measured=2.95e-3)           # at h = 2
+FORMS_ORDER = bound("flow.viscous_forms.order", 1.3, measured=1.94, kind="floor")  # of the difference, in h
+FORMS_SHARE = bound("flow.viscous_forms.share", 0.2, measured=0.099)  # difference / change of R from h 2 to 1.41
 
 
 def _msh(comm, path, kind="straight", **kw):
@@ -192,6 +197,12 @@ def branched_direct(branched):
 
 
 @pytest.fixture(scope="module")
+def branched_direct_strain(branched):
+    """LU of the strain form 2 mu eps(u):eps(v) (FlowSettings.viscous_form = "strain")."""
+    return flow.solve_stokes(branched, DP, MU, FlowSettings(solver="mumps", viscous_form="strain"))
+
+
+@pytest.fixture(scope="module")
 def branched_fs(branched):
     """The default solver at rtol 1e-10: R to round-off."""
     return flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_rtol=1e-10))
@@ -209,17 +220,17 @@ def test_branched_balance(branched_direct, branched_fs):
     assert branched_fs.info["unused_options"] == []  # every default PETSc option is recognised
 
 
-def test_triangular_preconditioner(branched, branched_direct):
+def test_triangular_preconditioner(branched, branched_direct_strain):
     """Block upper-triangular (Schur) preconditioner + FGMRES gives the same R as MUMPS
-    (AMG on the strain operator, the variant these bounds were measured with; with the
-    default Laplacian AMG the true residual on this mesh was 2.3e-8 at rtol 1e-8,
-    docs/flow.md)."""
+    (the strain form with the AMG on the strain operator, the variant these bounds were
+    measured with; with the Laplacian AMG the true residual on this mesh was 2.3e-8 at
+    rtol 1e-8, docs/flow.md)."""
     tri = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_type="fgmres", preconditioner="triangular",
-                                                           velocity_operator="strain"))
+                                                           viscous_form="strain", velocity_operator="strain"))
     assert tri.info["sub_pc"] == {"u": "gamg", "p": "ksp"}
     # FGMRES stops on the true residual (rtol 1e-8); its R error is ~0.05 of that
     assert tri.info["true_residual"] < TRI_RES_TOL
-    assert abs(flow.resistance(tri) / flow.resistance(branched_direct) - 1) < TRI_R_TOL
+    assert abs(flow.resistance(tri) / flow.resistance(branched_direct_strain) - 1) < TRI_R_TOL
     with pytest.raises(ValueError, match="MINRES"):
         FlowSettings(ksp_type="minres", preconditioner="triangular")
 
@@ -231,11 +242,16 @@ def test_fieldsplit_matches_mumps(lumen, sol, direct):
     assert abs(flow.u_max(sol) / flow.u_max(direct) - 1) < FS_UMAX_TOL
     assert sol.info["sub_pc"] == {"u": "hmg", "p": "jacobi"}
     assert direct.info["sub_pc"] == {"pc": "lu", "factor": "mumps"}
-    # AMG built on the strain operator itself instead of the vector Laplacian: same discrete solution
-    strain = flow.solve_stokes(lumen, DP, MU, FlowSettings(velocity_operator="strain"))
-    assert abs(flow.resistance(strain) / flow.resistance(direct) - 1) < FS_R_TOL
-    assert abs(flow.u_max(strain) / flow.u_max(direct) - 1) < FS_UMAX_TOL
-    assert strain.info["sub_pc"] == {"u": "gamg", "p": "jacobi"}
+    # the strain form, with the AMG on the vector Laplacian (spectrally equivalent) or on the strain
+    # operator itself: each gives the strain form's LU solution
+    direct_strain = flow.solve_stokes(lumen, DP, MU, FlowSettings(solver="mumps", viscous_form="strain"))
+    for operator, pc in (("laplacian", "hmg"), ("strain", "gamg")):
+        strain = flow.solve_stokes(lumen, DP, MU, FlowSettings(viscous_form="strain", velocity_operator=operator))
+        assert abs(flow.resistance(strain) / flow.resistance(direct_strain) - 1) < FS_R_TOL
+        assert abs(flow.u_max(strain) / flow.u_max(direct_strain) - 1) < FS_UMAX_TOL
+        assert strain.info["sub_pc"] == {"u": pc, "p": "jacobi"}
+    with pytest.raises(ConfigError, match="viscous_form = 'strain'"):
+        FlowSettings(velocity_operator="strain")
 
 
 ROUNDOFF_PRODUCT = bound("flow.vector_laplacian.product", 1e-12, measured=1.95e-16)
@@ -264,7 +280,27 @@ def test_vector_laplacian(lumen, comm):
         obj.destroy()
 
 
-def test_velocity_smoothers(branched, branched_fs, branched_direct):
+def test_viscous_forms_converge(comm, shared_tmp, branched_direct, branched_direct_strain):
+    """mu grad(u):grad(v) and 2 mu eps(u):eps(v) have the same exact solution under Eq 7 (u_t = 0
+    on planar openings gives du_n/dn = 0 there): the R of their discrete solutions differ by
+    much less than either changes under refinement, and the difference falls at order ~2 in h."""
+    fine = cmesh.extract(cmesh.load_msh(_msh(comm, shared_tmp / "flow_branched_fine.msh", kind="branched",
+                                             size=3.5, wall_size=1.41, curvature=12), comm), tags.LUMEN)
+    R_g = [flow.resistance(branched_direct)]
+    R_s = [flow.resistance(branched_direct_strain)]
+    for form, out in (("gradient", R_g), ("strain", R_s)):
+        out.append(flow.resistance(flow.solve_stokes(fine, DP, MU, FlowSettings(solver="mumps", viscous_form=form))))
+    diff = [abs(g / s - 1) for g, s in zip(R_g, R_s)]
+    order = math.log(diff[0] / diff[1]) / math.log(2.0 / 1.41)
+    share = diff[0] / abs(R_s[0] / R_s[1] - 1)
+    print(f"\n|R_gradient / R_strain - 1| = {diff[0]:.3e} (h 2), {diff[1]:.3e} (h 1.41): order {order:.2f}; "
+          f"{share:.3f} of the change of R between the levels")
+    assert diff[0] < FORMS_R_TOL
+    assert order > FORMS_ORDER
+    assert share < FORMS_SHARE
+
+
+def test_velocity_smoothers(branched, branched_fs, branched_direct, branched_direct_strain):
     """The velocity AMG's smoothing: a Chebyshev polynomial of degree 3 instead of the default
     2 is a stronger velocity block (fewer MINRES iterations); SSOR sweeps instead of Chebyshev
     steps, with either AMG, reach PETSc (every option read); all give the same discrete
@@ -273,14 +309,15 @@ def test_velocity_smoothers(branched, branched_fs, branched_direct):
     assert abs(flow.resistance(branched_fs) / R - 1) < SWEEPS_R_TOL
     three = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_rtol=1e-10, velocity_sweeps=3))
     assert three.iterations < branched_fs.iterations
-    runs = [three]
-    for operator in ("laplacian", "strain"):
-        runs.append(flow.solve_stokes(branched, DP, MU, FlowSettings(
-            ksp_rtol=1e-10, velocity_operator=operator, velocity_smoother="sor", velocity_sweeps=1)))
-    for run in runs:
-        assert abs(flow.resistance(run) / R - 1) < SWEEPS_R_TOL
+    runs = [(three, R)]
+    for form, operator in (("gradient", "laplacian"), ("strain", "laplacian"), ("strain", "strain")):
+        runs.append((flow.solve_stokes(branched, DP, MU, FlowSettings(
+            ksp_rtol=1e-10, viscous_form=form, velocity_operator=operator, velocity_smoother="sor",
+            velocity_sweeps=1)), R if form == "gradient" else flow.resistance(branched_direct_strain)))
+    for run, R_lu in runs:
+        assert abs(flow.resistance(run) / R_lu - 1) < SWEEPS_R_TOL
         assert run.info["unused_options"] == []
-    assert [run.info["sub_pc"]["u"] for run in runs] == ["hmg", "hmg", "gamg"]
+    assert [run.info["sub_pc"]["u"] for run, _ in runs] == ["hmg", "hmg", "hmg", "gamg"]
     with pytest.raises(ConfigError, match="velocity_smoother"):
         parse_config('[flow]\nvelocity_smoother = "jacobi"\n')
     with pytest.raises(ConfigError, match="velocity_sweeps"):
