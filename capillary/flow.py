@@ -165,14 +165,14 @@ def _facets(lumen: cmesh.SubDomain, tag: int) -> np.ndarray:
 
 
 def stokes_forms(V, Q, mu: float, dP: fem.Constant, ds: ufl.Measure, inlet: int, symmetric: bool = True,
-                 viscous: str = "strain"):
+                 viscous: str = "gradient"):
     r"""Blocked bilinear and linear forms of Eq 1 with Eq 7 (see module docstring).
 
-    a((u, p), (v, q)) = \int 2 mu eps(u):eps(v) dx - \int p div v dx - s \int q div u dx
+    a((u, p), (v, q)) = \int mu grad(u):grad(v) dx - \int p div v dx - s \int q div u dx
     L((v, q))         = -\int_{Gamma_in} dP n.v ds
 
-    ``viscous = "gradient"``: mu grad(u):grad(v) in place of 2 mu eps(u):eps(v)
-    (Eq 1's mu lap u; the same exact solution, see the module docstring).
+    ``viscous = "strain"``: 2 mu eps(u):eps(v) in place of mu grad(u):grad(v)
+    (the same exact solution, see the module docstring).
 
     ``symmetric`` (s = 1): the symmetric saddle-point matrix [[A, -B^T], [-B, 0]]
     that MINRES needs.  Otherwise s = -1: [[A, -B^T], [B, 0]], the same
@@ -271,7 +271,7 @@ def vector_laplacian(V, mu: float, bcs: list[fem.DirichletBC]) -> PETSc.Mat:
             and V.dofmap.index_map.size_local == Vs.dofmap.index_map.size_local)
     if not msh.comm.allreduce(same, op=MPI.LAND):
         raise RuntimeError("the scalar P2 space numbers its nodes unlike the velocity space: "
-                           "use flow.velocity_operator = 'strain'")
+                           "use flow.viscous_form = 'strain' with flow.velocity_operator = 'strain'")
     Ls = fpetsc.assemble_matrix(a)
     Ls.assemble()
     indptr, indices, data = Ls.getValuesCSR()  # owned rows, global columns
@@ -387,7 +387,7 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         if not gradient:
             A.getNestSubMatrix(0, 0).setOption(PETSc.Mat.Option.SPD, True)
         if gradient:
-            pass  # P00 is the operator's own velocity block
+            pass  # P00, the kron Laplacian above, is the operator's own velocity block
         elif laplacian:
             # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
             # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros

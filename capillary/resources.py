@@ -185,12 +185,15 @@ def size_factor(model: MemoryModel, dofs: float, ranks: int, node_ranks: int, av
 # when each problem stopped keeping A_1 and S (the first dP point needs 17-18 % less; the 3.9e5 level
 # at 1 and 2 ranks and the 1.04e6 level at 2 ranks re-run), and the Stokes model to the 2.94e6-tetrahedron
 # run (4.7e6 dofs, 2 ranks: 10288 MB a rank, the model then 12 % above it; power 1.1 -> 1.05);
-# docs/pipeline.md, "Memory and disk".
+# docs/pipeline.md, "Memory and disk".  The Stokes model was refitted again on 2026-12-17 for the gradient
+# form of the viscous term and PCHMG + Chebyshev (the flow stage of `capillary run --until flow`, the same
+# meshes: 618 MB a rank at 6.6e5 dofs and 1619 MB at 1.7e6 on 2 ranks, 925 MB at 6.6e5 on 1; the model 5 %
+# above the 1.7e6 and 6.6e5 increments, power 1.15 from the two 2-rank points: 1.14).
 #: (problem, solver) -> model; problems: "stokes" (the flow stage: Stokes dofs), "o2" (the first dP
 #: point of a process, which builds the full and flow-limited problems: their dofs added), "o2_reuse"
 #: (a later dP point, which reuses them), "o2_max" (the point max: its dofs)
 MEMORY: dict[tuple[str, str], MemoryModel] = {
-    ("stokes", "fieldsplit"): MemoryModel("Stokes P2-P1 (MINRES + GAMG)", 1870.0, 4270.0, 1.05),
+    ("stokes", "fieldsplit"): MemoryModel("Stokes P2-P1 (MINRES + PCHMG)", 1390.0, 1730.0, 1.15),
     ("stokes", "mumps"): MemoryModel("Stokes P2-P1 (MUMPS)", 23000.0, 27500.0, 4.0 / 3.0),
     ("o2", "iterative"): MemoryModel("O2 full + flow-limited (GMRES + ASM/ILU)", 3400.0, 3500.0, 1.1),
     ("o2", "mumps"): MemoryModel("O2 full + flow-limited (MUMPS)", 15100.0, 18000.0, 4.0 / 3.0),
