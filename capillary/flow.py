@@ -384,18 +384,17 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
         Mp = fpetsc.assemble_matrix(forms.form(a_pp_ufl), bcs=[])
         Mp.assemble()
         Mp.setOption(PETSc.Mat.Option.SPD, True)
+        # the strain form's AMG matrix (with the gradient form, P00 above is the operator's own block)
         if not gradient:
             A.getNestSubMatrix(0, 0).setOption(PETSc.Mat.Option.SPD, True)
-        if gradient:
-            pass  # P00, the kron Laplacian above, is the operator's own velocity block
-        elif laplacian:
+        if not gradient and laplacian:
             # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
             # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros
             # (PCHMG coarsens its scalar component problem, whose near-nullspace is the constant)
             P00 = vector_laplacian(V, mu, bcs)
             P00.setOption(PETSc.Mat.Option.SPD, True)
             keep.append(P00)
-        else:
+        elif not gradient:
             P00 = A.getNestSubMatrix(0, 0)
             nsp, held = rigid_body_modes(V)
             P00.setNearNullSpace(nsp)
