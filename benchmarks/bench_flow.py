@@ -30,6 +30,7 @@ script prints the load average before and after).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -253,6 +254,17 @@ def poiseuille(args) -> None:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 
 
+def _solver_arguments(p: argparse.ArgumentParser) -> None:
+    """The velocity-solver options of FlowSettings as CLI options, their defaults and
+    choices read from the dataclass (one place to change them)."""
+    sys.path.insert(0, str(ROOT))
+    from capillary.config import FlowSettings
+    for f in dataclasses.fields(FlowSettings):
+        if f.name in ("viscous_form", "velocity_operator", "velocity_smoother", "velocity_sweeps"):
+            kind = {"choices": f.metadata["choices"]} if "choices" in f.metadata else {"type": int}
+            p.add_argument("--" + f.name.replace("_", "-"), default=f.default, **kind)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -268,10 +280,7 @@ def main(argv=None) -> None:
         p.add_argument("--solvers", type=lambda s: s.split(","), default=["fieldsplit", "mumps"])
         p.add_argument("--ksp-type", default="minres")
         p.add_argument("--preconditioner", default="diagonal")
-        p.add_argument("--velocity-operator", default="laplacian", choices=("laplacian", "strain"))
-        p.add_argument("--velocity-smoother", default="chebyshev", choices=("chebyshev", "sor"))
-        p.add_argument("--velocity-sweeps", type=int, default=2)
-        p.add_argument("--viscous-form", default="gradient", choices=("gradient", "strain"))
+        _solver_arguments(p)
         p.add_argument("--rtol", type=float, default=1e-8)
         p.add_argument("--mu", type=float, default=1e-3)
         p.add_argument("--mumps-max-dofs", type=int, default=2_000_000)
@@ -285,10 +294,7 @@ def main(argv=None) -> None:
     w.add_argument("--solver", default="fieldsplit")
     w.add_argument("--ksp-type", default="minres")
     w.add_argument("--preconditioner", default="diagonal")
-    w.add_argument("--velocity-operator", default="laplacian", choices=("laplacian", "strain"))
-    w.add_argument("--velocity-smoother", default="chebyshev", choices=("chebyshev", "sor"))
-    w.add_argument("--velocity-sweeps", type=int, default=2)
-    w.add_argument("--viscous-form", default="gradient", choices=("gradient", "strain"))
+    _solver_arguments(w)
     w.add_argument("--rtol", type=float, default=1e-8)
     w.add_argument("--mu", type=float, default=1e-3)
     w.add_argument("--petsc-options", default="")
