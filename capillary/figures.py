@@ -368,12 +368,23 @@ def wall_shear_stress_surface(run_dir: Path, comm: MPI.Comm) -> SurfaceData:
     """The WSS (Pa) of ``flow/flow.bp`` at its dP (dP_ref) on the wall
     triangles, by :func:`capillary.flow.wall_shear_stress` (collective)."""
     from capillary import checkpoint, flow
-    from capillary.geometry import tags
     from capillary.stages import FLOW_CHECKPOINT
 
     fck = checkpoint.read_flow(Path(run_dir) / "flow" / FLOW_CHECKPOINT, comm)
-    sol = flow.StokesSolution.from_checkpoint(fck)
-    field_, stats = flow.wall_shear_stress(sol, percentiles=())
+    return wss_surface(flow.StokesSolution.from_checkpoint(fck), comm)
+
+
+def wss_surface(sol, comm: MPI.Comm, field_=None, mean: float | None = None) -> SurfaceData:
+    """The WSS (Pa) of the Stokes solution ``sol`` on the wall triangles
+    (collective).  ``field_`` and ``mean``: the WSS field and its area mean
+    of :func:`capillary.flow.wall_shear_stress` when the caller has them
+    (the postprocess stage), else computed here."""
+    from capillary import flow
+    from capillary.geometry import tags
+
+    if field_ is None or mean is None:
+        field_, stats = flow.wall_shear_stress(sol, percentiles=())
+        mean = stats["mean"]
     msh = sol.lumen.mesh
     facets = _owned(msh, sol.lumen.facet_tags.find(tags.WALL))
     cells = _cell_of_facet(msh, facets)
@@ -382,7 +393,7 @@ def wall_shear_stress_surface(run_dir: Path, comm: MPI.Comm) -> SurfaceData:
     tri = _orient_away(msh, _triangles(msh, facets), cells)
     frame, origin = villus_frame(msh, sol.lumen.facet_tags, tri, comm)
     return _surface("wall_shear_stress", tri, values, "Pa", comm,
-                    {"dP": sol.dP, "frame": frame, "origin": origin, "summary_mean": stats["mean"]})
+                    {"dP": sol.dP, "frame": frame, "origin": origin, "summary_mean": float(mean)})
 
 
 # ----------------------------------------------------------------- O2
@@ -817,7 +828,8 @@ def draw_sections(sec: Sections, out: Path, formats=("png",)) -> Path:
 
 def write_run_figures(run_dir: Path, comm: MPI.Comm, formats=("png",), *, dP: float | None = None,
                       out: Path | None = None, summary: dict | Path | None = None,
-                      max_triangles: int = MAX_TRIANGLES) -> dict:
+                      max_triangles: int = MAX_TRIANGLES, wss: SurfaceData | None = None,
+                      o2: O2Fields | None = None) -> dict:
     """Write the four pictures of a run (collective; see the module docstring).
 
     ``run_dir``: a run directory whose flow and transport stages are
@@ -828,8 +840,11 @@ def write_run_figures(run_dir: Path, comm: MPI.Comm, formats=("png",), *, dP: fl
     since ``run_dir/postprocess`` is committed after the stage returns);
     ``dP``: the sweep point of the flux and section pictures (default the
     largest); ``formats``: file types (each picture is written in every one,
-    side by side).  Returns {name: path of its first format, relative to
-    ``run_dir`` when inside it} on every rank."""
+    side by side).  ``wss`` (:func:`wss_surface`) and ``o2`` (the fields of
+    that sweep point): what the caller has in memory already (the
+    postprocess stage), instead of reading the checkpoints again.  Returns
+    {name: path of its first format, relative to ``run_dir`` when inside
+    it} on every rank."""
     import time
 
     run_dir = Path(run_dir)
@@ -842,11 +857,13 @@ def write_run_figures(run_dir: Path, comm: MPI.Comm, formats=("png",), *, dP: fl
     _root_value(comm, lambda: out.mkdir(parents=True, exist_ok=True))
     paths: dict[str, Path] = {}
     paths["sweep"] = _root_value(comm, lambda: draw_sweep(info.summary, out, formats))
-    wss = wall_shear_stress_surface(run_dir, comm)
+    if wss is None:
+        wss = wall_shear_stress_surface(run_dir, comm)
     paths["wall_shear_stress"] = _root_value(comm, lambda: draw_wall_shear_stress(wss, out, formats, max_triangles))
     del wss
     if info.summary.get("sweep"):
-        o2 = read_o2_fields(run_dir, comm, info, dP)
+        if o2 is None or not math.isclose(o2.dP, _pick_dP(info, dP), rel_tol=1e-12):
+            o2 = read_o2_fields(run_dir, comm, info, dP)
         wall, villus = o2_flux_surfaces(o2, comm)
         paths["o2_flux"] = _root_value(comm, lambda: draw_o2_flux(wall, villus, out, formats, max_triangles))
         del wall, villus
@@ -863,7 +880,7 @@ def write_run_figures(run_dir: Path, comm: MPI.Comm, formats=("png",), *, dP: fl
     return result
 
 
-__all__ = ["write_run_figures", "wall_shear_stress_surface", "read_o2_fields", "o2_flux_surfaces",
+__all__ = ["write_run_figures", "wall_shear_stress_surface", "wss_surface", "read_o2_fields", "o2_flux_surfaces",
            "concentration_sections", "cluster_decimate", "villus_frame", "run_info", "draw_sweep",
            "draw_wall_shear_stress", "draw_o2_flux", "draw_sections", "SurfaceData", "Sections", "O2Fields",
            "RunInfo", "FIGURES", "MAX_TRIANGLES", "GATHER_CAP", "SECTION_SAMPLES", "SECTION_FRACTIONS"]

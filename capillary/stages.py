@@ -563,14 +563,15 @@ def transport_stage(ctx: StageContext) -> dict:
 # --------------------------------------------------------------- postprocess
 
 
-def _wss_stats(sol, flow) -> dict:
-    """Area-weighted WSS statistics over WALL (Pa): mean, sd, min, max, p5, p50, p95."""
+def _wss_stats(sol, flow) -> tuple[dict, Any]:
+    """Area-weighted WSS statistics over WALL (Pa): mean, sd, min, max, p5,
+    p50, p95; and the WSS field they come from."""
     import ufl
     from dolfinx import fem
 
     from capillary.geometry import tags
 
-    _, st = flow.wall_shear_stress(sol, percentiles=(5, 50, 95))
+    field_, st = flow.wall_shear_stress(sol, percentiles=(5, 50, 95))
     msh = sol.lumen.mesh
     ds = ufl.Measure("ds", domain=msh, subdomain_data=sol.lumen.facet_tags, metadata={"quadrature_degree": 4})
     _, t_tan = flow.traction(sol)
@@ -578,7 +579,7 @@ def _wss_stats(sol, flow) -> dict:
     wss = ufl.sqrt(ufl.inner(t_tan, t_tan) + 1e-300)
     var = msh.comm.allreduce(fem.assemble_scalar(fem.form((wss - mean) ** 2 * ds(tags.WALL))), op=MPI.SUM)
     return {"mean": st["mean"], "sd": math.sqrt(max(var, 0.0) / st["area"]), "min": st["min"], "max": st["max"],
-            "p5": st["p5"], "p50": st["p50"], "p95": st["p95"]}
+            "p5": st["p5"], "p50": st["p50"], "p95": st["p95"]}, field_
 
 
 def postprocess_stage(ctx: StageContext) -> dict:
@@ -621,7 +622,14 @@ def postprocess_stage(ctx: StageContext) -> dict:
     Q_ref = -q[tags.facet_name(sol.inlet)]
     R = sol.dP / Q_ref
     umax_ref = flow.u_max(sol)
-    wss = _wss_stats(sol, flow)
+    wss, wss_field = _wss_stats(sol, flow)
+    # the pictures' WSS surface from this solution (not a second read of flow.bp)
+    figures_wss = None
+    if cfg.output.figures:
+        from capillary.figures import wss_surface
+
+        figures_wss = wss_surface(sol, comm, wss_field, wss["mean"])
+    del wss_field
     R0 = scaling.equivalent_radius(V_lum, L) if L else math.sqrt(tm["INLET"] / math.pi)
     # N_max
     mck = read_checkpoint(ctx.input("transport", MAX_POINT) / "c_max.bp", comm, ("facet_tags",),
@@ -638,6 +646,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
     points = [(p, d) for p, d, _res in ctx.points_of("transport") if p.id != MAX_POINT]
     law = haemoglobin_law(cfg)
     rows = []
+    figures_o2 = None  # the largest dP's fields, which the pictures show (not read again there)
     if points:
         # the transport stage's problems if this process built them (capillary run), else built now;
         # evaluate() assembles residual vectors: their matrices and solvers are freed (or never built)
@@ -651,6 +660,10 @@ def postprocess_stage(ctx: StageContext) -> dict:
                                                                       "c_flow": ("Discontinuous Lagrange", deg)})
             rf = pf.evaluate(ck["c_full"], dP, law=law)
             rl = pl.evaluate(lumen.from_parent(ck["c_flow"], ("Lagrange", deg), name="c"), dP, law=law)
+            if cfg.output.figures and dP == max(float(p.params["dP"]) for p, _ in points):
+                from capillary.figures import O2Fields
+
+                figures_o2 = O2Fields(vm, ck["c_full"], dP, phys.D, phys.c_mat_ug_um3)
             rows.append({
                 "dP": dP, "Q": s * Q_ref, "u_max": s * umax_ref,
                 "Pe_eff": scaling.peclet_eff(phys.B, s * umax_ref, R0, phys.D),
@@ -693,7 +706,8 @@ def postprocess_stage(ctx: StageContext) -> dict:
     if cfg.output.figures:
         from capillary.figures import write_run_figures
 
-        figs = write_run_figures(ctx.run_dir, comm, out=ctx.out / "figures", summary=summary)
+        figs = write_run_figures(ctx.run_dir, comm, out=ctx.out / "figures", summary=summary, wss=figures_wss,
+                                 o2=figures_o2)
         res["figures"] = {k: str(v) for k, v in figs.items()}
     return res
 

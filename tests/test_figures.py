@@ -64,9 +64,18 @@ def tiny_run(shared_tmp, comm):
     run = shared_tmp / f"figures-run-{comm.size}"
     assert main(["-q", "run", str(cfg), "--out", str(run)]) == 0
     comm.barrier()
-    paths = F.write_run_figures(run, comm)
+    # the postprocess stage drew them from the solution and fields it had in memory; keep its pixels
+    staged = on_root(comm, lambda: {name: _pixels(run / "postprocess" / "figures" / f"{name}.png")
+                                    for name in F.FIGURES})
+    paths = F.write_run_figures(run, comm)  # drawn again, every field read from the checkpoints
     info = F.run_info(run, comm)
-    return run, paths, info
+    return run, paths, info, staged
+
+
+def _pixels(path):
+    import matplotlib.pyplot as plt
+
+    return plt.imread(path)
 
 
 def assert_png(path, shape, colour_mapped: bool):
@@ -156,29 +165,43 @@ def _check_sections(o2, info, comm):
 
 
 def test_the_four_pictures_are_drawn(tiny_run, comm):
-    run, paths, _ = tiny_run
+    run, paths, _, _ = tiny_run
     _check_pngs(run, paths, comm)
 
 
+def test_stage_pictures_equal_those_from_the_checkpoints(tiny_run, comm):
+    """The postprocess stage draws from the Stokes solution and the largest dP's c it holds
+    (no second read of flow.bp, velocity.bp and c_full): the same pixels as from the files."""
+    _check_staged(tiny_run, comm)
+
+
+def _check_staged(tiny_run, comm):
+    run, _, _, staged = tiny_run
+    if comm.rank == 0:
+        for name in F.FIGURES:
+            again = _pixels(run / "postprocess" / "figures" / f"{name}.png")
+            assert np.array_equal(staged[name], again), name
+
+
 def test_wall_shear_stress_against_poiseuille(tiny_run, comm):
-    run, _, info = tiny_run
+    run, _, info, _ = tiny_run
     _check_wss(run, info, comm)
 
 
 def test_o2_flux_totals_and_sections(tiny_run, comm):
-    run, _, info = tiny_run
+    run, _, info, _ = tiny_run
     o2 = _check_flux(run, info, comm)
     _check_sections(o2, info, comm)
 
 
 def test_a_dP_not_in_the_sweep_is_refused(tiny_run, comm):
-    run, _, info = tiny_run
+    run, _, info, _ = tiny_run
     with pytest.raises(ValueError, match=r"dP = 3 Pa is not a point of the sweep \(the sweep has 0.5, 5 Pa\)"):
         F.read_o2_fields(run, comm, info, dP=3.0)
 
 
 def test_other_formats_and_a_given_dP(tiny_run, shared_tmp, comm):
-    run, _, _ = tiny_run
+    run, _, _, _ = tiny_run
     out = shared_tmp / f"figures-pdf-{comm.size}"
     paths = F.write_run_figures(run, comm, formats=("png", "pdf"), dP=0.5, out=out, max_triangles=150)
     assert paths["o2_flux"] == str(out / "o2_flux.png")
@@ -190,9 +213,10 @@ def test_other_formats_and_a_given_dP(tiny_run, shared_tmp, comm):
 
 @pytest.mark.mpi
 def test_figures_of_a_run_on_two_ranks(tiny_run, comm):
-    run, paths, info = tiny_run
+    run, paths, info, _ = tiny_run
     assert info.summary["run"]["run_ranks"] == 2
     _check_pngs(run, paths, comm)
+    _check_staged(tiny_run, comm)
     _check_wss(run, info, comm)
     o2 = _check_flux(run, info, comm)
     _check_sections(o2, info, comm)
