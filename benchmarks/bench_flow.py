@@ -255,14 +255,16 @@ def poiseuille(args) -> None:
 
 
 def _solver_arguments(p: argparse.ArgumentParser) -> None:
-    """The velocity-solver options of FlowSettings as CLI options, their defaults and
-    choices read from the dataclass (one place to change them)."""
+    """The velocity-solver options and the tolerance of FlowSettings as CLI options, their
+    defaults and choices read from the dataclass (one place to change them)."""
     sys.path.insert(0, str(ROOT))
     from capillary.config import FlowSettings
     for f in dataclasses.fields(FlowSettings):
         if f.name in ("viscous_form", "velocity_operator", "velocity_smoother", "velocity_sweeps"):
             kind = {"choices": f.metadata["choices"]} if "choices" in f.metadata else {"type": int}
             p.add_argument("--" + f.name.replace("_", "-"), default=f.default, **kind)
+        elif f.name == "ksp_rtol":
+            p.add_argument("--rtol", type=float, default=f.default, help="MINRES relative tolerance")
 
 
 def main(argv=None) -> None:
@@ -281,7 +283,6 @@ def main(argv=None) -> None:
         p.add_argument("--ksp-type", default="minres")
         p.add_argument("--preconditioner", default="diagonal")
         _solver_arguments(p)
-        p.add_argument("--rtol", type=float, default=1e-8)
         p.add_argument("--mu", type=float, default=1e-3)
         p.add_argument("--mumps-max-dofs", type=int, default=2_000_000)
         p.add_argument("--petsc-options", default="")
@@ -295,7 +296,6 @@ def main(argv=None) -> None:
     w.add_argument("--ksp-type", default="minres")
     w.add_argument("--preconditioner", default="diagonal")
     _solver_arguments(w)
-    w.add_argument("--rtol", type=float, default=1e-8)
     w.add_argument("--mu", type=float, default=1e-3)
     w.add_argument("--petsc-options", default="")
     args = ap.parse_args(argv)

@@ -204,7 +204,8 @@ class FlowSettings:
 
     solver: str = _f("fieldsplit", "block-preconditioned MINRES, or the direct MUMPS solve for comparison",
                      choices=("fieldsplit", "mumps"))
-    ksp_rtol: float = _f(1e-8, "relative residual tolerance of the Krylov solver", check="positive")
+    ksp_rtol: float = _f(1e-7, "relative residual tolerance of the Krylov solver (1e-7 keeps R, u_max, the WSS, N and "
+                         "N_flow within 1e-6 of the converged solve: docs/flow.md)", check="positive")
     ksp_max_it: int = _f(1000, "maximum Krylov iterations", check="positive_int")
     ksp_type: str = _f("minres", "outer Krylov method of the fieldsplit solver (fgmres if an inner solve "
                        "is itself a Krylov iteration, e.g. fieldsplit_p_ksp_type = cg)",

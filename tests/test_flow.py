@@ -17,7 +17,7 @@ down to < 0.5 % is ``benchmarks/bench_flow.py poiseuille``.
 
 Measured: the flux Q = b.x / dP (b the right-hand side) is far less
 sensitive to the error of an iterative solve than the velocity: R from MINRES
-(rtol 1e-8) agrees with MUMPS to ~1e-13 where u_max agrees to ~1e-8.
+(rtol 1e-7) agrees with MUMPS to ~1e-11 where u_max agrees to ~4e-8.
 """
 
 import math
@@ -55,17 +55,17 @@ RCAP_TOL = bound("flow.R_cap.tube", 2.5e-2, measured=1.752e-2)       # R_cap / e
 # exact properties of the discrete problem: round-off
 BALANCE_TOL = bound("flow.balance.direct", 1e-12, measured=3.3e-15)  # sum of outward fluxes / Q, MUMPS
 LINEAR_TOL = bound("flow.linearity", 1e-12, measured=1.54e-14)
-SWAP_TOL = bound("flow.swap", 1e-12, measured=3.28e-14)
+SWAP_TOL = bound("flow.swap", 1e-11, measured=3.96e-12)  # two MINRES solves at rtol 1e-7
 K3_TOL = bound("flow.k3", 1e-12, measured=6.9e-15)
 RANKS_TOL = bound("flow.R.ranks", 1e-12, measured=3.1e-15)
 # solvers against each other: R from MINRES to ~1e-13, the velocity and the R of FGMRES
 # (non-symmetric) to the solver tolerance (module docstring); they scatter over a decade
 # between meshes and runs
-FS_R_TOL = bound("flow.R.fieldsplit_vs_mumps", 1e-12, measured=1.56e-13)
-FS_UMAX_TOL = bound("flow.u_max.fieldsplit_vs_mumps", 3.3e-8, measured=1.12e-8)
+FS_R_TOL = bound("flow.R.fieldsplit_vs_mumps", 3e-11, measured=1.26e-11)
+FS_UMAX_TOL = bound("flow.u_max.fieldsplit_vs_mumps", 1e-7, measured=4.32e-8)
 SWEEPS_R_TOL = bound("flow.R.sweeps", 1e-12, measured=3.35e-14)
-TRI_RES_TOL = bound("flow.triangular.true_residual", 1.5e-8, measured=9.87e-9)
-TRI_R_TOL = bound("flow.R.triangular_vs_mumps", 1.4e-9, measured=4.81e-10)
+TRI_RES_TOL = bound("flow.triangular.true_residual", 1.8e-7, measured=1.16e-7)
+TRI_R_TOL = bound("flow.R.triangular_vs_mumps", 1.8e-9, measured=7.34e-10)
 RATIO_TOL = bound("flow.branched.daughters", 1.5e-2, measured=5.17e-3)
 # the gradient and strain forms of the viscous term (the same exact solution): R of the two LU
 # solutions on the branched villus at wall size 2 and 1.41 (1 and 2 ranks, one mesh each)
@@ -100,7 +100,7 @@ def lumen(comm, shared_tmp):
 
 @pytest.fixture(scope="module")
 def sol(lumen):
-    """The default solver (MINRES + fieldsplit, rtol 1e-8)."""
+    """The default solver (MINRES + fieldsplit, rtol 1e-7)."""
     return flow.solve_stokes(lumen, DP, MU, FlowSettings())
 
 
@@ -228,7 +228,8 @@ def test_triangular_preconditioner(branched, branched_direct_strain):
     tri = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_type="fgmres", preconditioner="triangular",
                                                            viscous_form="strain", velocity_operator="strain"))
     assert tri.info["sub_pc"] == {"u": "gamg", "p": "ksp"}
-    # FGMRES stops on the true residual (rtol 1e-8); its R error is ~0.05 of that
+    # FGMRES stops on its residual estimate (rtol 1e-7; the true residual measured 1.16e-7); its R error is
+    # ~0.01 of that
     assert tri.info["true_residual"] < TRI_RES_TOL
     assert abs(flow.resistance(tri) / flow.resistance(branched_direct_strain) - 1) < TRI_R_TOL
     with pytest.raises(ValueError, match="MINRES"):
@@ -238,7 +239,7 @@ def test_triangular_preconditioner(branched, branched_direct_strain):
 def test_fieldsplit_matches_mumps(lumen, sol, direct):
     assert direct.ksp_reason == "CONVERGED_ITS"
     assert abs(flow.resistance(sol) / flow.resistance(direct) - 1) < FS_R_TOL
-    # the velocity is linear in the solver error: rtol 1e-8 of the preconditioned residual
+    # the velocity is linear in the solver error: rtol 1e-7 of the preconditioned residual
     assert abs(flow.u_max(sol) / flow.u_max(direct) - 1) < FS_UMAX_TOL
     assert sol.info["sub_pc"] == {"u": "hmg", "p": "jacobi"}
     assert direct.info["sub_pc"] == {"pc": "lu", "factor": "mumps"}

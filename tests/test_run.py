@@ -160,8 +160,8 @@ def _check_run(run: Path, ranks: int):
     # R_cap = R / capillary volume: R up and the volume down, both by the faceting
     R_cap_exact = R_exact / (math.pi * R0**2 * L)
     assert 0 < fl["R_cap"] / R_cap_exact - 1 < bound("run.R_cap.tiny", 1.5e-1, measured=1.238e-1)
-    # one sum of int u.n over the openings, relative to Q: the Krylov solve's (ksp_rtol = 1e-8) mass balance
-    assert abs(fl["Q_balance"]) < bound("run.Q_balance.tiny", 4e-8, measured=1.41e-8)
+    # one sum of int u.n over the openings, relative to Q: the Krylov solve's (ksp_rtol = 1e-7) mass balance
+    assert abs(fl["Q_balance"]) < bound("run.Q_balance.tiny", 2e-7, measured=8.06e-8)
     # the skeleton of the straight tube is its axis between the cut planes: exactly L on every mesh measured
     assert abs(g["capillary_length"] / L - 1) <= bound("run.length.tiny", 1e-12, measured=0.0)
     # P1 with about two cells across the tissue overestimates the flux (the Galerkin energy bounds
