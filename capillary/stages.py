@@ -647,6 +647,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
     law = haemoglobin_law(cfg)
     rows = []
     figures_o2 = None  # the largest dP's fields, which the pictures show (not read again there)
+    dP_top = max((float(p.params["dP"]) for p, _ in points), default=None)
     if points:
         # the transport stage's problems if this process built them (capillary run), else built now;
         # evaluate() assembles residual vectors: their matrices and solvers are freed (or never built)
@@ -660,7 +661,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
                                                                       "c_flow": ("Discontinuous Lagrange", deg)})
             rf = pf.evaluate(ck["c_full"], dP, law=law)
             rl = pl.evaluate(lumen.from_parent(ck["c_flow"], ("Lagrange", deg), name="c"), dP, law=law)
-            if cfg.output.figures and dP == max(float(p.params["dP"]) for p, _ in points):
+            if cfg.output.figures and dP == dP_top:
                 from capillary.figures import O2Fields
 
                 figures_o2 = O2Fields(vm, ck["c_full"], dP, phys.D, phys.c_mat_ug_um3)
