@@ -65,7 +65,7 @@ FS_R_TOL = bound("flow.R.fieldsplit_vs_mumps", 3e-11, measured=1.26e-11)
 FS_UMAX_TOL = bound("flow.u_max.fieldsplit_vs_mumps", 1e-7, measured=4.32e-8)
 SWEEPS_R_TOL = bound("flow.R.sweeps", 1e-12, measured=3.35e-14)
 TRI_RES_TOL = bound("flow.triangular.true_residual", 1.8e-7, measured=1.16e-7)
-TRI_R_TOL = bound("flow.R.triangular_vs_mumps", 1.8e-9, measured=7.34e-10)
+TRI_R_TOL = bound("flow.R.triangular_vs_mumps", 5.5e-9, measured=2.74e-9)  # the worst of two machines
 RATIO_TOL = bound("flow.branched.daughters", 1.5e-2, measured=5.17e-3)
 # the gradient and strain forms of the viscous term (the same exact solution): R of the two LU
 # solutions on the branched villus at wall size 2 and 1.41 (1 and 2 ranks, one mesh each)
@@ -228,8 +228,8 @@ def test_triangular_preconditioner(branched, branched_direct_strain):
     tri = flow.solve_stokes(branched, DP, MU, FlowSettings(ksp_type="fgmres", preconditioner="triangular",
                                                            viscous_form="strain", velocity_operator="strain"))
     assert tri.info["sub_pc"] == {"u": "gamg", "p": "ksp"}
-    # FGMRES stops on its residual estimate (rtol 1e-7; the true residual measured 1.16e-7); its R error is
-    # ~0.01 of that
+    # FGMRES stops on its residual estimate (rtol 1e-7; the true residual measured 9.2e-8..1.16e-7); its R
+    # error is 0.006-0.03 of that, depending on the machine's round-off (docs/flow.md)
     assert tri.info["true_residual"] < TRI_RES_TOL
     assert abs(flow.resistance(tri) / flow.resistance(branched_direct_strain) - 1) < TRI_R_TOL
     with pytest.raises(ValueError, match="MINRES"):
