@@ -463,10 +463,22 @@ def _plan(stages: Sequence[Stage], config, run_dir: Path, force: bool, until: st
         diff = config_diff(old.get("config", {}), cfg)
         if not force:
             shown = "\n  ".join(diff[:20]) + ("\n  ..." if len(diff) > 20 else "")
+            # a key the stored configuration lacks is a setting added to capillary since the run was made
+            added = [d.split(":", 1)[0] for d in diff if ": '<absent>' -> " in d]
+            since = (f"\n{', '.join(added)}: absent from the manifest, which another version of capillary "
+                     f"wrote ({old.get('created', 'date unknown')}); they take their defaults here"
+                     if added else "")
+            if frozen:  # capillary postprocess: the run's own configuration, nothing recomputed
+                raise PipelineError(
+                    f"{run_dir}: its configuration, as this capillary reads it, is not the one its stages were "
+                    f"computed with (SHA-256 {old['config_sha256'][:12]} stored, {chash[:12]} now); changed keys:"
+                    f"\n  {shown}{since}\npost-processing uses a run's own configuration only: recompute the run "
+                    f"with `capillary run CONFIG --force --out {run_dir}`, or post-process it with the capillary "
+                    "that wrote it")
             raise PipelineError(
                 f"{run_dir} holds a run of another configuration (SHA-256 {old['config_sha256'][:12]}, this one "
-                f"{chash[:12]}); changed keys:\n  {shown}\nuse --force to recompute the changed stages there, "
-                "or --out to choose another run directory")
+                f"{chash[:12]}); changed keys:\n  {shown}{since}\nuse --force to recompute the changed stages "
+                "there, or --out to choose another run directory")
         notes.append("configuration changed (--force): " + "; ".join(diff[:5]) + (" ..." if len(diff) > 5 else ""))
     run, discard, pts_run, pts_discard = [], [], {}, {}
     stale = False  # an earlier stage is recomputed: everything after is stale

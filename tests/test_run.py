@@ -278,6 +278,37 @@ def test_truncated_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys):
     _refused(["postprocess", str(run)], run, "(truncated or changed)", capsys, comm)
 
 
+def _as_if_written_by_another_version(comm, run: Path, edit) -> None:
+    """Edit the stored configuration of ``run`` as another capillary would have written it, with the
+    hash of that configuration (what such a manifest holds)."""
+
+    def do():
+        p = run / pl.MANIFEST
+        m = json.loads(p.read_text())
+        edit(m["config"])
+        m["config_sha256"] = pl.sha256_json(m["config"])
+        p.write_text(json.dumps(m))
+
+    on_root(comm, do)
+
+
+def test_a_run_of_another_capillary_version_is_refused_with_the_reason(tiny_run, tiny_config, shared_tmp, comm,
+                                                                       capsys):
+    """A manifest without a key added since (or with one since removed): post-processing, which uses the run's
+    own configuration, says so and what to do (not `--force`, which it does not have); so does a resume."""
+    run = copy_run(comm, tiny_run, shared_tmp / f"older-{comm.size}")
+    _as_if_written_by_another_version(comm, run, lambda c: c["flow"].pop("viscous_form"))
+    _refused(["postprocess", str(run)], run, "flow.viscous_form: '<absent>' -> 'gradient'", capsys, comm)
+    _refused(["postprocess", str(run)], run, "post-processing uses a run's own configuration only: recompute the "
+             f"run with `capillary run CONFIG --force --out {run}`", capsys, comm)
+    _refused(["run", str(tiny_config), "--out", str(run)], run,
+             "flow.viscous_form: absent from the manifest, which another version of capillary wrote", capsys, comm)
+    newer = copy_run(comm, tiny_run, shared_tmp / f"newer-{comm.size}")
+    _as_if_written_by_another_version(comm, newer, lambda c: c["flow"].update(velocity_block="aij"))
+    _refused(["postprocess", str(newer)], newer, "manifest.json: the run's configuration is not valid for this "
+             "capillary: flow.velocity_block: unknown key in [flow]", capsys, comm)
+
+
 def test_postprocess_of_a_stage_not_yet_run_is_refused(tiny_config, shared_tmp, comm, capsys):
     run = shared_tmp / f"until-flow-{comm.size}"
     assert main(["-q", "run", str(tiny_config), "--out", str(run), "--until", "flow"]) == 0
@@ -293,6 +324,7 @@ def test_rerun_and_refusals_on_two_ranks(tiny_run, tiny_config, shared_tmp, comm
     test_a_run_directory_of_another_configuration_is_refused(tiny_run, shared_tmp, comm, capsys)
     test_missing_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys)
     test_truncated_checkpoint_is_refused(tiny_run, shared_tmp, comm, capsys)
+    test_a_run_of_another_capillary_version_is_refused_with_the_reason(tiny_run, tiny_config, shared_tmp, comm, capsys)
 
 
 # ------------------------------------------------ any number of ranks

@@ -18,7 +18,7 @@ def run(args) -> int:
 
     from capillary import pipeline, stages
     from capillary.commands.run import print_outcome
-    from capillary.config import RunConfig, from_dict
+    from capillary.config import ConfigError, RunConfig, from_dict
 
     comm = MPI.COMM_WORLD
     run_dir = Path(args.run_dir)
@@ -30,7 +30,13 @@ def run(args) -> int:
         return m["config"]
 
     cfg = pipeline.on_root(comm, load)
-    config = from_dict(RunConfig, cfg)
+    try:
+        config = from_dict(RunConfig, cfg)
+    except ConfigError as e:  # a key since removed or renamed, or a value no longer allowed
+        raise ConfigError(f"{run_dir / pipeline.MANIFEST}: the run's configuration is not valid for this "
+                          f"capillary: {e}; another version of capillary wrote it: recompute the run with "
+                          f"`capillary run CONFIG --force --out {run_dir}`, or post-process it with the "
+                          "capillary that wrote it") from None
     try:
         rep = pipeline.run(stages.default_stages(), config, run_dir, comm, redo=("postprocess",),
                            only=("postprocess",), command=" ".join(["capillary"] + sys.argv[1:]))
