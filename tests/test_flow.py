@@ -62,7 +62,7 @@ RANKS_TOL = bound("flow.R.ranks", 1e-12, measured=3.1e-15)
 # (non-symmetric) to the solver tolerance (module docstring); they scatter over a decade
 # between meshes and runs
 FS_R_TOL = bound("flow.R.fieldsplit_vs_mumps", 3e-11, measured=1.26e-11)
-FS_UMAX_TOL = bound("flow.u_max.fieldsplit_vs_mumps", 1e-7, measured=4.32e-8)
+FS_UMAX_TOL = bound("flow.u_max.fieldsplit_vs_mumps", 1e-7, measured=4.27e-8)
 SWEEPS_R_TOL = bound("flow.R.sweeps", 1e-12, measured=3.35e-14)
 TRI_RES_TOL = bound("flow.triangular.true_residual", 1.8e-7, measured=1.16e-7)
 TRI_R_TOL = bound("flow.R.triangular_vs_mumps", 5.5e-9, measured=2.74e-9)  # the worst of two machines
