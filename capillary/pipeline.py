@@ -125,6 +125,13 @@ def config_diff(old: dict, new: dict) -> list[str]:
     return lines
 
 
+def other_version_advice(run_dir: Path) -> str:
+    """What to do with a run directory whose stored configuration this
+    capillary reads differently (another version wrote it)."""
+    return (f"recompute the run with `capillary run CONFIG --force --out {run_dir}`, or post-process it with the "
+            "capillary that wrote it")
+
+
 def _section(d: dict, dotted: str):
     node: Any = d
     for k in dotted.split("."):
@@ -464,7 +471,7 @@ def _plan(stages: Sequence[Stage], config, run_dir: Path, force: bool, until: st
         if not force:
             shown = "\n  ".join(diff[:20]) + ("\n  ..." if len(diff) > 20 else "")
             # a key the stored configuration lacks is a setting added to capillary since the run was made
-            added = [d.split(":", 1)[0] for d in diff if ": '<absent>' -> " in d]
+            added = sorted(set(_flatten(cfg)) - set(_flatten(old.get("config", {}))))
             since = (f"\n{', '.join(added)}: absent from the manifest, which another version of capillary "
                      f"wrote ({old.get('created', 'date unknown')}); they take their defaults here"
                      if added else "")
@@ -472,9 +479,8 @@ def _plan(stages: Sequence[Stage], config, run_dir: Path, force: bool, until: st
                 raise PipelineError(
                     f"{run_dir}: its configuration, as this capillary reads it, is not the one its stages were "
                     f"computed with (SHA-256 {old['config_sha256'][:12]} stored, {chash[:12]} now); changed keys:"
-                    f"\n  {shown}{since}\npost-processing uses a run's own configuration only: recompute the run "
-                    f"with `capillary run CONFIG --force --out {run_dir}`, or post-process it with the capillary "
-                    "that wrote it")
+                    f"\n  {shown}{since}\npost-processing uses a run's own configuration only: "
+                    + other_version_advice(run_dir))
             raise PipelineError(
                 f"{run_dir} holds a run of another configuration (SHA-256 {old['config_sha256'][:12]}, this one "
                 f"{chash[:12]}); changed keys:\n  {shown}{since}\nuse --force to recompute the changed stages "
@@ -1030,5 +1036,6 @@ def status(run_dir: str | Path) -> dict[str, str]:
 
 __all__ = ["Stage", "Point", "StageContext", "Plan", "RunReport", "PipelineError", "run", "plan", "status",
            "read_manifest", "config_hash", "hashable_config", "canonical_json", "sha256_json", "sha256_file",
-           "write_json", "atomic_write_text", "verify_outputs", "listing", "on_root", "MANIFEST"]
+           "write_json", "atomic_write_text", "verify_outputs", "listing", "on_root", "other_version_advice",
+           "MANIFEST"]
 

@@ -58,9 +58,9 @@ LINEAR_TOL = bound("flow.linearity", 1e-12, measured=1.54e-14)
 SWAP_TOL = bound("flow.swap", 1e-11, measured=3.96e-12)  # two MINRES solves at rtol 1e-7
 K3_TOL = bound("flow.k3", 1e-12, measured=6.9e-15)
 RANKS_TOL = bound("flow.R.ranks", 1e-12, measured=3.1e-15)
-# solvers against each other: R from MINRES to ~1e-13, the velocity and the R of FGMRES
-# (non-symmetric) to the solver tolerance (module docstring); they scatter over a decade
-# between meshes and runs
+# solvers against each other: R from MINRES to ~1e-11 at rtol 1e-7, the velocity and the R of
+# FGMRES (non-symmetric) to the solver tolerance (module docstring); they scatter over a decade
+# between meshes and runs, and FGMRES's between machines
 FS_R_TOL = bound("flow.R.fieldsplit_vs_mumps", 3e-11, measured=1.26e-11)
 FS_UMAX_TOL = bound("flow.u_max.fieldsplit_vs_mumps", 1e-7, measured=4.27e-8)
 SWEEPS_R_TOL = bound("flow.R.sweeps", 1e-12, measured=3.35e-14)

@@ -34,9 +34,8 @@ def run(args) -> int:
         config = from_dict(RunConfig, cfg)
     except ConfigError as e:  # a key since removed or renamed, or a value no longer allowed
         raise ConfigError(f"{run_dir / pipeline.MANIFEST}: the run's configuration is not valid for this "
-                          f"capillary: {e}; another version of capillary wrote it: recompute the run with "
-                          f"`capillary run CONFIG --force --out {run_dir}`, or post-process it with the "
-                          "capillary that wrote it") from None
+                          f"capillary: {e}; another version of capillary wrote it: "
+                          + pipeline.other_version_advice(run_dir)) from None
     try:
         rep = pipeline.run(stages.default_stages(), config, run_dir, comm, redo=("postprocess",),
                            only=("postprocess",), command=" ".join(["capillary"] + sys.argv[1:]))
