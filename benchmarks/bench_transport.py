@@ -19,7 +19,8 @@ Run from the worktree root, each study under the CPU lock::
              and lumen-averaged enhancement (Fig 3D); a PNG figure.
 ``solvers``  iterations and time per dP point (Pe_eff up to ~1e3) at two
              mesh sizes, for each preconditioner and MUMPS, on 1 and 2 ranks
-             (one ``mpirun -n k`` worker process per case).
+             (one ``mpirun -n k`` worker process per case); ``--problem``
+             full (default), flow (N_flow) or max (N_max, one solve).
 
 Meshes are cached in --cache (default /tmp/transport/bench).  The machine is
 shared: wall-clock times include other users' load.
@@ -299,6 +300,68 @@ PC_VARIANTS: dict[str, tuple[str, dict]] = {
 }
 PC_VARIANTS["composite-sgamg-asm-fresh"] = ("sor", dict(PC_VARIANTS["composite-sgamg-asm"][1],
                                                          sub_0_pc_gamg_reuse_interpolation=False))
+# ASM/ILU whose subdomain rows are factorised in the order of the flow (flow_ordered_subdomain):
+# "-flow" every row by the Stokes pressure (descending, upstream first), "-flow-rcm" the tissue rows
+# first in RCM order and then the lumen rows by the pressure; the subdomains carry their own
+# overlap (one layer by the matrix graph), so PETSc's is off and ILU keeps the given order
+for _name, _lev in (("asm-flow", 1), ("asm-flow-ilu0", 0), ("asm-flow-rcm", 1)):
+    PC_VARIANTS[_name] = ("asm", {"pc_asm_overlap": 0, "sub_pc_factor_mat_ordering_type": "natural",
+                                  "sub_pc_factor_levels": _lev})
+# the composite above (set up afresh at every dP) with the flow-ordered ASM as its second step
+PC_VARIANTS["composite-sgamg-asm-flow"] = ("sor", dict(
+    PC_VARIANTS["composite-sgamg-asm-fresh"][1], sub_1_pc_asm_overlap=0,
+    sub_1_sub_pc_factor_mat_ordering_type="natural"))
+
+
+def flow_ordered_subdomain(prob, sol, lumen_cells, tissue_rcm: bool):
+    """This rank's rows of the O2 operator with one layer of overlap (MatIncreaseOverlap on K's
+    graph), ordered along the flow: by the Stokes pressure at the nearest pressure dof, highest
+    (upstream) first, so that an ILU in this order factorises the advection from upstream to
+    downstream.  ``tissue_rcm``: the rows of dofs outside the lumen cells first, in reverse
+    Cuthill-McKee order of their own graph (the pure-diffusion part), then the lumen's by pressure.
+    Returns (overlapping IS, owned IS) for PCASMSetLocalSubdomains."""
+    import numpy as np
+    from petsc4py import PETSc
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+    from scipy.spatial import cKDTree
+
+    A = prob.K
+    n = prob.V.dofmap.index_map.size_local
+    _, j = cKDTree(sol.p.function_space.tabulate_dof_coordinates()).query(prob.V.tabulate_dof_coordinates())
+    key = sol.p.x.array[j]
+    lumen = np.zeros(len(key))
+    lumen[np.unique(prob.V.dofmap.list[lumen_cells].ravel())] = 1.0
+    rs, re = A.getOwnershipRange()
+    own = PETSc.IS().createStride(re - rs, rs, 1, comm=PETSc.COMM_SELF)
+    ovl = own.duplicate()
+    A.increaseOverlap(ovl, 1)
+    idx = ovl.getIndices()
+
+    def on_subdomain(values):  # owned values -> the subdomain's rows (some owned by other ranks)
+        v = A.createVecRight()
+        v.setArray(values[:n])
+        out = PETSc.Vec().createSeq(len(idx))
+        sct = PETSc.Scatter().create(v, ovl, out, None)
+        sct.scatter(v, out)
+        res = out.getArray().copy()
+        for o in (v, out, sct):
+            o.destroy()
+        return res
+
+    k, in_lumen = on_subdomain(key), on_subdomain(lumen) > 0.5
+    if tissue_rcm:
+        sub = A.createSubMatrices(ovl)[0]
+        ai, aj, _ = sub.getValuesCSR()
+        graph = csr_matrix((np.ones(len(aj)), aj, ai), shape=(len(idx), len(idx)))
+        sub.destroy()
+        t = np.flatnonzero(~in_lumen)
+        t = t[reverse_cuthill_mckee(graph[t][:, t].tocsr(), symmetric_mode=True)]
+        lum = np.flatnonzero(in_lumen)
+        order = np.concatenate([t, lum[np.argsort(-k[lum], kind="stable")]])
+    else:
+        order = np.argsort(-k, kind="stable")
+    return PETSc.IS().createGeneral(idx[order].astype(PETSc.IntType), comm=PETSc.COMM_SELF), own
 
 
 def worker(args) -> None:
@@ -322,12 +385,31 @@ def worker(args) -> None:
     S = TransportSettings(degree=args.degree, solver=solver, preconditioner=base if solver != "mumps" else "asm",
                           petsc_options=extra)
     t0 = time.perf_counter()
-    prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
+    if args.problem == "full":
+        prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
+    elif args.problem == "flow":
+        prob = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, S)
+    else:  # N_max: no flow, one solve
+        prob = tr.diffusion_limited_problem(vm, P, S)
+        args.dP = [1.0]
+    if args.pc.startswith("asm-flow") or args.pc.endswith("-asm-flow"):
+        from capillary.geometry import tags
+        if not prob.advective:
+            raise SystemExit("the asm-flow variants order the rows along the flow: full or flow problem only")
+        prob.build_operators()
+        cells = (vm.cell_tags.find(tags.LUMEN) if args.problem == "full"
+                 else np.arange(prob.mesh.topology.index_map(3).size_local + prob.mesh.topology.index_map(3).num_ghosts))
+        sub, own = flow_ordered_subdomain(prob, sol, cells, args.pc.endswith("-rcm"))  # asm-flow-rcm only
+        pc = prob.ksp.getPC()
+        if pc.getType() == "composite":
+            pc = pc.getCompositePC(1)
+        pc.setASMLocalSubdomains(1, [sub], [own])
+        pc.setASMSortIndices(False)  # ILU factorises the rows in the subdomain's order
     setup = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     rows = []
     for dP in args.dP:
-        row = dict(mesh=Path(args.mesh).name, pc=args.pc, ranks=comm.size, dofs=_dofs(prob), dP=dP,
-                   setup=setup)
+        row = dict(mesh=Path(args.mesh).name, pc=args.pc, problem=args.problem, ranks=comm.size, dofs=_dofs(prob),
+                   dP=dP, setup=setup)
         try:
             t1 = time.perf_counter()
             res = prob.solve(dP)
@@ -335,6 +417,8 @@ def worker(args) -> None:
                        assemble=comm.allreduce(res.assemble_seconds, op=MPI.MAX),
                        ksp=comm.allreduce(res.ksp_seconds, op=MPI.MAX),
                        pe=prob.peclet(dP, 5.0), balance=res.balance.error)
+            if not prob.advective:
+                row["N"] = res.N_max
         except Exception as exc:
             row.update(error=f"{type(exc).__name__}: {exc}"[:160], pe=prob.peclet(dP, 5.0))
         rows.append(row)
@@ -345,8 +429,10 @@ def worker(args) -> None:
         print("ROWS " + json.dumps(rows), flush=True)
 
 
-def run_worker(mesh: Path, pc: str, ranks: int, degree: int, dPs, timeout: float = 3600) -> list[dict]:
+def run_worker(mesh: Path, pc: str, ranks: int, degree: int, dPs, timeout: float = 3600,
+               problem: str = "full") -> list[dict]:
     cmd = [MPIRUN, "-n", str(ranks), PY, str(Path(__file__).resolve()), "worker", "--mesh", str(mesh), "--pc", pc,
+           "--problem", problem,
            "--degree", str(degree), "--dP", *[str(x) for x in dPs]]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     try:
@@ -367,7 +453,7 @@ def solvers(args) -> None:
         mesh = ensure_mesh(Path(args.cache), args.kind, h, bulk=args.bulk, curvature=args.curv)
         for k in args.ranks:
             for pc in args.pcs:
-                rr = run_worker(mesh, pc, k, args.degree, args.dP)
+                rr = run_worker(mesh, pc, k, args.degree, args.dP, problem=args.problem)
                 for r in rr:
                     r["h"] = h
                     print(r, flush=True)
@@ -479,6 +565,8 @@ def main(argv=None) -> None:
                    help=f"asm, bjacobi, gamg, sor, mumps, or a variant: {', '.join(PC_VARIANTS)}")
     p.add_argument("--dP", type=floats, default=[0.5, 5.0, 40.0])
     p.add_argument("--degree", type=int, default=2)
+    p.add_argument("--problem", default="full", choices=("full", "flow", "max"),
+                   help="full (N), flow-limited (N_flow) or diffusion-limited (N_max, one solve)")
     p.set_defaults(fn=solvers)
     p = sub.add_parser("checks")
     p.add_argument("--h", type=float, default=1.5)
@@ -491,6 +579,7 @@ def main(argv=None) -> None:
     p.add_argument("--pc", required=True)
     p.add_argument("--degree", type=int, default=2)
     p.add_argument("--dP", type=float, nargs="+", required=True)
+    p.add_argument("--problem", default="full", choices=("full", "flow", "max"))
     p.add_argument("--petsc-options", default="")
     p.set_defaults(fn=worker)
     args = ap.parse_args(argv)
