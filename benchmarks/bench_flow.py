@@ -210,12 +210,12 @@ def table(args) -> None:
 
 
 def poiseuille(args) -> None:
-    from capillary import flow
+    from capillary import scaling
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     R0, L = 5.0, args.length
-    R_exact = flow.poiseuille_resistance(args.mu, L, R0)
-    u_exact = flow.poiseuille_u_max(1.0, args.mu, L, R0)
+    R_exact = scaling.poiseuille_resistance(args.mu, L, R0)
+    u_exact = scaling.poiseuille_u_max(1.0, args.mu, L, R0)
     print(f"# load average before: {os.getloadavg()}; L = {L:g} um, exact R = {R_exact:.8e} Pa s/um^3", flush=True)
     meshes = []
     for h in args.levels:

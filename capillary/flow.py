@@ -626,16 +626,6 @@ def quantities(sol: StokesSolution, villus_volume: float | None = None,
                           None if length is None else length**2 / R, wss)
 
 
-def poiseuille_resistance(mu: float, length: float, radius: float) -> float:
-    """Exact R = 8 mu L / (pi R0^4) of a straight circular tube."""
-    return 8 * mu * length / (math.pi * radius**4)
-
-
-def poiseuille_u_max(dP: float, mu: float, length: float, radius: float) -> float:
-    """Exact centreline speed dP R0^2 / (4 mu L)."""
-    return dP * radius**2 / (4 * mu * length)
-
-
 __all__ = ["StokesSolution", "FlowQuantities", "solve_stokes", "flow_rates", "inflow", "resistance", "u_max",
            "wall_shear_stress", "quantities", "traction", "stokes_forms", "dirichlet_bcs", "rigid_body_modes",
-           "poiseuille_resistance", "poiseuille_u_max", "dolfinx"]
+           "dolfinx"]

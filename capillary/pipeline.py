@@ -331,7 +331,7 @@ def read_manifest(run_dir: Path) -> dict | None:
 
 def _software_versions() -> dict[str, str]:
     try:
-        from capillary.commands.info import versions
+        from capillary.versions import versions
 
         return versions()
     except Exception as exc:  # pragma: no cover - stack not importable

@@ -15,8 +15,8 @@ Paper equations
 * Table 1  Pe_eff = B u0 R0 / D             :func:`peclet_eff`
 * alpha = (12 pi^2)^(1/3) / Gamma(4/3) = 5.49944                      :data:`ALPHA`
 
-Exact references (../shared/reference/verification.md)
--------------------------------------------------------
+Exact references (docs/verification.md)
+---------------------------------------
 * the Graetz problem (fully developed Poiseuille flow, c = c_w on the wall,
   c = 0 at the entrance, axial diffusion neglected): eigenvalues
   lambda_n, coefficients G_n, mixing-cup deficit theta_m(x*) and the exact
@@ -75,6 +75,12 @@ def equivalent_radius(volume: float, length: float) -> float:
 def poiseuille_resistance(mu: float, L: float, R0: float) -> float:
     """Eq (11): R = 8 mu L / (pi R0^4)."""
     return 8.0 * mu * L / (math.pi * R0**4)
+
+
+def poiseuille_u_max(dP: float, mu: float, L: float, R0: float) -> float:
+    """Centreline speed u_max = dP R0^2 / (4 mu L) of Poiseuille flow in a straight tube
+    (the inverse of :func:`poiseuille_dP`)."""
+    return dP * R0**2 / (4.0 * mu * L)
 
 
 # --------------------------------------------------------- Eqs 12-15, 18, 19
@@ -177,7 +183,7 @@ def graetz_eigen(n_terms: int = 60, n_cheb: int = 200) -> tuple[np.ndarray, np.n
     (Clenshaw-Curtis).  With the defaults the first 60 eigenvalues agree
     with the asymptote 4 n - 4/3 to 1e-5 and G_n with the asymptote
     1.01276 lambda_n^(-1/3) (Sellars, Tribus & Klein 1956) to 4e-4 (the
-    asymptote's own accuracy); the table of verification.md is reproduced
+    asymptote's own accuracy); the table of docs/verification.md is reproduced
     to 2e-8 (tests/test_scaling.py).
     """
     if not 1 <= n_terms <= n_cheb // 3:
@@ -239,7 +245,7 @@ def graetz_n_flow(D: float, L: float, B: float, Q: float, c_w: float, n_terms: i
 
 
 __all__ = [
-    "ALPHA", "peclet_eff", "equivalent_radius", "poiseuille_resistance", "poiseuille_dP", "n_flow_leveque",
+    "ALPHA", "peclet_eff", "equivalent_radius", "poiseuille_resistance", "poiseuille_u_max", "poiseuille_dP", "n_flow_leveque",
     "n_flow_equilibrated", "n_max_annulus", "n_max_annulus_exact", "n_flow_regression", "c_inner",
     "n_regression", "graetz_eigen", "graetz_theta_m", "graetz_nusselt_mean", "graetz_x_star", "graetz_n_flow",
 ]

@@ -3,8 +3,10 @@
 #
 # Creates .venv with Python >= 3.12, installs the DOLFINx 0.11 wheel stack
 # (dolfinx-solver-real with PETSc/SLEPc/MPICH), the pure-Python dependencies,
-# adios4dolfinx (--no-deps, see ../shared/ENVIRONMENT.md) and ADIOS2 built
-# from its PyPI sdist with MPI and Python bindings.  The ADIOS2 build tree is
+# adios4dolfinx (--no-deps: it requires a `fenics-dolfinx` distribution, which
+# the wheel does not declare, and without --no-deps pip silently falls back to
+# adios4dolfinx 0.7.0) and ADIOS2 built from its PyPI sdist with MPI and Python
+# bindings (PyPI's adios2 wheel is serial, and adios4dolfinx refuses it).  The ADIOS2 build tree is
 # cached outside the checkout, keyed by ADIOS2, Python and MPICH versions, so
 # that a second clone installs it with `cmake --install` in seconds.
 #

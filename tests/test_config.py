@@ -20,7 +20,7 @@ def rel(x, ref):
 def test_defaults_are_table_2():
     p = RunConfig().physics
     assert (p.D, p.c_mat, p.mu, p.B) == (1.7e3, 0.07, 1e-3, 141.0)
-    # 0.07 mol/m^3 * 32 g/mol = 2.24 g/m^3 = 2.24e-12 ug/um^3 (verification.md)
+    # 0.07 mol/m^3 * 32 g/mol = 2.24 g/m^3 = 2.24e-12 ug/um^3 (docs/verification.md)
     assert rel(p.c_mat_ug_um3, 2.24e-12) <= ROUNDOFF
 
 

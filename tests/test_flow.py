@@ -30,7 +30,7 @@ from mpi4py import MPI
 import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
 from dolfinx import fem
 
-from capillary import flow
+from capillary import flow, scaling
 from capillary import mesh as cmesh
 from capillary.config import ConfigError, FlowSettings, parse_config
 from capillary.geometry import tags, villi
@@ -111,12 +111,12 @@ def direct(lumen):
 
 
 def test_poiseuille_resistance(sol):
-    err = flow.resistance(sol) / flow.poiseuille_resistance(MU, L, R0) - 1
+    err = flow.resistance(sol) / scaling.poiseuille_resistance(MU, L, R0) - 1
     assert 0 < err < R_TOL  # the faceted tube is narrower than the circle
 
 
 def test_poiseuille_u_max(sol):
-    assert 0 < 1 - flow.u_max(sol) / flow.poiseuille_u_max(DP, MU, L, R0) < UMAX_TOL
+    assert 0 < 1 - flow.u_max(sol) / scaling.poiseuille_u_max(DP, MU, L, R0) < UMAX_TOL
 
 
 def test_wall_shear_stress_poiseuille(sol):
@@ -347,13 +347,13 @@ def test_quantities(direct):
     circular tube (R_exact = 8 mu L / (pi R0^4), V = pi R0^2 L)."""
     V_vil = math.pi * (R0 + 10) ** 2 * L
     fq = flow.quantities(direct, villus_volume=V_vil, length=L)
-    R_exact, V_exact = flow.poiseuille_resistance(MU, L, R0), math.pi * R0**2 * L
+    R_exact, V_exact = scaling.poiseuille_resistance(MU, L, R0), math.pi * R0**2 * L
     assert 0 < fq.R / R_exact - 1 < R_TOL
     assert 0 < 1 - fq.lumen_volume / V_exact < VOL_TOL
     assert 0 < fq.R_cap / (R_exact / V_exact) - 1 < RCAP_TOL
     assert 0 < fq.R_vil / (R_exact / V_vil) - 1 < R_TOL
     assert 0 < 1 - fq.L2_over_R / (L**2 / R_exact) < R_TOL  # 1 - 1/(1 + e) < e
-    assert 0 < 1 - fq.u_max / flow.poiseuille_u_max(DP, MU, L, R0) < UMAX_TOL
+    assert 0 < 1 - fq.u_max / scaling.poiseuille_u_max(DP, MU, L, R0) < UMAX_TOL
     assert abs(fq.wss["mean"] / (DP * R0 / (2 * L)) - 1) < WSS_MEAN_TOL
     assert abs(fq.balance) < BALANCE_TOL
 

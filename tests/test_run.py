@@ -146,7 +146,7 @@ def _check_run(run: Path, ranks: int):
     assert s["run"]["run_ranks"] == ranks
     g, fl, ox, ph = s["geometry"], s["flow"], s["oxygen"], m["config"]["physics"]
     mu, D, B, c = ph["mu"], ph["D"], ph["B"], ox["c_mat"]
-    # the exact references of the nominal straight villus R0 = 5, d = 5, L = 30 (verification.md 1, 3).
+    # the exact references of the nominal straight villus R0 = 5, d = 5, L = 30 (docs/verification.md 1, 3).
     # curvature = 12 makes the cross-sections about 12-gons inscribed in the circles (inlet area
     # -4.5 %), so faceting shrinks the lumen: R above Poiseuille's, u_max below it.  Measured over 17
     # meshes (size 3.7-4.3, wall_size 2.2-2.8, wall_distance 3.4-4.6) and 2 ranks.

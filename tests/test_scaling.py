@@ -1,5 +1,5 @@
 """Scaling laws (Eqs 11-19) and the exact references they rest on
-(../shared/reference/verification.md): Graetz series, Leveque constant,
+(docs/verification.md): Graetz series, Leveque constant,
 annulus.  Pure numbers, no FEniCSx.  Measured figures: docs/scaling.md."""
 
 import math
@@ -11,13 +11,13 @@ from scipy.special import gamma, zeta
 
 from capillary import scaling as sc
 
-# verification.md, section 2: lambda_n, G_n (Brown 1960), 8 decimals
+# docs/verification.md, section 2: lambda_n, G_n (Brown 1960), 8 decimals
 TABLE = [(2.70436442, 0.74877456), (6.67903145, 0.54382796), (10.67337954, 0.46286106),
          (14.67107846, 0.41541845), (18.66987186, 0.38291919)]
-# verification.md: x*, theta_m, mean Nusselt (converged series, 5 digits)
+# docs/verification.md: x*, theta_m, mean Nusselt (converged series, 5 digits)
 THETA = [(0.001, 0.94032, 15.384), (0.005, 0.83622, 8.943), (0.01, 0.75111, 7.155), (0.02, 0.62803, 5.815),
          (0.05, 0.39530, 4.641), (0.1, 0.18971, 4.156), (0.2, 0.04393, 3.906)]
-#: the Leveque constant of the mean Nusselt number, 3^(1/3) / Gamma(4/3) = 1.61510 (verification.md: 1.6151)
+#: the Leveque constant of the mean Nusselt number, 3^(1/3) / Gamma(4/3) = 1.61510 (docs/verification.md: 1.6151)
 LEVEQUE = 3 ** (1 / 3) / gamma(4 / 3)
 #: formulas evaluated two ways (a product in another order): round-off
 ROUNDOFF = bound("scaling.formulas", 1e-12, measured=4.5e-16)

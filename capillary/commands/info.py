@@ -2,49 +2,7 @@
 
 from __future__ import annotations
 
-
-def versions() -> dict[str, str]:
-    """Versions of every piece of the stack (collective-free; any rank)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    from mpi4py import MPI
-
-    import dolfinx
-    import petsc4py
-    from petsc4py import PETSc
-
-    import capillary
-
-    out = {
-        "capillary": capillary.__version__,
-        "DOLFINx": dolfinx.__version__ + (f" (git {dolfinx.git_commit_hash[:12]})" if dolfinx.git_commit_hash else ""),
-        "PETSc": ".".join(map(str, PETSc.Sys.getVersion())),
-        "petsc4py": petsc4py.__version__,
-        "MPI": MPI.Get_library_version().strip().splitlines()[0],
-        "mpi4py": __import__("mpi4py").__version__,
-    }
-    try:
-        import adios2
-
-        out["ADIOS2"] = f"{adios2.__version__} ({'with' if adios2.is_built_with_mpi else 'WITHOUT'} MPI)"
-    except ImportError as exc:
-        out["ADIOS2"] = f"not importable ({exc})"
-    try:
-        import adios4dolfinx
-
-        out["adios4dolfinx"] = adios4dolfinx.__version__
-    except ImportError as exc:
-        out["adios4dolfinx"] = f"not importable ({exc})"
-    import gmsh
-
-    out["gmsh"] = gmsh.__version__
-    for dist in ("meshio", "numpy", "scipy"):
-        try:
-            out[dist] = version(dist)
-        except PackageNotFoundError:
-            out[dist] = "not installed"
-    out["scalar type"] = str(PETSc.ScalarType.__name__)
-    return out
+from capillary.versions import versions
 
 
 def run(args) -> int:
