@@ -65,7 +65,7 @@ def peak_mb() -> float:
 def measure(path: Path, skeleton: bool = True) -> dict:
     """Volumes, areas, capillary length and R of a tagged mesh (collective)."""
     from capillary import flow, mesh as cm
-    from capillary.geometry import morphometry
+    from capillary import morphometry
 
     vm = cm.load_msh(path, COMM)
     t = morphometry.tag_measures(vm)

@@ -44,7 +44,7 @@ def load(path: str) -> dict:
     from mpi4py import MPI
 
     from capillary import mesh as cm
-    from capillary.geometry import morphometry
+    from capillary import morphometry
 
     t = time.perf_counter()
     vm = cm.load_msh(path, MPI.COMM_WORLD)

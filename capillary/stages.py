@@ -345,10 +345,10 @@ def read_mesh_checkpoint(path: Path, comm: MPI.Comm = MPI.COMM_WORLD):
 def mesh_stage(ctx: StageContext) -> dict:
     """Distribute the mesh (:func:`capillary.mesh.load_msh`), expand it by
     ``geometry.scale``, check its tags
-    (:func:`mesh_measures`), measure it (:func:`capillary.geometry.morphometry.measure`:
+    (:func:`mesh_measures`), measure it (:func:`capillary.morphometry.measure`:
     capillary length, longest path, radius, villous distance) and write
     ``mesh/mesh.bp``, ``mesh/mesh.json`` and ``mesh/morphometry.json``."""
-    from capillary.geometry import morphometry
+    from capillary import morphometry
     from capillary.mesh import MeshError, load_msh
 
     t0 = time.perf_counter()
@@ -600,7 +600,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
     from capillary import transport as tr
     import capillary
     from capillary.geometry import tags
-    from capillary.geometry.morphometry import tag_measures
+    from capillary.morphometry import tag_measures
     from capillary.report import SCHEMA_VERSION, write_summary
 
     cfg, comm = ctx.config, ctx.comm

@@ -18,7 +18,8 @@ from mpi4py import MPI
 from capillary import mesh as cm
 from capillary.cli import EXIT_USER_ERROR, main
 from capillary.geometry import model as gm
-from capillary.geometry import morphometry, tags, villi
+from capillary import morphometry
+from capillary.geometry import tags, villi
 from capillary.geometry.model import GeometryError
 from capillary.pipeline import on_root
 from evidence import bound

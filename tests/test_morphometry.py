@@ -1,4 +1,4 @@
-"""Morphometry (capillary.geometry.morphometry) against the generators' exact values.
+"""Morphometry (capillary.morphometry) against the generators' exact values.
 
 For every generator, at the default mesh (size 4, wall_size 1,
 wall_distance 6, curvature 30 elements per 2 pi): volumes and areas measured
@@ -26,7 +26,8 @@ from evidence import bound
 
 from capillary import mesh as cm
 from capillary.cli import main
-from capillary.geometry import morphometry, villi
+from capillary import morphometry
+from capillary.geometry import villi
 from capillary.pipeline import on_root
 
 #: morphometry field -> key of villi.exact_values

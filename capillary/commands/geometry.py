@@ -49,7 +49,8 @@ def run(args) -> int:
 
     from capillary import mesh as cmesh
     from capillary.config import load_config
-    from capillary.geometry import morphometry, villi
+    from capillary import morphometry
+    from capillary.geometry import villi
     from capillary.geometry.model import GeometryError
 
     comm = MPI.COMM_WORLD

@@ -50,7 +50,7 @@ physical group from OCC ``getMass``; centreline and longest
 inflow-to-outflow path as B-spline arc lengths above the base plane).  These
 reference values are for tests and benchmarks ONLY (:func:`exact_values`,
 ``BuiltVillus.exact``), to verify the mesh-based morphometry of
-:mod:`capillary.geometry.morphometry`; ``capillary geometry`` never reports
+:mod:`capillary.morphometry`; ``capillary geometry`` never reports
 them.
 """
 
