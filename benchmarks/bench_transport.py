@@ -328,8 +328,12 @@ def flow_ordered_subdomain(prob, sol, lumen_cells, tissue_rcm: bool):
 
     A = prob.K
     n = prob.V.dofmap.index_map.size_local
-    _, j = cKDTree(sol.p.function_space.tabulate_dof_coordinates()).query(prob.V.tabulate_dof_coordinates())
-    key = sol.p.x.array[j]
+    xp = sol.p.function_space.tabulate_dof_coordinates()
+    if len(xp):
+        _, j = cKDTree(xp).query(prob.V.tabulate_dof_coordinates())
+        key = sol.p.x.array[j]
+    else:  # no lumen on this rank: its rows keep their order
+        key = np.zeros(prob.V.dofmap.index_map.size_local + prob.V.dofmap.index_map.num_ghosts)
     lumen = np.zeros(len(key))
     lumen[np.unique(prob.V.dofmap.list[lumen_cells].ravel())] = 1.0
     rs, re = A.getOwnershipRange()
@@ -399,7 +403,7 @@ def worker(args) -> None:
         prob.build_operators()
         cells = (vm.cell_tags.find(tags.LUMEN) if args.problem == "full"
                  else np.arange(prob.mesh.topology.index_map(3).size_local + prob.mesh.topology.index_map(3).num_ghosts))
-        sub, own = flow_ordered_subdomain(prob, sol, cells, args.pc.endswith("-rcm"))  # asm-flow-rcm only
+        sub, own = flow_ordered_subdomain(prob, sol, cells, tissue_rcm=args.pc.endswith("-rcm"))
         pc = prob.ksp.getPC()
         if pc.getType() == "composite":
             pc = pc.getCompositePC(1)
