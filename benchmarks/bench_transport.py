@@ -311,6 +311,8 @@ for _name, _lev in (("asm-flow", 1), ("asm-flow-ilu0", 0), ("asm-flow-rcm", 1)):
 PC_VARIANTS["composite-sgamg-asm-flow"] = ("sor", dict(
     PC_VARIANTS["composite-sgamg-asm-fresh"][1], sub_1_pc_asm_overlap=0,
     sub_1_sub_pc_factor_mat_ordering_type="natural"))
+#: the variants whose ASM subdomain the worker orders along the flow (flow_ordered_subdomain)
+FLOW_ORDERED = ("asm-flow", "asm-flow-ilu0", "asm-flow-rcm", "composite-sgamg-asm-flow")
 
 
 def flow_ordered_subdomain(prob, sol, lumen_cells, tissue_rcm: bool):
@@ -342,18 +344,18 @@ def flow_ordered_subdomain(prob, sol, lumen_cells, tissue_rcm: bool):
     A.increaseOverlap(ovl, 1)
     idx = ovl.getIndices()
 
-    def on_subdomain(values):  # owned values -> the subdomain's rows (some owned by other ranks)
-        v = A.createVecRight()
+    # owned values -> the subdomain's rows (some owned by other ranks), one scatter for both fields
+    v, out = A.createVecRight(), PETSc.Vec().createSeq(len(idx))
+    sct = PETSc.Scatter().create(v, ovl, out, None)
+
+    def on_subdomain(values):
         v.setArray(values[:n])
-        out = PETSc.Vec().createSeq(len(idx))
-        sct = PETSc.Scatter().create(v, ovl, out, None)
         sct.scatter(v, out)
-        res = out.getArray().copy()
-        for o in (v, out, sct):
-            o.destroy()
-        return res
+        return out.getArray().copy()
 
     k, in_lumen = on_subdomain(key), on_subdomain(lumen) > 0.5
+    for o in (v, out, sct):
+        o.destroy()
     if tissue_rcm:
         sub = A.createSubMatrices(ovl)[0]
         ai, aj, _ = sub.getValuesCSR()
@@ -396,13 +398,14 @@ def worker(args) -> None:
     else:  # N_max: no flow, one solve
         prob = tr.diffusion_limited_problem(vm, P, S)
         args.dP = [1.0]
-    if args.pc.startswith("asm-flow") or args.pc.endswith("-asm-flow"):
+    if args.pc in FLOW_ORDERED:
         from capillary.geometry import tags
         if not prob.advective:
             raise SystemExit("the asm-flow variants order the rows along the flow: full or flow problem only")
         prob.build_operators()
+        cmap = prob.mesh.topology.index_map(3)
         cells = (vm.cell_tags.find(tags.LUMEN) if args.problem == "full"
-                 else np.arange(prob.mesh.topology.index_map(3).size_local + prob.mesh.topology.index_map(3).num_ghosts))
+                 else np.arange(cmap.size_local + cmap.num_ghosts))  # the lumen submesh: every cell
         sub, own = flow_ordered_subdomain(prob, sol, cells, tissue_rcm=args.pc.endswith("-rcm"))
         pc = prob.ksp.getPC()
         if pc.getType() == "composite":

@@ -245,7 +245,7 @@ def graetz_n_flow(D: float, L: float, B: float, Q: float, c_w: float, n_terms: i
 
 
 __all__ = [
-    "ALPHA", "peclet_eff", "equivalent_radius", "poiseuille_resistance", "poiseuille_u_max", "poiseuille_dP", "n_flow_leveque",
-    "n_flow_equilibrated", "n_max_annulus", "n_max_annulus_exact", "n_flow_regression", "c_inner",
+    "ALPHA", "peclet_eff", "equivalent_radius", "poiseuille_resistance", "poiseuille_u_max", "poiseuille_dP",
+    "n_flow_leveque", "n_flow_equilibrated", "n_max_annulus", "n_max_annulus_exact", "n_flow_regression", "c_inner",
     "n_regression", "graetz_eigen", "graetz_theta_m", "graetz_nusselt_mean", "graetz_x_star", "graetz_n_flow",
 ]

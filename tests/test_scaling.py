@@ -139,3 +139,8 @@ def test_peclet_and_radius():
     assert rel(sc.peclet_eff(B, 2 * U, R0, D), B * U * 2 * R0 / D) <= ROUNDOFF
     assert rel(sc.equivalent_radius(math.pi * 25 * 10, 10), 5.0) <= ROUNDOFF
     assert rel(sc.poiseuille_resistance(1e-3, 100.0, 5.0), 8e-1 / (math.pi * 625)) <= ROUNDOFF
+    # Poiseuille's u_max: the inverse of poiseuille_dP, and Q = dP / R = pi R0^2 u_max / 2
+    mu, L, R0, dP = 1e-3, 30.0, 4.0, 0.7
+    u = sc.poiseuille_u_max(dP, mu, L, R0)
+    assert rel(sc.poiseuille_dP(u, R0, L, mu), dP) <= ROUNDOFF
+    assert rel(math.pi * R0**2 * u / 2, dP / sc.poiseuille_resistance(mu, L, R0)) <= ROUNDOFF
