@@ -615,6 +615,9 @@ def _attempt(st: Stage, ctx: StageContext, dest: Path, record: dict, w, root, t0
         _log.error("error: %s (the other ranks did not return from the stage: aborting)", msg)
         for h in _log.handlers + get_logger().handlers:
             h.flush()
+        # the line is in the pipe to mpirun's I/O forwarder; an immediate abort can kill the
+        # forwarder before it reads it (seen under load with MPICH's Hydra): give it time
+        time.sleep(ABORT_GRACE)
         comm.Abort(2)
 
     try:
@@ -737,6 +740,9 @@ def release_free_memory() -> bool:
 #: run: a collective write that fails on some ranks only can hold the others inside it for ever
 #: (ADIOS2's BP4 aggregation: the aggregator rank raises, the others wait for it in Close)
 STUCK_AFTER = 30.0
+
+#: seconds a rank waits between printing why it aborts the run and the abort, for mpirun to forward the line
+ABORT_GRACE = 1.0
 
 
 def _call_stage(st: Stage, ctx: StageContext, comm: MPI.Comm,
