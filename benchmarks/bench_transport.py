@@ -21,6 +21,9 @@ Run from the worktree root, each study under the CPU lock::
              mesh sizes, for each preconditioner and MUMPS, on 1 and 2 ranks
              (one ``mpirun -n k`` worker process per case); ``--problem``
              full (default), flow (N_flow) or max (N_max, one solve).
+             ``--pcs`` takes the code's preconditioners (asm, amg-split, ...)
+             and the variants of PC_VARIANTS; BENCH_REUSE_TISSUE=1 keeps the
+             tissue block's preconditioner between points in the split variants.
 
 Meshes are cached in --cache (default /tmp/transport/bench).  The machine is
 shared: wall-clock times include other users' load.
@@ -281,6 +284,7 @@ PC_VARIANTS: dict[str, tuple[str, dict]] = {
     # (gamg itself is unsmoothed aggregation, nsmooths 0, with the interpolation reused between dP)
     "gamg-smoothed": ("gamg", {"pc_gamg_agg_nsmooths": 1}),
     "gamg-fresh": ("gamg", {"pc_gamg_reuse_interpolation": False}),
+    "gamg-smoothed-fresh": ("gamg", {"pc_gamg_agg_nsmooths": 1, "pc_gamg_reuse_interpolation": False}),
     "gamg-smoothed-sor1": ("gamg", {"pc_gamg_agg_nsmooths": 1, "mg_levels_ksp_max_it": 1}),
     "gamg-smoothed-t01": ("gamg", {"pc_gamg_agg_nsmooths": 1, "pc_gamg_threshold": 0.01}),
     # ILU(0) smoother on every level (a fixed operator: Richardson with block Jacobi/ILU)
@@ -313,6 +317,75 @@ PC_VARIANTS["composite-sgamg-asm-flow"] = ("sor", dict(
     sub_1_sub_pc_factor_mat_ordering_type="natural"))
 #: the variants whose ASM subdomain the worker orders along the flow (flow_ordered_subdomain)
 FLOW_ORDERED = ("asm-flow", "asm-flow-ilu0", "asm-flow-rcm", "composite-sgamg-asm-flow")
+
+# lumen and tissue as two fields (lumen_tissue_split): the lumen's rows in the order of the flow, so
+# that its block's ILU factorises the advection from upstream to downstream, and the tissue (pure
+# diffusion, an operator that does not change with dP) by smoothed-aggregation GAMG.  "split-flow":
+# ILU(1) alone on the lumen block; "split-flow-mg": a GAMG V-cycle first (the lumen's diffusive error
+# at low Pe_eff), then the ILU.  Symmetric multiplicative: lumen, tissue, lumen.
+# (as measured on 2026-12-22; the code's amg-split, transport.amg_split_options, adds MIS-2 coarsening
+# and a fresh prolongator at every dP: docs/transport.md)
+_SGAMG = {"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_graph_symmetrize": True, "pc_gamg_agg_nsmooths": 1,
+          "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2, "mg_levels_pc_type": "sor"}
+_ILU_FLOW = {"sub_ksp_type": "preonly", "sub_pc_type": "ilu", "sub_pc_factor_levels": 1,
+             "sub_pc_factor_mat_ordering_type": "natural"}
+
+
+def _prefixed(prefix: str, opts: dict) -> dict:
+    return {f"{prefix}{k}": v for k, v in opts.items()}
+
+
+_SPLIT = {"pc_type": "fieldsplit", "pc_fieldsplit_type": "symmetric_multiplicative",
+          "fieldsplit_lumen_ksp_type": "preonly", "fieldsplit_tissue_ksp_type": "preonly",
+          **_prefixed("fieldsplit_tissue_", _SGAMG)}
+PC_VARIANTS["split-flow"] = ("sor", dict(_SPLIT, fieldsplit_lumen_pc_type="bjacobi",
+                                         **_prefixed("fieldsplit_lumen_", _ILU_FLOW)))
+PC_VARIANTS["split-flow-mg"] = ("sor", dict(
+    _SPLIT, fieldsplit_lumen_pc_type="composite", fieldsplit_lumen_pc_composite_type="multiplicative",
+    fieldsplit_lumen_pc_composite_pcs="gamg,bjacobi", **_prefixed("fieldsplit_lumen_sub_0_", _SGAMG),
+    **_prefixed("fieldsplit_lumen_sub_1_", _ILU_FLOW)))
+# a GAMG V-cycle on the whole operator first (the diffusive coupling of lumen and tissue across the
+# wall, which the two fields' block Gauss-Seidel converges slowly), then "split-flow"; "sgamg": smoothed
+# aggregation set up at every dP, "gamg": unsmoothed, its aggregates of the first dP reused
+for _name, _g in (("composite-sgamg-split", dict(_SGAMG, pc_gamg_reuse_interpolation=False)),
+                  ("composite-gamg-split", dict(_SGAMG, pc_gamg_agg_nsmooths=0, pc_gamg_reuse_interpolation=True))):
+    PC_VARIANTS[_name] = ("sor", {"pc_type": "composite", "pc_composite_type": "multiplicative",
+                                  "pc_composite_pcs": "gamg,fieldsplit", **_prefixed("sub_0_", _g),
+                                  **_prefixed("sub_1_", PC_VARIANTS["split-flow"][1])})
+    PC_VARIANTS[_name][1].pop("sub_0_pc_type"), PC_VARIANTS[_name][1].pop("sub_1_pc_type")
+# cheaper forms of composite-sgamg-split: "-m" plain multiplicative fields (lumen, then tissue: one
+# lumen ILU an application, not two), "-s1" one SOR sweep a level in the whole operator's GAMG
+_CS = PC_VARIANTS["composite-sgamg-split"][1]
+PC_VARIANTS["composite-sgamg-split-m"] = ("sor", dict(_CS, sub_1_pc_fieldsplit_type="multiplicative"))
+PC_VARIANTS["composite-sgamg-split-m-s1"] = ("sor", dict(_CS, sub_1_pc_fieldsplit_type="multiplicative",
+                                                          sub_0_mg_levels_ksp_max_it=1))
+#: the variants whose PCFIELDSPLIT the worker gives the lumen and tissue dofs (lumen_tissue_split)
+LUMEN_TISSUE = ("split-flow", "split-flow-mg", "composite-sgamg-split", "composite-gamg-split",
+                "composite-sgamg-split-m", "composite-sgamg-split-m-s1")
+
+
+def lumen_tissue_split(prob, sol, lumen_cells):
+    """This rank's rows of the O2 operator as two index sets for PCFIELDSPLIT: the dofs of the
+    lumen cells (the wall's included), ordered by the Stokes pressure at the nearest pressure dof,
+    highest (upstream) first, and the rest (the tissue) in their own order.  A split's block keeps
+    the order of its index set, so an ILU of the lumen block in its natural order follows the flow."""
+    import numpy as np
+    from petsc4py import PETSc
+    from scipy.spatial import cKDTree
+
+    im = prob.V.dofmap.index_map
+    n, r0 = im.size_local, im.local_range[0]
+    lumen = np.zeros(n, dtype=bool)
+    d = np.unique(prob.V.dofmap.list[lumen_cells].ravel())
+    lumen[d[d < n]] = True
+    own_l, own_t = np.flatnonzero(lumen), np.flatnonzero(~lumen)
+    xp = sol.p.function_space.tabulate_dof_coordinates()
+    if len(xp) and len(own_l):
+        _, j = cKDTree(xp).query(prob.V.tabulate_dof_coordinates()[own_l])
+        own_l = own_l[np.argsort(-sol.p.x.array[j], kind="stable")]
+    comm = prob.mesh.comm
+    return (PETSc.IS().createGeneral((own_l + r0).astype(PETSc.IntType), comm=comm),
+            PETSc.IS().createGeneral((own_t + r0).astype(PETSc.IntType), comm=comm))
 
 
 def flow_ordered_subdomain(prob, sol, lumen_cells, tissue_rcm: bool):
@@ -412,8 +485,19 @@ def worker(args) -> None:
             pc = pc.getCompositePC(1)
         pc.setASMLocalSubdomains(1, [sub], [own])
         pc.setASMSortIndices(False)  # ILU factorises the rows in the subdomain's order
+    if args.pc in LUMEN_TISSUE:
+        from capillary.geometry import tags
+        if args.problem != "full":
+            raise SystemExit("the split variants need the lumen and the tissue: the full problem only")
+        prob.build_operators()
+        is_l, is_t = lumen_tissue_split(prob, sol, vm.cell_tags.find(tags.LUMEN))
+        pc = prob.ksp.getPC()
+        if pc.getType() == "composite":
+            pc = pc.getCompositePC(1)
+        pc.setFieldSplitIS(("lumen", is_l), ("tissue", is_t))
     setup = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     rows = []
+    reuse_tissue = args.pc in LUMEN_TISSUE and os.environ.get("BENCH_REUSE_TISSUE") == "1"
     for dP in args.dP:
         row = dict(mesh=Path(args.mesh).name, pc=args.pc, problem=args.problem, ranks=comm.size, dofs=_dofs(prob),
                    dP=dP, setup=setup)
@@ -426,12 +510,38 @@ def worker(args) -> None:
                        pe=prob.peclet(dP, 5.0), balance=res.balance.error)
             if not prob.advective:
                 row["N"] = res.N_max
+            if reuse_tissue:  # the tissue block does not change with dP: its GAMG is set up once
+                fs = prob.ksp.getPC()
+                fs = fs.getCompositePC(1) if fs.getType() == "composite" else fs
+                fs.getFieldSplitSubKSP()[1].getPC().setReusePreconditioner(True)
+                row["reuse_tissue"] = True
         except Exception as exc:
             row.update(error=f"{type(exc).__name__}: {exc}"[:160], pe=prob.peclet(dP, 5.0))
         rows.append(row)
     peak = comm.allreduce(_peak_mb(), op=MPI.MAX)
+    subpcs = ""
+    if args.pc in LUMEN_TISSUE or args.pc == "amg-split":  # what PETSc set up (a misnamed option is ignored)
+        def kinds(pc):
+            t = pc.getType()
+            if t == "composite":
+                return t + "(" + ",".join(kinds(pc.getCompositePC(i)) for i in range(2)) + ")"
+            if t in ("bjacobi", "asm"):
+                return t + "/" + pc.getASMSubKSP()[0].getPC().getType() if t == "asm" else \
+                    t + "/" + pc.getBJacobiSubKSP()[0].getPC().getType()
+            return t
+        pc = prob.ksp.getPC()
+        if pc.getType() == "composite":
+            subpcs = f"composite({kinds(pc.getCompositePC(0))}, {kinds(pc.getCompositePC(1))}) "
+            pc = pc.getCompositePC(1)
+        else:
+            subpcs = kinds(pc)
+        if pc.getType() == "fieldsplit":
+            subpcs += ", ".join(f"{k.getOptionsPrefix().rsplit('fieldsplit_', 1)[-1].rstrip('_')}: "
+                                f"{kinds(k.getPC())}" for k in pc.getFieldSplitSubKSP())
     for r in rows:
         r["peak_mb"] = peak
+        if subpcs:
+            r["subpcs"] = subpcs
     if comm.rank == 0:
         print("ROWS " + json.dumps(rows), flush=True)
 

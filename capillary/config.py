@@ -253,9 +253,11 @@ class TransportSettings:
     ksp_rtol: float = _f(1e-10, "relative residual tolerance of the Krylov solver", check="positive")
     ksp_max_it: int = _f(2000, "maximum Krylov iterations", check="positive_int")
     preconditioner: str = _f("asm", "preconditioner of the iterative solver (asm: additive Schwarz with ILU "
-                             "subdomain solves; bjacobi: block Jacobi + ILU; gamg: unsmoothed aggregation AMG, "
-                             "iterations nearly independent of h (docs/transport.md); "
-                             "sor)", choices=("asm", "bjacobi", "gamg", "sor"))
+                             "subdomain solves, the fastest up to 1e6 tetrahedra; amg-split: smoothed-aggregation "
+                             "GAMG, then lumen and tissue as two fields, the lumen's ILU in the order of the flow: "
+                             "15-26 iterations from 3e4 to 1.4e6 dofs at Pe_eff 6-2000, 1.4x asm's time at 1e6 "
+                             "tetrahedra (docs/transport.md); bjacobi: block Jacobi + ILU; gamg: unsmoothed "
+                             "aggregation AMG; sor)", choices=("asm", "amg-split", "bjacobi", "gamg", "sor"))
     ilu_levels: int = _f(1, "ILU fill levels of the asm/bjacobi subdomain solves", check="nonnegative_int")
     ilu_ordering: str = _f("rcm", "ordering of the rows before the ILU factorisation of the asm/bjacobi "
                            "subdomains (PETSc MatOrderingType; rcm: reverse Cuthill-McKee, 6x fewer "

@@ -79,7 +79,11 @@ factorisation flops of the dof order), set up afresh at every point
 (``pc_reuse_ratio`` > 1 reuses one while dP stays within that ratio of the
 point that set it up: :func:`reuse_preconditioner`),
 chosen by benchmarks/bench_transport.py ``solvers`` (Pe_eff 12-1000, 1 and 2
-ranks; hypre is not in this PETSc).  ``bjacobi``, ``gamg`` (linear
+ranks; hypre is not in this PETSc).  ``amg-split`` (:func:`amg_split_options`:
+smoothed-aggregation GAMG, then lumen and tissue as two fields, the lumen's
+ILU in the order of the flow, :func:`streamwise_key`) takes iterations that
+barely grow with 1/h, but each costs 5x an ASM iteration: slower than ASM up
+to 1e6 tetrahedra (docs/transport.md).  ``bjacobi``, ``gamg`` (linear
 Richardson/SOR smoothers, since plain GMRES needs a fixed preconditioner)
 and ``sor`` are options; ``solver = "mumps"`` is the direct LU of the paper.
 Every solve checks the KSP converged reason and the true residual.
@@ -92,6 +96,7 @@ SNES Newton with the UFL Jacobian (:meth:`TransportProblem.solve_nonlinear`).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
@@ -193,8 +198,8 @@ class TransportResult:
 # ---------------------------------------------------------------- solver options
 
 
-def ksp_options(settings: TransportSettings) -> dict:
-    """PETSc options of the transport solve (see the solver study in benchmarks)."""
+def ksp_options(settings: TransportSettings, variant: str = "full") -> dict:
+    """PETSc options of the transport solve of ``variant`` (see the solver study in benchmarks)."""
     if settings.solver == "mumps":
         opts = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
     else:
@@ -225,8 +230,85 @@ def ksp_options(settings: TransportSettings) -> dict:
                          "mg_levels_pc_type": "sor"})
         elif pc == "sor":
             opts.update({"pc_type": "sor"})
+        elif pc == "amg-split":
+            opts.update(amg_split_options(variant))
     opts.update(settings.petsc_options)
     return opts
+
+
+#: smoothed-aggregation GAMG with fixed (linear) Richardson/SOR smoothers, set up afresh for every
+#: operator: PETSc's default here keeps the first operator's prolongator (pc_gamg_reuse_interpolation),
+#: and with it the sweep broke down at 25 Pa on the 3.9e5-tetrahedron villus (DIVERGED_BREAKDOWN; 927
+#: iterations instead of 16 at h = 1.05; docs/transport.md).  The first level is coarsened by MIS-2, not
+#: by the square of the graph: the same iterations for 40 % of the set-up's time (MatTransposeMatMult's
+#: symbolic product took 12.3 of 26.2 s at 1.9e5 dofs)
+_SA_GAMG = {"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_graph_symmetrize": True, "pc_gamg_agg_nsmooths": 1,
+            "pc_gamg_reuse_interpolation": False, "pc_gamg_aggressive_square_graph": False,
+            "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2, "mg_levels_pc_type": "sor"}
+#: ILU(1) of rows in the order they are given (upstream first: :func:`streamwise_key`)
+_ILU_GIVEN_ORDER = {"sub_ksp_type": "preonly", "sub_pc_type": "ilu", "sub_pc_factor_levels": 1,
+                    "sub_pc_factor_mat_ordering_type": "natural"}
+
+
+def _prefixed(prefix: str, opts: dict) -> dict:
+    return {f"{prefix}{k}": v for k, v in opts.items()}
+
+
+def amg_split_options(variant: str) -> dict:
+    """PETSc options of ``preconditioner = "amg-split"`` for ``variant``.
+
+    ``full``: a multiplicative composite of (0) a smoothed-aggregation GAMG
+    V-cycle on the whole operator, for the diffusive error and the coupling of
+    lumen and tissue across the wall, and (1) a fieldsplit of the lumen dofs
+    (the wall's included) and the tissue's, symmetric multiplicative (lumen,
+    tissue, lumen): ILU(1) of the lumen rows in the order of the flow, which
+    is nearly exact where advection dominates (the advective coupling is then
+    lower triangular), and smoothed-aggregation GAMG on the tissue block,
+    pure diffusion that does not change with dP (set up once per sweep).
+    ``flow``: the same composite with block Jacobi/ILU(1) of the lumen rows in
+    the order of the flow as (1).  ``max`` (pure diffusion): GAMG alone.
+    :meth:`TransportProblem.build_operators` gives PETSc the index sets."""
+    if variant == "max":
+        return dict(_SA_GAMG)
+    second = ({"pc_fieldsplit_type": "symmetric_multiplicative", "fieldsplit_lumen_ksp_type": "preonly",
+               "fieldsplit_lumen_pc_type": "bjacobi", **_prefixed("fieldsplit_lumen_", _ILU_GIVEN_ORDER),
+               "fieldsplit_tissue_ksp_type": "preonly", **_prefixed("fieldsplit_tissue_", _SA_GAMG)}
+              if variant == "full" else {"pc_asm_overlap": 0, **_ILU_GIVEN_ORDER})
+    g = dict(_SA_GAMG)
+    g.pop("pc_type")
+    return {"pc_type": "composite", "pc_composite_type": "multiplicative",
+            "pc_composite_pcs": "gamg,fieldsplit" if variant == "full" else "gamg,asm",
+            **_prefixed("sub_0_", g), **_prefixed("sub_1_", second)}
+
+
+def streamwise_key(lumen: SubDomain, inlet: int, outlets: tuple[int, ...], rtol: float = 1e-8) -> fem.Function:
+    r"""A coordinate along the flow in the lumen: the harmonic function phi
+    (P1 on the lumen submesh) with phi = 1 on INLET, 0 on every OUTLET_k and
+    d phi/dn = 0 on WALL.  The Stokes pressure is harmonic too (div u = 0 in
+    Eq 1 gives lap p = mu div lap u = 0) with the same kind of values at the
+    openings (Eq 7), so phi falls along the flow as p does; it orders the lumen
+    rows upstream first for ``preconditioner = "amg-split"`` without the
+    pressure, which the transport stage does not read.  In UFL:
+    ``inner(grad(phi), grad(v)) * dx == 0``.  Collective; CG + GAMG to ``rtol``
+    (an ordering needs no more)."""
+    msh = lumen.mesh
+    V = fem.functionspace(msh, ("Lagrange", 1))
+    phi, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    a = ufl.inner(ufl.grad(phi), ufl.grad(v)) * ufl.dx
+    L = fem.Constant(msh, PETSc.ScalarType(0.0)) * v * ufl.dx
+    fdim = msh.topology.dim - 1
+    msh.topology.create_connectivity(fdim, msh.topology.dim)
+    bcs = [fem.dirichletbc(PETSc.ScalarType(value), fem.locate_dofs_topological(V, fdim, lumen.facet_tags.find(t)), V)
+           for t, value in [(inlet, 1.0)] + [(t, 0.0) for t in outlets]]
+    prefix = f"o2_streamwise_{id(V)}_"
+    problem = fem_petsc.LinearProblem(a, L, bcs=bcs, petsc_options_prefix=prefix, petsc_options={
+        "ksp_type": "cg", "ksp_rtol": rtol, "ksp_atol": 0.0, "pc_type": "gamg"}, jit_options=forms.JIT_OPTIONS)
+    key = problem.solve()
+    check_converged(problem.solver, "streamwise coordinate of the lumen (amg-split)")
+    key.name = "streamwise"
+    key.x.scatter_forward()
+    problem.solver.destroy()
+    return key
 
 
 def reuse_preconditioner(dP: float, dP_pc: float | None, ratio: float) -> bool:
@@ -265,7 +347,10 @@ class TransportProblem:
     def __init__(self, variant: str, mesh: dolfinx.mesh.Mesh, facet_tags, u_ref: fem.Function | None,
                  dP_ref: float, params: PhysicalParams, settings: TransportSettings,
                  dirichlet: list[tuple[int, float]], dx_adv: ufl.Measure | None,
-                 io_ids: tuple[int, ...], outlet_ids: tuple[int, ...]):
+                 io_ids: tuple[int, ...], outlet_ids: tuple[int, ...],
+                 streamwise: tuple[fem.Function, SubDomain | None] | None = None):
+        """``streamwise`` (``preconditioner = "amg-split"``): (:func:`streamwise_key` on the
+        lumen submesh, that submesh if this mesh is its parent, else None)."""
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         self.variant, self.mesh, self.facet_tags = variant, mesh, facet_tags
@@ -348,6 +433,7 @@ class TransportProblem:
         owned = np.concatenate(list(self.groups.values())) if self.groups else np.zeros(0, np.int32)
         self._bc_rows = V.dofmap.index_map.local_to_global(owned).astype(PETSc.IntType)
         self._prefix = f"o2_{variant}_{id(self)}_"
+        self._split = self._streamwise_order(*streamwise) if streamwise is not None else None
         # the matrices and the Krylov solver, built by build_operators (or the first solve)
         self.K = self.A = self.b = self.ksp = None
         self._nl = None
@@ -359,6 +445,54 @@ class TransportProblem:
         self._pc_dP = None  # the dP at which the current preconditioner was set up
         self._pc_its = 0    # and the iterations of that solve
         self._pc_reused = False
+
+    def _streamwise_order(self, key: fem.Function, lumen: SubDomain | None) -> tuple[np.ndarray, np.ndarray]:
+        """(this rank's lumen rows upstream first, its other rows ascending), global
+        row numbers: the index sets of ``preconditioner = "amg-split"``.  The lumen
+        rows are the owned dofs of the lumen cells (of every cell on the lumen
+        submesh itself), ordered by ``key`` interpolated into V, highest first."""
+        V = self.V
+        im = V.dofmap.index_map
+        n, r0 = im.size_local, im.local_range[0]
+        k = fem.Function(V)
+        if lumen is None:  # V lives on the lumen submesh
+            k.interpolate(key)
+            in_lumen = np.ones(n, dtype=bool)
+        else:
+            sub_cells, parent_cells = lumen.cell_pairs()
+            k.interpolate(key, cells0=sub_cells, cells1=parent_cells)
+            in_lumen = np.zeros(n, dtype=bool)
+            d = np.unique(V.dofmap.list[parent_cells].ravel())
+            in_lumen[d[d < n]] = True
+        rows = np.flatnonzero(in_lumen)
+        rows = rows[np.argsort(-k.x.array[rows], kind="stable")]
+        return (rows + r0).astype(PETSc.IntType), (np.flatnonzero(~in_lumen) + r0).astype(PETSc.IntType)
+
+    def _set_index_sets(self) -> None:
+        """Give the amg-split preconditioner its rows (:meth:`_streamwise_order`)."""
+        pc = self.ksp.getPC()
+        if self._split is None or pc.getType() != "composite":
+            if self.settings.preconditioner == "amg-split" and self.advective:
+                raise ValueError("preconditioner amg-split: the problem was built without its streamwise key")
+            return
+        second = pc.getCompositePC(1)
+        lum, tis = self._split
+        if second.getType() == "fieldsplit":
+            second.setFieldSplitIS(("lumen", PETSc.IS().createGeneral(lum, comm=self.comm)),
+                                   ("tissue", PETSc.IS().createGeneral(tis, comm=self.comm)))
+        else:  # one block of this rank's rows in their given order: block Jacobi/ILU along the flow
+            own = PETSc.IS().createGeneral(lum, comm=PETSc.COMM_SELF)
+            second.setASMLocalSubdomains(1, [own], [own])
+            second.setASMSortIndices(False)
+
+    def _keep_tissue_preconditioner(self) -> None:
+        """amg-split, full problem: the tissue block (pure diffusion, no dof of a
+        lumen cell) is the same at every dP: keep its GAMG after the first set-up."""
+        pc = self.ksp.getPC()
+        if self._split is not None and pc.getType() == "composite":
+            second = pc.getCompositePC(1)
+            if second.getType() == "fieldsplit":
+                second.getFieldSplitSubKSP()[1].getPC().setReusePreconditioner(True)
 
     def build_operators(self) -> None:
         """K (assembled once; its sparsity holds the advective part's too), the
@@ -383,8 +517,9 @@ class TransportProblem:
         self.b = self.A.createVecRight()
         self.ksp = PETSc.KSP().create(comm)
         self.ksp.setOptionsPrefix(self._prefix)
-        _set_options(self._prefix, ksp_options(self.settings))
+        _set_options(self._prefix, ksp_options(self.settings, self.variant))
         self.ksp.setFromOptions()
+        self._set_index_sets()
         attach_monitor(self.ksp, f"O2 {self.variant}")
         self._options_cleared = False
 
@@ -519,6 +654,7 @@ class TransportProblem:
             self._pc_seconds += self._setup_preconditioner()
             self.ksp.solve(self.b, x)
         self.ksp.setTolerances(max_it=self.settings.ksp_max_it)
+        self._keep_tissue_preconditioner()
         if not reuse:
             self._pc_dP, self._pc_its = dP, self.ksp.getIterationNumber()
         self._pc_reused = reuse
@@ -527,7 +663,7 @@ class TransportProblem:
             # every option has been read (the ASM/ILU sub-solvers at the first PCSetUp): those PETSc
             # never queried (misspelt, or not applicable to the method) are reported, then cleared
             from capillary.solvers import clear_options, unused_options
-            opts = ksp_options(self.settings)
+            opts = ksp_options(self.settings, self.variant)
             self.unused_options = unused_options(self._prefix, opts)
             if self.unused_options:
                 _log.warning("O2 %s: PETSc options never used: %s", self.variant, ", ".join(self.unused_options))
@@ -610,7 +746,7 @@ class TransportProblem:
         self._snes_problem = None  # its __del__ destroys its PETSc objects (the caller collects garbage)
         from capillary.solvers import clear_options
 
-        clear_options(self._prefix, ksp_options(self.settings))
+        clear_options(self._prefix, ksp_options(self.settings, self.variant))
 
     def _set_c(self, c: fem.Function | np.ndarray) -> None:
         self.c.x.array[:] = c.x.array if isinstance(c, fem.Function) else np.asarray(c)
@@ -653,7 +789,10 @@ class TransportProblem:
         if self._snes_problem is None:
             F = self._nl[1]
             bcs = [fem.dirichletbc(self.g, dofs) for _, _, dofs in self._bcs]
-            opts = dict(ksp_options(self.settings))
+            # (amg-split needs the index sets of build_operators' solver: Newton's linear solves use ASM)
+            st = self.settings
+            opts = dict(ksp_options(st if st.preconditioner != "amg-split" else
+                                    dataclasses.replace(st, preconditioner="asm"), self.variant))
             # absolute tolerance: 1e-12 of the flux scale D c_mat V^(1/3) (ug/s): a residual entry is
             # an O2 rate per dof, and Newton from the linearised solution stalls at round-off below it
             dx = self._dx
@@ -727,9 +866,12 @@ def full_problem(vm: VillusMesh, lumen: SubDomain, u: fem.Function, dP_ref: floa
     w = velocity_on_parent(vm, lumen, u)
     dx = ufl.Measure("dx", domain=vm.mesh, subdomain_data=vm.cell_tags)
     outlets = vm.outlet_ids()
+    streamwise = ((streamwise_key(lumen, tags.INLET, outlets), lumen) if settings.preconditioner == "amg-split"
+                  and settings.solver != "mumps" else None)
     return TransportProblem("full", vm.mesh, vm.facet_tags, w, dP_ref, params, settings,
                             dirichlet=[(tags.VILLUS, params.c_mat_ug_um3), (tags.INLET, 0.0)],
-                            dx_adv=dx(tags.LUMEN), io_ids=(tags.INLET,) + outlets, outlet_ids=outlets)
+                            dx_adv=dx(tags.LUMEN), io_ids=(tags.INLET,) + outlets, outlet_ids=outlets,
+                            streamwise=streamwise)
 
 
 def flow_limited_problem(lumen: SubDomain, u: fem.Function, dP_ref: float, params: PhysicalParams,
@@ -738,9 +880,11 @@ def flow_limited_problem(lumen: SubDomain, u: fem.Function, dP_ref: float, param
     (INLET wins on the rim circle it shares with WALL), lumen only."""
     dx = ufl.Measure("dx", domain=lumen.mesh)
     outlets = _present_outlets(lumen.facet_tags, lumen.mesh.comm)
+    streamwise = ((streamwise_key(lumen, tags.INLET, outlets), None) if settings.preconditioner == "amg-split"
+                  and settings.solver != "mumps" else None)
     return TransportProblem("flow", lumen.mesh, lumen.facet_tags, u, dP_ref, params, settings,
                             dirichlet=[(tags.WALL, params.c_mat_ug_um3), (tags.INLET, 0.0)],
-                            dx_adv=dx, io_ids=(tags.INLET,) + outlets, outlet_ids=outlets)
+                            dx_adv=dx, io_ids=(tags.INLET,) + outlets, outlet_ids=outlets, streamwise=streamwise)
 
 
 def diffusion_limited_problem(tissue: SubDomain | VillusMesh, params: PhysicalParams,
@@ -867,4 +1011,4 @@ def write_fields(directory: str | Path, results: list[TransportResult], name: st
 
 __all__ = ["VARIANTS", "TransportProblem", "TransportResult", "SweepPoint", "velocity_on_parent", "max_speed",
            "full_problem", "flow_limited_problem", "diffusion_limited_problem", "sweep", "write_fields",
-           "ksp_options"]
+           "ksp_options", "amg_split_options", "streamwise_key"]

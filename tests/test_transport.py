@@ -271,6 +271,117 @@ def test_mumps_matches_iterative(straight):
     assert 1 < it.iterations <= ASM_ITS and lu.iterations == 1
 
 
+def test_streamwise_key_is_exact_in_a_box(comm):
+    """The amg-split preconditioner's streamwise coordinate (harmonic, 1 on INLET,
+    0 on the outlet, no flux through the rest) in a box whose openings are its
+    faces x = 0 and x = L: phi = 1 - x/L, in the P1 space, so exact to the CG
+    tolerance."""
+    from types import SimpleNamespace
+    from dolfinx import mesh as dmesh
+    L = 30.0
+    box = dmesh.create_box(comm, [np.zeros(3), np.array([L, 6.0, 4.0])], [12, 3, 2], dmesh.CellType.tetrahedron)
+    fdim = 2
+    box.topology.create_connectivity(fdim, 3)
+    f_in = dmesh.locate_entities_boundary(box, fdim, lambda x: np.isclose(x[0], 0.0))
+    f_out = dmesh.locate_entities_boundary(box, fdim, lambda x: np.isclose(x[0], L))
+    facets = np.concatenate([f_in, f_out])
+    values = np.concatenate([np.full(len(f_in), tags.INLET), np.full(len(f_out), tags.outlet_id(1))]).astype(np.int32)
+    order = np.argsort(facets)
+    ft = dmesh.meshtags(box, fdim, facets[order], values[order])
+    lumen = SimpleNamespace(mesh=box, facet_tags=ft)
+    key = tr.streamwise_key(lumen, tags.INLET, (tags.outlet_id(1),), rtol=1e-13)  # not a tolerance: CG's
+    x = key.function_space.tabulate_dof_coordinates()
+    err = comm.allreduce(float(np.abs(key.x.array - (1.0 - x[:, 0] / L)).max()) if len(x) else 0.0, op=MPI.MAX)
+    BOX = bound("transport.streamwise_key.box", 1e-12, measured=1.44e-13)  # CG to rtol 1e-13
+    assert err < BOX, err
+
+
+def test_streamwise_key_along_the_straight_tube(straight):
+    """On the straight tube the coordinate is nearly 1 - |z - z_inlet| / L: the
+    faceted wall's normals are not quite normal to the axis, so not exactly."""
+    vm, lumen, sol = straight
+    key = tr.streamwise_key(lumen, tags.INLET, lumen_outlets(lumen))
+    x = key.function_space.tabulate_dof_coordinates()
+    from dolfinx import fem
+    fdim = lumen.mesh.topology.dim - 1
+    inlet = fem.locate_dofs_topological(key.function_space, fdim, lumen.facet_tags.find(tags.INLET))
+    z_in = _z_inlet(lumen, x, inlet)
+    exact = 1.0 - np.abs(x[:, 2] - z_in) / MESHES["straight"][1]["length"]
+    err = lumen.mesh.comm.allreduce(float(np.abs(key.x.array - exact).max()) if len(x) else 0.0, op=MPI.MAX)
+    STREAMWISE = bound("transport.streamwise_key.tube", 7e-4, measured=2.4e-4)
+    assert err < STREAMWISE, err
+
+
+def lumen_outlets(lumen):
+    return tr._present_outlets(lumen.facet_tags, lumen.mesh.comm)
+
+
+def _z_inlet(lumen, x, inlet):
+    """z of the inlet plane (0 or L), the same on every rank."""
+    zs = lumen.mesh.comm.allgather(x[inlet, 2].tolist() if len(inlet) else [])
+    z = np.concatenate([np.asarray(a, dtype=float) for a in zs])
+    assert np.ptp(z) < ROUNDOFF * 40.0  # the inlet is a plane z = const (z = 0 or 40: exact coordinates)
+    return float(z[0])
+
+
+def _pc_kinds(pc) -> str:
+    """What PETSc set up: e.g. composite(gamg, fieldsplit(lumen: bjacobi/ilu, tissue: gamg))."""
+    t = pc.getType()
+    if t == "composite":
+        return f"composite({_pc_kinds(pc.getCompositePC(0))}, {_pc_kinds(pc.getCompositePC(1))})"
+    if t == "fieldsplit":
+        return "fieldsplit(" + ", ".join(f"{k.getOptionsPrefix().rsplit('fieldsplit_', 1)[-1].rstrip('_')}: "
+                                         f"{_pc_kinds(k.getPC())}" for k in pc.getFieldSplitSubKSP()) + ")"
+    if t == "asm":
+        return f"asm/{pc.getASMSubKSP()[0].getPC().getType()}"
+    if t == "bjacobi":
+        return f"bjacobi/{pc.getBJacobiSubKSP()[0].getPC().getType()}"
+    return t
+
+
+def test_amg_split_solves_the_same_problems(straight):
+    """preconditioner = "amg-split": the same N, N_flow and N_max as ASM (one
+    discrete problem, two solvers); PETSc set up what the options name and read
+    every option; the lumen rows are in the streamwise order; the tissue
+    block's GAMG is kept between sweep points."""
+    vm, lumen, sol = straight
+    A, S = TransportSettings(), TransportSettings(preconditioner="amg-split")
+    full = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
+    flow = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, S)
+    nmax = tr.diffusion_limited_problem(vm, P, S)
+    pts = tr.sweep([full, flow], [0.5, 8.0], _R0("straight"), progress=False)
+    ref = tr.sweep([tr.full_problem(vm, lumen, sol.u, sol.dP, P, A), tr.flow_limited_problem(lumen, sol.u, sol.dP, P, A)],
+                   [0.5, 8.0], _R0("straight"), progress=False)
+    for p, q in zip(pts, ref):
+        assert abs(p.full.N / q.full.N - 1) < PATHS and abs(p.flow.N / q.flow.N - 1) < PATHS
+        assert p.full.balance.error < BALANCE and p.flow.balance.error < BALANCE
+    m = nmax.solve()
+    assert abs(m.N_max / tr.diffusion_limited_problem(vm, P, A).solve().N_max - 1) < PATHS
+    assert _pc_kinds(full.ksp.getPC()) == "composite(gamg, fieldsplit(lumen: bjacobi/ilu, tissue: gamg))"
+    assert _pc_kinds(flow.ksp.getPC()) == "composite(gamg, asm/ilu)"
+    assert _pc_kinds(nmax.ksp.getPC()) == "gamg"
+    assert full.unused_options == [] and flow.unused_options == [] and nmax.unused_options == []
+    # the lumen split: this rank's dofs of the lumen cells, highest streamwise coordinate first
+    lum, tis = full._split
+    key = tr.streamwise_key(lumen, tags.INLET, lumen_outlets(lumen))
+    from dolfinx import fem
+    k = fem.Function(full.V)
+    k.interpolate(key, cells0=lumen.cell_pairs()[0], cells1=lumen.cell_pairs()[1])
+    r0 = full.V.dofmap.index_map.local_range[0]
+    assert np.all(np.diff(k.x.array[lum - r0]) <= 0) and len(np.intersect1d(lum, tis)) == 0
+    assert len(lum) + len(tis) == full.V.dofmap.index_map.size_local
+    AMG_ITS = bound("transport.gmres_amg_split.iterations", 16, measured=13, kind="count")
+    assert all(1 < p.full.iterations <= AMG_ITS for p in pts), [p.full.iterations for p in pts]
+    # Newton's linear solves have no index sets: they use ASM (the linear curve S = K P reproduces
+    # the linear solve)
+    full.c.x.array[:] = 0.5 * C
+    nl = full.solve_nonlinear(8.0, hb.HaemoglobinLaw(curve=hb.LinearCurve()), initial_guess=True)
+    assert abs(nl.N / pts[-1].full.N - 1) < PATHS
+    assert full._snes_problem.solver.getKSP().getPC().getType() == "asm"
+    for prob in (full, flow, nmax):
+        prob.destroy()
+
+
 def test_divergence_raises(straight):
     vm, lumen, sol = straight
     prob = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, TransportSettings(ksp_max_it=2))
@@ -346,14 +457,16 @@ def _read_vtx(path):
 
 
 @pytest.mark.mpi
-def test_rank_independent(comm, shared_tmp):
+@pytest.mark.parametrize("pc", ["asm", "amg-split"])
+def test_rank_independent(comm, shared_tmp, pc):
     """N, N_flow and N_max on 2 ranks equal those on 1 rank (each rank alone)
-    to the GMRES tolerance."""
+    to the GMRES tolerance, with either preconditioner (amg-split's index sets
+    are each rank's rows)."""
     def run(c):
         vm = load(comm, shared_tmp, "straight", load_comm=c)
         lumen = cmesh.extract(vm, tags.LUMEN)
         sol = solve_stokes(lumen, 1.0, P.mu, STOKES)
-        S = TransportSettings()
+        S = TransportSettings(preconditioner=pc)
         full = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S).solve(5.0)
         flow = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, S).solve(5.0)
         nmax = tr.diffusion_limited_problem(vm, P, S).solve().N_max
