@@ -470,10 +470,12 @@ class TransportProblem:
 
     def _set_index_sets(self) -> None:
         """Give the amg-split preconditioner its rows (:meth:`_streamwise_order`)."""
+        st = self.settings
+        if self._split is None and st.preconditioner == "amg-split" and st.solver != "mumps" and self.advective:
+            raise ValueError("preconditioner amg-split: the problem was built without its streamwise key "
+                             "(build it with full_problem or flow_limited_problem)")
         pc = self.ksp.getPC()
-        if self._split is None or pc.getType() != "composite":
-            if self.settings.preconditioner == "amg-split" and self.advective:
-                raise ValueError("preconditioner amg-split: the problem was built without its streamwise key")
+        if self._split is None or pc.getType() != "composite":  # (petsc_options may name another pc_type)
             return
         second = pc.getCompositePC(1)
         lum, tis = self._split

@@ -378,6 +378,15 @@ def test_amg_split_solves_the_same_problems(straight):
     nl = full.solve_nonlinear(8.0, hb.HaemoglobinLaw(curve=hb.LinearCurve()), initial_guess=True)
     assert abs(nl.N / pts[-1].full.N - 1) < PATHS
     assert full._snes_problem.solver.getKSP().getPC().getType() == "asm"
+    # with MUMPS the option is moot; a problem built by hand without the key is refused
+    lu = tr.full_problem(vm, lumen, sol.u, sol.dP, P, TransportSettings(preconditioner="amg-split", solver="mumps"))
+    assert abs(lu.solve(8.0).N / pts[-1].full.N - 1) < PATHS
+    bare = tr.TransportProblem("full", vm.mesh, vm.facet_tags, full.u_ref, sol.dP, P, S, full.dirichlet,
+                               full._dx_adv, full.io_ids, full.outlet_ids)
+    with pytest.raises(ValueError, match="built without its streamwise key"):
+        bare.build_operators()
+    for prob in (lu, bare):
+        prob.destroy()
     for prob in (full, flow, nmax):
         prob.destroy()
 
