@@ -332,6 +332,8 @@ _ILU_FLOW = {"sub_ksp_type": "preonly", "sub_pc_type": "ilu", "sub_pc_factor_lev
 
 
 def _prefixed(prefix: str, opts: dict) -> dict:
+    # capillary.solvers.prefixed; not imported: this module's parent process imports no petsc4py (MPI)
+    # before it starts the mpirun workers
     return {f"{prefix}{k}": v for k, v in opts.items()}
 
 
@@ -521,23 +523,8 @@ def worker(args) -> None:
     peak = comm.allreduce(_peak_mb(), op=MPI.MAX)
     subpcs = ""
     if args.pc in LUMEN_TISSUE or args.pc == "amg-split":  # what PETSc set up (a misnamed option is ignored)
-        def kinds(pc):
-            t = pc.getType()
-            if t == "composite":
-                return t + "(" + ",".join(kinds(pc.getCompositePC(i)) for i in range(2)) + ")"
-            if t in ("bjacobi", "asm"):
-                return t + "/" + pc.getASMSubKSP()[0].getPC().getType() if t == "asm" else \
-                    t + "/" + pc.getBJacobiSubKSP()[0].getPC().getType()
-            return t
-        pc = prob.ksp.getPC()
-        if pc.getType() == "composite":
-            subpcs = f"composite({kinds(pc.getCompositePC(0))}, {kinds(pc.getCompositePC(1))}) "
-            pc = pc.getCompositePC(1)
-        else:
-            subpcs = kinds(pc)
-        if pc.getType() == "fieldsplit":
-            subpcs += ", ".join(f"{k.getOptionsPrefix().rsplit('fieldsplit_', 1)[-1].rstrip('_')}: "
-                                f"{kinds(k.getPC())}" for k in pc.getFieldSplitSubKSP())
+        from capillary.solvers import describe_pc
+        subpcs = describe_pc(prob.ksp.getPC())
     for r in rows:
         r["peak_mb"] = peak
         if subpcs:

@@ -264,6 +264,29 @@ def check_option_names(options: dict, splits: tuple[str, ...] = ("u", "p")) -> N
                                  f"'fieldsplit_{name}_' options would be silently ignored")
 
 
+def prefixed(prefix: str, options: dict) -> dict:
+    """``options`` for a sub-solver: every key behind ``prefix`` (e.g. ``sub_0_``)."""
+    return {f"{prefix}{k}": v for k, v in options.items()}
+
+
+def describe_pc(pc: PETSc.PC) -> str:
+    """What PETSc set up, nested: e.g. ``composite(gamg, fieldsplit(lumen:
+    bjacobi/ilu, tissue: gamg))`` (after set-up; an option PETSc did not apply
+    shows here as a default type).  Of a composite, its first two steps
+    (petsc4py does not give their number)."""
+    t = pc.getType()
+    if t == "composite":
+        return f"composite({describe_pc(pc.getCompositePC(0))}, {describe_pc(pc.getCompositePC(1))})"
+    if t == "fieldsplit":
+        return "fieldsplit(" + ", ".join(f"{k.getOptionsPrefix().rsplit('fieldsplit_', 1)[-1].rstrip('_')}: "
+                                         f"{describe_pc(k.getPC())}" for k in pc.getFieldSplitSubKSP()) + ")"
+    if t == "asm":
+        return f"asm/{pc.getASMSubKSP()[0].getPC().getType()}"
+    if t == "bjacobi":
+        return f"bjacobi/{pc.getBJacobiSubKSP()[0].getPC().getType()}"
+    return t
+
+
 def set_options(prefix: str, options: dict) -> None:
     """Put ``options`` (keys without ``-`` and prefix) into PETSc's database."""
     db = PETSc.Options()

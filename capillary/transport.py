@@ -119,7 +119,8 @@ from capillary.log import get_logger
 from capillary.mesh import SubDomain, VillusMesh, extract
 from capillary.params import PhysicalParams
 from capillary.scaling import peclet_eff
-from capillary.solvers import attach_monitor, check_converged, check_snes_converged, ksp_reason_name
+from capillary.solvers import (attach_monitor, check_converged, check_snes_converged, ksp_reason_name, prefixed,
+                               set_options)
 
 _log = get_logger("transport")
 
@@ -250,10 +251,6 @@ _ILU_GIVEN_ORDER = {"sub_ksp_type": "preonly", "sub_pc_type": "ilu", "sub_pc_fac
                     "sub_pc_factor_mat_ordering_type": "natural"}
 
 
-def _prefixed(prefix: str, opts: dict) -> dict:
-    return {f"{prefix}{k}": v for k, v in opts.items()}
-
-
 def amg_split_options(variant: str) -> dict:
     """PETSc options of ``preconditioner = "amg-split"`` for ``variant``.
 
@@ -271,14 +268,14 @@ def amg_split_options(variant: str) -> dict:
     if variant == "max":
         return dict(_SA_GAMG)
     second = ({"pc_fieldsplit_type": "symmetric_multiplicative", "fieldsplit_lumen_ksp_type": "preonly",
-               "fieldsplit_lumen_pc_type": "bjacobi", **_prefixed("fieldsplit_lumen_", _ILU_GIVEN_ORDER),
-               "fieldsplit_tissue_ksp_type": "preonly", **_prefixed("fieldsplit_tissue_", _SA_GAMG)}
+               "fieldsplit_lumen_pc_type": "bjacobi", **prefixed("fieldsplit_lumen_", _ILU_GIVEN_ORDER),
+               "fieldsplit_tissue_ksp_type": "preonly", **prefixed("fieldsplit_tissue_", _SA_GAMG)}
               if variant == "full" else {"pc_asm_overlap": 0, **_ILU_GIVEN_ORDER})
     g = dict(_SA_GAMG)
     g.pop("pc_type")
     return {"pc_type": "composite", "pc_composite_type": "multiplicative",
             "pc_composite_pcs": "gamg,fieldsplit" if variant == "full" else "gamg,asm",
-            **_prefixed("sub_0_", g), **_prefixed("sub_1_", second)}
+            **prefixed("sub_0_", g), **prefixed("sub_1_", second)}
 
 
 def streamwise_key(lumen: SubDomain, inlet: int, outlets: tuple[int, ...], rtol: float = 1e-8) -> fem.Function:
@@ -327,12 +324,6 @@ def reuse_preconditioner(dP: float, dP_pc: float | None, ratio: float) -> bool:
     return max(dP / dP_pc, dP_pc / dP) <= ratio * (1.0 + 1e-12)
 
 
-def _set_options(prefix: str, opts: dict) -> None:
-    o = PETSc.Options()
-    for k, v in opts.items():
-        o[f"{prefix}{k}"] = v
-
-
 # ---------------------------------------------------------------- the problem
 
 
@@ -347,10 +338,9 @@ class TransportProblem:
     def __init__(self, variant: str, mesh: dolfinx.mesh.Mesh, facet_tags, u_ref: fem.Function | None,
                  dP_ref: float, params: PhysicalParams, settings: TransportSettings,
                  dirichlet: list[tuple[int, float]], dx_adv: ufl.Measure | None,
-                 io_ids: tuple[int, ...], outlet_ids: tuple[int, ...],
-                 streamwise: tuple[fem.Function, SubDomain | None] | None = None):
-        """``streamwise`` (``preconditioner = "amg-split"``): (:func:`streamwise_key` on the
-        lumen submesh, that submesh if this mesh is its parent, else None)."""
+                 io_ids: tuple[int, ...], outlet_ids: tuple[int, ...], lumen: SubDomain | None = None):
+        """``lumen``: the lumen submesh (``mesh`` itself or a submesh of it), where
+        ``preconditioner = "amg-split"`` orders the rows along the flow."""
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         self.variant, self.mesh, self.facet_tags = variant, mesh, facet_tags
@@ -433,7 +423,8 @@ class TransportProblem:
         owned = np.concatenate(list(self.groups.values())) if self.groups else np.zeros(0, np.int32)
         self._bc_rows = V.dofmap.index_map.local_to_global(owned).astype(PETSc.IntType)
         self._prefix = f"o2_{variant}_{id(self)}_"
-        self._split = self._streamwise_order(*streamwise) if streamwise is not None else None
+        self._lumen = lumen
+        self._split = None  # amg-split's rows (lumen, upstream first; tissue), from the first build_operators
         # the matrices and the Krylov solver, built by build_operators (or the first solve)
         self.K = self.A = self.b = self.ksp = None
         self._nl = None
@@ -446,16 +437,19 @@ class TransportProblem:
         self._pc_its = 0    # and the iterations of that solve
         self._pc_reused = False
 
-    def _streamwise_order(self, key: fem.Function, lumen: SubDomain | None) -> tuple[np.ndarray, np.ndarray]:
+    def _streamwise_order(self) -> tuple[np.ndarray, np.ndarray]:
         """(this rank's lumen rows upstream first, its other rows ascending), global
         row numbers: the index sets of ``preconditioner = "amg-split"``.  The lumen
         rows are the owned dofs of the lumen cells (of every cell on the lumen
-        submesh itself), ordered by ``key`` interpolated into V, highest first."""
+        submesh itself), ordered by :func:`streamwise_key` interpolated into V,
+        highest first.  Collective (one Laplace solve)."""
+        lumen = self._lumen
+        key = streamwise_key(lumen, tags.INLET, self.outlet_ids)
         V = self.V
         im = V.dofmap.index_map
         n, r0 = im.size_local, im.local_range[0]
         k = fem.Function(V)
-        if lumen is None:  # V lives on the lumen submesh
+        if lumen.mesh is self.mesh:  # V lives on the lumen submesh
             k.interpolate(key)
             in_lumen = np.ones(n, dtype=bool)
         else:
@@ -471,9 +465,11 @@ class TransportProblem:
     def _set_index_sets(self) -> None:
         """Give the amg-split preconditioner its rows (:meth:`_streamwise_order`)."""
         st = self.settings
-        if self._split is None and st.preconditioner == "amg-split" and st.solver != "mumps" and self.advective:
-            raise ValueError("preconditioner amg-split: the problem was built without its streamwise key "
-                             "(build it with full_problem or flow_limited_problem)")
+        if st.preconditioner == "amg-split" and st.solver != "mumps" and self.advective and self._split is None:
+            if self._lumen is None:
+                raise ValueError("preconditioner amg-split: the problem was built without its lumen "
+                                 "(build it with full_problem or flow_limited_problem)")
+            self._split = self._streamwise_order()  # kept when the operators are freed and built again
         pc = self.ksp.getPC()
         if self._split is None or pc.getType() != "composite":  # (petsc_options may name another pc_type)
             return
@@ -519,7 +515,7 @@ class TransportProblem:
         self.b = self.A.createVecRight()
         self.ksp = PETSc.KSP().create(comm)
         self.ksp.setOptionsPrefix(self._prefix)
-        _set_options(self._prefix, ksp_options(self.settings, self.variant))
+        set_options(self._prefix, ksp_options(self.settings, self.variant))
         self.ksp.setFromOptions()
         self._set_index_sets()
         attach_monitor(self.ksp, f"O2 {self.variant}")
@@ -868,12 +864,10 @@ def full_problem(vm: VillusMesh, lumen: SubDomain, u: fem.Function, dP_ref: floa
     w = velocity_on_parent(vm, lumen, u)
     dx = ufl.Measure("dx", domain=vm.mesh, subdomain_data=vm.cell_tags)
     outlets = vm.outlet_ids()
-    streamwise = ((streamwise_key(lumen, tags.INLET, outlets), lumen) if settings.preconditioner == "amg-split"
-                  and settings.solver != "mumps" else None)
     return TransportProblem("full", vm.mesh, vm.facet_tags, w, dP_ref, params, settings,
                             dirichlet=[(tags.VILLUS, params.c_mat_ug_um3), (tags.INLET, 0.0)],
                             dx_adv=dx(tags.LUMEN), io_ids=(tags.INLET,) + outlets, outlet_ids=outlets,
-                            streamwise=streamwise)
+                            lumen=lumen)
 
 
 def flow_limited_problem(lumen: SubDomain, u: fem.Function, dP_ref: float, params: PhysicalParams,
@@ -882,11 +876,9 @@ def flow_limited_problem(lumen: SubDomain, u: fem.Function, dP_ref: float, param
     (INLET wins on the rim circle it shares with WALL), lumen only."""
     dx = ufl.Measure("dx", domain=lumen.mesh)
     outlets = _present_outlets(lumen.facet_tags, lumen.mesh.comm)
-    streamwise = ((streamwise_key(lumen, tags.INLET, outlets), None) if settings.preconditioner == "amg-split"
-                  and settings.solver != "mumps" else None)
     return TransportProblem("flow", lumen.mesh, lumen.facet_tags, u, dP_ref, params, settings,
                             dirichlet=[(tags.WALL, params.c_mat_ug_um3), (tags.INLET, 0.0)],
-                            dx_adv=dx, io_ids=(tags.INLET,) + outlets, outlet_ids=outlets, streamwise=streamwise)
+                            dx_adv=dx, io_ids=(tags.INLET,) + outlets, outlet_ids=outlets, lumen=lumen)
 
 
 def diffusion_limited_problem(tissue: SubDomain | VillusMesh, params: PhysicalParams,

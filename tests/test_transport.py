@@ -25,7 +25,7 @@ from capillary.config import FlowSettings, TransportSettings
 from capillary.flow import flow_rates, solve_stokes, u_max
 from capillary.geometry import tags
 from capillary.params import PhysicalParams
-from capillary.solvers import SolverError
+from capillary.solvers import SolverError, describe_pc
 
 from evidence import bound
 from o2_meshes import MESHES, load
@@ -324,21 +324,6 @@ def _z_inlet(lumen, x, inlet):
     return float(z[0])
 
 
-def _pc_kinds(pc) -> str:
-    """What PETSc set up: e.g. composite(gamg, fieldsplit(lumen: bjacobi/ilu, tissue: gamg))."""
-    t = pc.getType()
-    if t == "composite":
-        return f"composite({_pc_kinds(pc.getCompositePC(0))}, {_pc_kinds(pc.getCompositePC(1))})"
-    if t == "fieldsplit":
-        return "fieldsplit(" + ", ".join(f"{k.getOptionsPrefix().rsplit('fieldsplit_', 1)[-1].rstrip('_')}: "
-                                         f"{_pc_kinds(k.getPC())}" for k in pc.getFieldSplitSubKSP()) + ")"
-    if t == "asm":
-        return f"asm/{pc.getASMSubKSP()[0].getPC().getType()}"
-    if t == "bjacobi":
-        return f"bjacobi/{pc.getBJacobiSubKSP()[0].getPC().getType()}"
-    return t
-
-
 def test_amg_split_solves_the_same_problems(straight):
     """preconditioner = "amg-split": the same N, N_flow and N_max as ASM (one
     discrete problem, two solvers); PETSc set up what the options name and read
@@ -357,9 +342,9 @@ def test_amg_split_solves_the_same_problems(straight):
         assert p.full.balance.error < BALANCE and p.flow.balance.error < BALANCE
     m = nmax.solve()
     assert abs(m.N_max / tr.diffusion_limited_problem(vm, P, A).solve().N_max - 1) < PATHS
-    assert _pc_kinds(full.ksp.getPC()) == "composite(gamg, fieldsplit(lumen: bjacobi/ilu, tissue: gamg))"
-    assert _pc_kinds(flow.ksp.getPC()) == "composite(gamg, asm/ilu)"
-    assert _pc_kinds(nmax.ksp.getPC()) == "gamg"
+    assert describe_pc(full.ksp.getPC()) == "composite(gamg, fieldsplit(lumen: bjacobi/ilu, tissue: gamg))"
+    assert describe_pc(flow.ksp.getPC()) == "composite(gamg, asm/ilu)"
+    assert describe_pc(nmax.ksp.getPC()) == "gamg"
     assert full.unused_options == [] and flow.unused_options == [] and nmax.unused_options == []
     # the lumen split: this rank's dofs of the lumen cells, highest streamwise coordinate first
     lum, tis = full._split
@@ -383,7 +368,7 @@ def test_amg_split_solves_the_same_problems(straight):
     assert abs(lu.solve(8.0).N / pts[-1].full.N - 1) < PATHS
     bare = tr.TransportProblem("full", vm.mesh, vm.facet_tags, full.u_ref, sol.dP, P, S, full.dirichlet,
                                full._dx_adv, full.io_ids, full.outlet_ids)
-    with pytest.raises(ValueError, match="built without its streamwise key"):
+    with pytest.raises(ValueError, match="built without its lumen"):
         bare.build_operators()
     for prob in (lu, bare):
         prob.destroy()
