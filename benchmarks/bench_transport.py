@@ -23,7 +23,9 @@ Run from the worktree root, each study under the CPU lock::
              full (default), flow (N_flow) or max (N_max, one solve).
              ``--pcs`` takes the code's preconditioners (asm, amg-split, ...)
              and the variants of PC_VARIANTS; BENCH_REUSE_TISSUE=1 keeps the
-             tissue block's preconditioner between points in the split variants.
+             tissue block's preconditioner between points in the split variants;
+             BENCH_COLD=1 starts every point from zero instead of the previous
+             point's solution (amg-split broke down so, docs/transport.md).
 
 Meshes are cached in --cache (default /tmp/transport/bench).  The machine is
 shared: wall-clock times include other users' load.
@@ -505,7 +507,7 @@ def worker(args) -> None:
                    dP=dP, setup=setup)
         try:
             t1 = time.perf_counter()
-            res = prob.solve(dP)
+            res = prob.solve(dP, initial_guess=os.environ.get("BENCH_COLD") != "1")  # 1: from zero
             row.update(its=res.iterations, time=comm.allreduce(time.perf_counter() - t1, op=MPI.MAX), N=res.N,
                        assemble=comm.allreduce(res.assemble_seconds, op=MPI.MAX),
                        ksp=comm.allreduce(res.ksp_seconds, op=MPI.MAX),

@@ -270,8 +270,9 @@ def prefixed(prefix: str, options: dict) -> dict:
 
 
 def describe_pc(pc: PETSc.PC) -> str:
-    """What PETSc set up, nested: e.g. ``composite(gamg, fieldsplit(lumen:
-    bjacobi/ilu, tissue: gamg))`` (after set-up; an option PETSc did not apply
+    """What PETSc set up, nested: e.g. ``composite(gamg[bjacobi/ilu],
+    fieldsplit(lumen: bjacobi/ilu, tissue: gamg[sor]))``, a multigrid with its
+    finest level's smoother in brackets (after set-up; an option PETSc did not apply
     shows here as a default type).  Of a composite, its first two steps
     (petsc4py does not give their number)."""
     t = pc.getType()
@@ -284,6 +285,8 @@ def describe_pc(pc: PETSc.PC) -> str:
         return f"asm/{pc.getASMSubKSP()[0].getPC().getType()}"
     if t == "bjacobi":
         return f"bjacobi/{pc.getBJacobiSubKSP()[0].getPC().getType()}"
+    if t in ("gamg", "mg", "hmg"):  # and the finest level's smoother
+        return f"{t}[{describe_pc(pc.getMGSmoother(pc.getMGLevels() - 1).getPC())}]"
     return t
 
 

@@ -246,6 +246,11 @@ def ksp_options(settings: TransportSettings, variant: str = "full") -> dict:
 _SA_GAMG = {"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_graph_symmetrize": True, "pc_gamg_agg_nsmooths": 1,
             "pc_gamg_reuse_interpolation": False, "pc_gamg_aggressive_square_graph": False,
             "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2, "mg_levels_pc_type": "sor"}
+#: the same on the whole advective operator, smoothed by block Jacobi/ILU(0) on every level: SOR's
+#: symmetric sweeps (the backward one against the flow) made the V-cycle unstable there (GMRES broke
+#: down from a zero initial guess at 25 Pa on 5.3e5 dofs; docs/transport.md, "amg-split")
+_SA_GAMG_ADVECTIVE = dict(_SA_GAMG, mg_levels_pc_type="bjacobi", mg_levels_sub_pc_type="ilu",
+                          mg_levels_sub_pc_factor_levels=0)
 #: ILU(1) of rows in the order they are given (upstream first: :func:`streamwise_key`)
 _ILU_GIVEN_ORDER = {"sub_ksp_type": "preonly", "sub_pc_type": "ilu", "sub_pc_factor_levels": 1,
                     "sub_pc_factor_mat_ordering_type": "natural"}
@@ -255,12 +260,12 @@ def amg_split_options(variant: str) -> dict:
     """PETSc options of ``preconditioner = "amg-split"`` for ``variant``.
 
     ``full``: a multiplicative composite of (0) a smoothed-aggregation GAMG
-    V-cycle on the whole operator, for the diffusive error and the coupling of
-    lumen and tissue across the wall, and (1) a fieldsplit of the lumen dofs
-    (the wall's included) and the tissue's, symmetric multiplicative (lumen,
-    tissue, lumen): ILU(1) of the lumen rows in the order of the flow, which
-    is nearly exact where advection dominates (the advective coupling is then
-    lower triangular), and smoothed-aggregation GAMG on the tissue block,
+    V-cycle on the whole operator (block Jacobi/ILU(0) smoothing), for the
+    diffusive error and the coupling of lumen and tissue across the wall, and
+    (1) a fieldsplit of the lumen dofs (the wall's included) and the tissue's,
+    symmetric multiplicative (lumen, tissue, lumen): ILU(1) of the lumen rows
+    in the order of the flow, which is nearly exact where advection dominates
+    (the advective coupling is then lower triangular), and smoothed-aggregation GAMG on the tissue block,
     pure diffusion that does not change with dP (set up once per sweep).
     ``flow``: the same composite with block Jacobi/ILU(1) of the lumen rows in
     the order of the flow as (1).  ``max`` (pure diffusion): GAMG alone.
@@ -271,7 +276,7 @@ def amg_split_options(variant: str) -> dict:
                "fieldsplit_lumen_pc_type": "bjacobi", **prefixed("fieldsplit_lumen_", _ILU_GIVEN_ORDER),
                "fieldsplit_tissue_ksp_type": "preonly", **prefixed("fieldsplit_tissue_", _SA_GAMG)}
               if variant == "full" else {"pc_asm_overlap": 0, **_ILU_GIVEN_ORDER})
-    g = dict(_SA_GAMG)
+    g = dict(_SA_GAMG_ADVECTIVE)
     g.pop("pc_type")
     return {"pc_type": "composite", "pc_composite_type": "multiplicative",
             "pc_composite_pcs": "gamg,fieldsplit" if variant == "full" else "gamg,asm",
@@ -430,7 +435,7 @@ class TransportProblem:
         self._nl = None
         self._snes_problem = None
         self._law_used = None
-        self._options_cleared = False
+        self._options_checked = False
         self.unused_options: list[str] = []  # the solver options PETSc never read (after the first solve)
         self._assemble_seconds = self._ksp_seconds = self._pc_seconds = 0.0
         self._pc_dP = None  # the dP at which the current preconditioner was set up
@@ -519,7 +524,7 @@ class TransportProblem:
         self.ksp.setFromOptions()
         self._set_index_sets()
         attach_monitor(self.ksp, f"O2 {self.variant}")
-        self._options_cleared = False
+        self._options_checked = False
 
     # ------------------------------------------------------------ helpers
 
@@ -657,16 +662,17 @@ class TransportProblem:
             self._pc_dP, self._pc_its = dP, self.ksp.getIterationNumber()
         self._pc_reused = reuse
         self._ksp_seconds = time.perf_counter() - t1
-        if not self._options_cleared:
+        if not self._options_checked:
             # every option has been read (the ASM/ILU sub-solvers at the first PCSetUp): those PETSc
-            # never queried (misspelt, or not applicable to the method) are reported, then cleared
-            from capillary.solvers import clear_options, unused_options
-            opts = ksp_options(self.settings, self.variant)
-            self.unused_options = unused_options(self._prefix, opts)
+            # never queried (misspelt, or not applicable to the method) are reported.  The options
+            # stay in PETSc's database until free_operators: a GAMG set up again at the next dP
+            # builds its level smoothers afresh from it (when they were cleared here, amg-split's
+            # V-cycle fell back to GAMG's default Chebyshev/Jacobi from a sweep's second point on)
+            from capillary.solvers import unused_options
+            self.unused_options = unused_options(self._prefix, ksp_options(self.settings, self.variant))
             if self.unused_options:
                 _log.warning("O2 %s: PETSc options never used: %s", self.variant, ", ".join(self.unused_options))
-            clear_options(self._prefix, opts)
-            self._options_cleared = True
+            self._options_checked = True
         # the diffusion-limited (N_max) problem has no flow, hence no dP
         what = f"O2 transport ({self.variant}, dP = {dP:g} Pa)" if self.advective else f"O2 transport ({self.variant})"
         its = check_converged(self.ksp, what) + its_reused

@@ -342,9 +342,12 @@ def test_amg_split_solves_the_same_problems(straight):
         assert p.full.balance.error < BALANCE and p.flow.balance.error < BALANCE
     m = nmax.solve()
     assert abs(m.N_max / tr.diffusion_limited_problem(vm, P, A).solve().N_max - 1) < PATHS
-    assert describe_pc(full.ksp.getPC()) == "composite(gamg, fieldsplit(lumen: bjacobi/ilu, tissue: gamg))"
-    assert describe_pc(flow.ksp.getPC()) == "composite(gamg, asm/ilu)"
-    assert describe_pc(nmax.ksp.getPC()) == "gamg"
+    # the whole advective operator's V-cycle smooths by ILU(0) (SOR made it unstable at 5e5 dofs,
+    # docs/transport.md), the pure diffusion's by SOR
+    assert describe_pc(full.ksp.getPC()) == ("composite(gamg[bjacobi/ilu], fieldsplit(lumen: bjacobi/ilu, "
+                                             "tissue: gamg[sor]))")
+    assert describe_pc(flow.ksp.getPC()) == "composite(gamg[bjacobi/ilu], asm/ilu)"
+    assert describe_pc(nmax.ksp.getPC()) == "gamg[sor]"
     assert full.unused_options == [] and flow.unused_options == [] and nmax.unused_options == []
     # the lumen split: this rank's dofs of the lumen cells, highest streamwise coordinate first
     lum, tis = full._split
@@ -355,7 +358,7 @@ def test_amg_split_solves_the_same_problems(straight):
     r0 = full.V.dofmap.index_map.local_range[0]
     assert np.all(np.diff(k.x.array[lum - r0]) <= 0) and len(np.intersect1d(lum, tis)) == 0
     assert len(lum) + len(tis) == full.V.dofmap.index_map.size_local
-    AMG_ITS = bound("transport.gmres_amg_split.iterations", 16, measured=13, kind="count")
+    AMG_ITS = bound("transport.gmres_amg_split.iterations", 16, measured=11, kind="count")
     assert all(1 < p.full.iterations <= AMG_ITS for p in pts), [p.full.iterations for p in pts]
     # Newton's linear solves have no index sets: they use ASM (the linear curve S = K P reproduces
     # the linear solve)
