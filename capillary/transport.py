@@ -265,8 +265,9 @@ def amg_split_options(variant: str) -> dict:
     (1) a fieldsplit of the lumen dofs (the wall's included) and the tissue's,
     symmetric multiplicative (lumen, tissue, lumen): ILU(1) of the lumen rows
     in the order of the flow, which is nearly exact where advection dominates
-    (the advective coupling is then lower triangular), and smoothed-aggregation GAMG on the tissue block,
-    pure diffusion that does not change with dP (set up once per sweep).
+    (the advective coupling is then lower triangular), and smoothed-aggregation
+    GAMG on the tissue block, pure diffusion that does not change with dP (set
+    up once per sweep).
     ``flow``: the same composite with block Jacobi/ILU(1) of the lumen rows in
     the order of the flow as (1).  ``max`` (pure diffusion): GAMG alone.
     :meth:`TransportProblem.build_operators` gives PETSc the index sets."""
