@@ -285,7 +285,7 @@ def describe_pc(pc: PETSc.PC) -> str:
         return f"asm/{pc.getASMSubKSP()[0].getPC().getType()}"
     if t == "bjacobi":
         return f"bjacobi/{pc.getBJacobiSubKSP()[0].getPC().getType()}"
-    if t in ("gamg", "mg", "hmg"):  # and the finest level's smoother
+    if t in ("gamg", "mg"):  # and the finest level's smoother
         return f"{t}[{describe_pc(pc.getMGSmoother(pc.getMGLevels() - 1).getPC())}]"
     return t
 

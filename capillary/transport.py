@@ -119,8 +119,8 @@ from capillary.log import get_logger
 from capillary.mesh import SubDomain, VillusMesh, extract
 from capillary.params import PhysicalParams
 from capillary.scaling import peclet_eff
-from capillary.solvers import (attach_monitor, check_converged, check_snes_converged, ksp_reason_name, prefixed,
-                               set_options)
+from capillary.solvers import (attach_monitor, check_converged, check_snes_converged, clear_options,
+                               ksp_reason_name, prefixed, set_options, unused_options)
 
 _log = get_logger("transport")
 
@@ -304,13 +304,15 @@ def streamwise_key(lumen: SubDomain, inlet: int, outlets: tuple[int, ...], rtol:
     bcs = [fem.dirichletbc(PETSc.ScalarType(value), fem.locate_dofs_topological(V, fdim, lumen.facet_tags.find(t)), V)
            for t, value in [(inlet, 1.0)] + [(t, 0.0) for t in outlets]]
     prefix = f"o2_streamwise_{id(V)}_"
-    problem = fem_petsc.LinearProblem(a, L, bcs=bcs, petsc_options_prefix=prefix, petsc_options={
-        "ksp_type": "cg", "ksp_rtol": rtol, "ksp_atol": 0.0, "pc_type": "gamg"}, jit_options=forms.JIT_OPTIONS)
+    opts = {"ksp_type": "cg", "ksp_rtol": rtol, "ksp_atol": 0.0, "pc_type": "gamg"}
+    problem = fem_petsc.LinearProblem(a, L, bcs=bcs, petsc_options_prefix=prefix, petsc_options=opts,
+                                      jit_options=forms.JIT_OPTIONS)
     key = problem.solve()
     check_converged(problem.solver, "streamwise coordinate of the lumen (amg-split)")
     key.name = "streamwise"
     key.x.scatter_forward()
     problem.solver.destroy()
+    clear_options(prefix, opts)  # one solve: its options would otherwise stay in PETSc's database
     return key
 
 
@@ -669,7 +671,6 @@ class TransportProblem:
             # stay in PETSc's database until free_operators: a GAMG set up again at the next dP
             # builds its level smoothers afresh from it (when they were cleared here, amg-split's
             # V-cycle fell back to GAMG's default Chebyshev/Jacobi from a sweep's second point on)
-            from capillary.solvers import unused_options
             self.unused_options = unused_options(self._prefix, ksp_options(self.settings, self.variant))
             if self.unused_options:
                 _log.warning("O2 %s: PETSc options never used: %s", self.variant, ", ".join(self.unused_options))
@@ -749,8 +750,6 @@ class TransportProblem:
         self.K = self.A = self.b = self.ksp = None
         self._pc_dP = None
         self._snes_problem = None  # its __del__ destroys its PETSc objects (the caller collects garbage)
-        from capillary.solvers import clear_options
-
         clear_options(self._prefix, ksp_options(self.settings, self.variant))
 
     def _set_c(self, c: fem.Function | np.ndarray) -> None:
