@@ -239,7 +239,8 @@ class StageContext:
 
 def on_root(comm: MPI.Comm, fn: Callable[..., Any], *args, **kwargs) -> Any:
     """Run ``fn(*args, **kwargs)`` on rank 0 only (Gmsh, file writes); every
-    rank returns its result or raises its exception (collective)."""
+    rank returns its result or raises its exception (collective), which the
+    CLI then prints once (on rank 0: :func:`mark_reported_by_root`)."""
     value, error = None, None
     if comm.rank == 0:
         try:
@@ -248,7 +249,7 @@ def on_root(comm: MPI.Comm, fn: Callable[..., Any], *args, **kwargs) -> Any:
             error = exc
     value, error = comm.bcast((value, error), root=0)
     if error is not None:
-        raise error
+        raise error if comm.rank == 0 else mark_reported_by_root(error)
     return value
 
 

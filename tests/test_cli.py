@@ -75,3 +75,15 @@ def test_config_rejections_exit_nonzero(tmp_path, text, expected):
     assert r.returncode == 2
     assert expected in r.stderr, r.stderr
     assert r.stdout == ""
+
+
+def test_config_error_under_mpirun_is_printed_once(tmp_path):
+    """A bad CONFIG is every rank's error alike: one line, by rank 0, exit 2, no run directory."""
+    f = tmp_path / "bad.toml"
+    out = tmp_path / "run"
+    f.write_text("[physics]\nD = -1.0\n")
+    r = run("run", str(f), "--out", str(out), mpi=2)
+    assert r.returncode == 2, r.stderr
+    expected = "physics.D: expected a finite number > 0 (um^2/s), got -1.0"
+    assert r.stderr.count(expected) == 1, r.stderr
+    assert not out.exists()

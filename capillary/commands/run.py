@@ -81,7 +81,8 @@ def run(args) -> int:
     from capillary import pipeline, stages
 
     comm = MPI.COMM_WORLD
-    config = prepare_config(args.config, args.out)
+    # rank 0 reads CONFIG (an error in it is printed once), every rank gets it
+    config = pipeline.on_root(comm, prepare_config, args.config, args.out)
     try:
         rep = pipeline.run(stages.default_stages(), config, config.output.directory, comm, force=args.force,
                            until=args.until, command=" ".join(["capillary"] + sys.argv[1:]))
