@@ -325,8 +325,9 @@ FLOW_ORDERED = ("asm-flow", "asm-flow-ilu0", "asm-flow-rcm", "composite-sgamg-as
 # diffusion, an operator that does not change with dP) by smoothed-aggregation GAMG.  "split-flow":
 # ILU(1) alone on the lumen block; "split-flow-mg": a GAMG V-cycle first (the lumen's diffusive error
 # at low Pe_eff), then the ILU.  Symmetric multiplicative: lumen, tissue, lumen.
-# (as measured on 2026-12-22; the code's amg-split, transport.amg_split_options, adds MIS-2 coarsening
-# and a fresh prolongator at every dP: docs/transport.md)
+# (as measured on 2026-12-22; the code's amg-split, transport.amg_split_options, differs: a fresh
+# prolongator at every dP, ILU(0) smoothing and no aggressive first level in the whole operator's
+# V-cycle, MIS-2 in the tissue block's: docs/transport.md)
 _SGAMG = {"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_graph_symmetrize": True, "pc_gamg_agg_nsmooths": 1,
           "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2, "mg_levels_pc_type": "sor"}
 _ILU_FLOW = {"sub_ksp_type": "preonly", "sub_pc_type": "ilu", "sub_pc_factor_levels": 1,

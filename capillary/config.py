@@ -255,7 +255,7 @@ class TransportSettings:
     preconditioner: str = _f("asm", "preconditioner of the iterative solver (asm: additive Schwarz with ILU "
                              "subdomain solves, the fastest up to 1e6 tetrahedra; amg-split: smoothed-aggregation "
                              "GAMG, then lumen and tissue as two fields, the lumen's ILU in the order of the flow: "
-                             "12-22 iterations from 3e4 to 1.4e6 dofs at Pe_eff 6-2050, 1.3x asm's time at 1e6 "
+                             "10-16 iterations from 3e4 to 1.4e6 dofs at Pe_eff 6-2050, 1.7x asm's time at 1e6 "
                              "tetrahedra (docs/transport.md); bjacobi: block Jacobi + ILU; gamg: unsmoothed "
                              "aggregation AMG; sor)", choices=("asm", "amg-split", "bjacobi", "gamg", "sor"))
     ilu_levels: int = _f(1, "ILU fill levels of the asm/bjacobi subdomain solves", check="nonnegative_int")

@@ -81,9 +81,10 @@ point that set it up: :func:`reuse_preconditioner`),
 chosen by benchmarks/bench_transport.py ``solvers`` (Pe_eff 12-1000, 1 and 2
 ranks; hypre is not in this PETSc).  ``amg-split`` (:func:`amg_split_options`:
 smoothed-aggregation GAMG, then lumen and tissue as two fields, the lumen's
-ILU in the order of the flow, :func:`streamwise_key`) takes iterations that
-barely grow with 1/h, but each costs 5x an ASM iteration: slower than ASM up
-to 1e6 tetrahedra (docs/transport.md).  ``bjacobi``, ``gamg`` (linear
+ILU in the order of the flow, :func:`streamwise_key`) takes 12-13 iterations
+at 1e6 tetrahedra where ASM takes 76-91 (growth <= 1.09 per halving of h on
+HXT meshes), but each costs 11 ASM iterations: 1.7x ASM's time at 1e6
+tetrahedra (docs/transport.md).  ``bjacobi``, ``gamg`` (linear
 Richardson/SOR smoothers, since plain GMRES needs a fixed preconditioner)
 and ``sor`` are options; ``solver = "mumps"`` is the direct LU of the paper.
 Every solve checks the KSP converged reason and the true residual.
@@ -248,9 +249,12 @@ _SA_GAMG = {"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_graph_symmetrize"
             "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2, "mg_levels_pc_type": "sor"}
 #: the same on the whole advective operator, smoothed by block Jacobi/ILU(0) on every level: SOR's
 #: symmetric sweeps (the backward one against the flow) made the V-cycle unstable there (GMRES broke
-#: down from a zero initial guess at 25 Pa on 5.3e5 dofs; docs/transport.md, "amg-split")
+#: down from a zero initial guess at 25 Pa on 5.3e5 dofs; docs/transport.md, "amg-split").  No
+#: aggressive (MIS-2) first level: with it the iterations grew 1.27 per halving of h at Pe_eff 23 up
+#: to 1e6 tetrahedra (HXT meshes, 15 -> 19), without it at most 1.09 (12 -> 13), for 1.36x the time
+#: (docs/transport.md, "amg-split without aggressive coarsening")
 _SA_GAMG_ADVECTIVE = dict(_SA_GAMG, mg_levels_pc_type="bjacobi", mg_levels_sub_pc_type="ilu",
-                          mg_levels_sub_pc_factor_levels=0)
+                          mg_levels_sub_pc_factor_levels=0, pc_gamg_aggressive_coarsening=0)
 #: ILU(1) of rows in the order they are given (upstream first: :func:`streamwise_key`)
 _ILU_GIVEN_ORDER = {"sub_ksp_type": "preonly", "sub_pc_type": "ilu", "sub_pc_factor_levels": 1,
                     "sub_pc_factor_mat_ordering_type": "natural"}
@@ -260,7 +264,8 @@ def amg_split_options(variant: str) -> dict:
     """PETSc options of ``preconditioner = "amg-split"`` for ``variant``.
 
     ``full``: a multiplicative composite of (0) a smoothed-aggregation GAMG
-    V-cycle on the whole operator (block Jacobi/ILU(0) smoothing), for the
+    V-cycle on the whole operator (block Jacobi/ILU(0) smoothing, no
+    aggressive coarsening), for the
     diffusive error and the coupling of lumen and tissue across the wall, and
     (1) a fieldsplit of the lumen dofs (the wall's included) and the tissue's,
     symmetric multiplicative (lumen, tissue, lumen): ILU(1) of the lumen rows
