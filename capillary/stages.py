@@ -323,6 +323,16 @@ def mesh_measures(vm) -> dict:
         "outlet_areas": {tags.facet_name(o): cmesh.area(vm.mesh, vm.facet_tags, o) for o in outlets},
     }
     res["villus_volume"] = res["lumen_volume"] + res["tissue_volume"]
+    res.update(cmesh.quality_summary(vm.mesh, vm.cell_tags))
+    _log.info("mesh quality (2 sqrt(6) inradius / longest edge; 1: regular, 0: flat): worst %.3g, %d below %g",
+              res["quality_min"], res["flat_cells"], res["flat_below"])
+    if res["flat_cells"]:
+        where = ", ".join(f"{v:.4g}" for v in res["quality_min_at"])
+        _log.warning("mesh: %d flat tetrahedra (quality < %g; the worst %.3g at (%s) um, in the %s): their "
+                     "gradients are poorly resolved; mesh.algorithm = \"hxt\" or a slightly different size "
+                     "may avoid them (docs/geometry.md, 'Mesh quality')", res["flat_cells"], res["flat_below"],
+                     res["quality_min"], where,
+                     tags.VOLUME_NAMES.get(res["quality_min_tag"], "?"))
     bad = [k for k in ("lumen_volume", "tissue_volume", "wall_area", "villus_area", "inlet_area")
            if not res[k] > 0] + [k for k, v in res["outlet_areas"].items() if not v > 0]
     lumen = cmesh.extract(vm, tags.LUMEN)

@@ -196,6 +196,77 @@ def test_shared_facet_ghosting(coarse, comm):
         assert comm.allreduce(vm.mesh.topology.index_map(3).num_ghosts, op=MPI.SUM) > 0
 
 
+REGULAR = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+
+
+def _rotation(seed: int) -> np.ndarray:
+    q, r = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.diag(r))
+
+
+def test_tet_quality_exact_values_and_rigid_motions():
+    """tet_quality: 1 for the regular tetrahedron; for the corner of the unit cube
+    2 sqrt(6) r / sqrt(2) with r = 1 / (3 + sqrt(3)) (exact); 0 for a flat one;
+    the same on a rotated, moved and scaled copy, and in any vertex order."""
+    corner = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    flat = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    sliver = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1e-3]])
+    x = np.stack([REGULAR, corner, flat, sliver])
+    q = cm.tet_quality(x)
+    exact_corner = 2 * math.sqrt(6) / (3 + math.sqrt(3)) / math.sqrt(2)
+    assert abs(q[0] - 1) < ROUNDOFF and abs(q[1] - exact_corner) < ROUNDOFF and q[2] == 0
+    assert 0 < q[3] < 0.01 < cm.FLAT_QUALITY < q[1]
+    for seed in range(3):
+        moved = 7.3 * x @ _rotation(seed).T + np.array([-40.0, 24.1, 3.0])
+        assert np.allclose(cm.tet_quality(moved), q, rtol=0, atol=ROUNDOFF)
+        assert np.allclose(cm.tet_quality(moved[:, ::-1]), q, rtol=0, atol=ROUNDOFF)
+
+
+def _check_quality_summary(comm):
+    """quality_summary on a box mesh: no flat cell; a vertex moved almost onto
+    a face makes flat ones, found at their place; a rotated and moved copy
+    gives the same verdict."""
+    from dolfinx import mesh as dmesh
+
+    moved_to = np.array([0.25, 0.25, 1e-4])
+    R, shift = _rotation(5), np.array([10.0, -3.0, 2.0])
+
+    def box(rotate):
+        msh = dmesh.create_box(comm, [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], [4, 4, 4], dmesh.CellType.tetrahedron,
+                               ghost_mode=dmesh.GhostMode.shared_facet)
+        good = cm.quality_summary(msh)
+        x = msh.geometry.x
+        # the vertex (0.25, 0.25, 0.25) moved almost onto the face z = 0: its cells that have three
+        # vertices on that face become flat (on every rank that holds it, ghosts included)
+        x[np.all(np.isclose(x, [0.25, 0.25, 0.25]), axis=1)] = moved_to
+        if rotate:
+            x[:] = x @ R.T + shift
+        return good, cm.quality_summary(msh)
+
+    good, bad = box(False)
+    _, bad_rotated = box(True)
+    assert good["flat_cells"] == 0 and good["quality_min"] > cm.FLAT_QUALITY
+    assert bad["flat_cells"] > 0 and bad["quality_min"] < 1e-2
+    # the worst cell is one of the moved vertex's (its cells lie within 0.25 * sqrt(3) of it)
+    assert np.linalg.norm(np.array(bad["quality_min_at"]) - moved_to) < 0.25 * math.sqrt(3)
+    assert np.linalg.norm(np.array(bad_rotated["quality_min_at"]) - (R @ moved_to + shift)) < 0.25 * math.sqrt(3)
+    assert bad_rotated["flat_cells"] == bad["flat_cells"]
+    assert abs(bad_rotated["quality_min"] - bad["quality_min"]) < ROUNDOFF
+    return bad
+
+
+def test_quality_summary_finds_flat_cells():
+    _check_quality_summary(MPI.COMM_WORLD)
+
+
+@pytest.mark.mpi
+def test_quality_summary_the_same_on_two_ranks():
+    """The same worst cell and count on 2 ranks as on one (owned cells counted once)."""
+    two = _check_quality_summary(MPI.COMM_WORLD)
+    one = _check_quality_summary(MPI.COMM_SELF)
+    assert two["flat_cells"] == one["flat_cells"] and abs(two["quality_min"] - one["quality_min"]) < ROUNDOFF
+
+
 @pytest.mark.mpi
 def test_one_and_two_ranks_identical(shared_tmp, comm):
     """The same .msh on 1 rank (COMM_SELF) and on 2 ranks: the same volume and area of
