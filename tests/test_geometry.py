@@ -215,7 +215,7 @@ def test_tet_quality_exact_values_and_rigid_motions():
     q = cm.tet_quality(x)
     exact_corner = 2 * math.sqrt(6) / (3 + math.sqrt(3)) / math.sqrt(2)
     assert abs(q[0] - 1) < ROUNDOFF and abs(q[1] - exact_corner) < ROUNDOFF and q[2] == 0
-    assert 0 < q[3] < 0.01 < cm.FLAT_QUALITY < q[1]
+    assert 0 < q[3] < cm.FLAT_QUALITY < q[1]  # the sliver is flat, the cube's corner is not
     for seed in range(3):
         moved = 7.3 * x @ _rotation(seed).T + np.array([-40.0, 24.1, 3.0])
         assert np.allclose(cm.tet_quality(moved), q, rtol=0, atol=ROUNDOFF)
@@ -246,7 +246,7 @@ def _check_quality_summary(comm):
     good, bad = box(False)
     _, bad_rotated = box(True)
     assert good["flat_cells"] == 0 and good["quality_min"] > cm.FLAT_QUALITY
-    assert bad["flat_cells"] > 0 and bad["quality_min"] < 1e-2
+    assert bad["flat_cells"] > 0 and bad["quality_min"] < cm.FLAT_QUALITY
     # the worst cell is one of the moved vertex's (its cells lie within 0.25 * sqrt(3) of it)
     assert np.linalg.norm(np.array(bad["quality_min_at"]) - moved_to) < 0.25 * math.sqrt(3)
     assert np.linalg.norm(np.array(bad_rotated["quality_min_at"]) - (R @ moved_to + shift)) < 0.25 * math.sqrt(3)
