@@ -464,10 +464,12 @@ def test_rank_independent(comm, shared_tmp, pc):
         lumen = cmesh.extract(vm, tags.LUMEN)
         sol = solve_stokes(lumen, 1.0, P.mu, STOKES)
         S = TransportSettings(preconditioner=pc)
-        full = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S).solve(5.0)
-        flow = tr.flow_limited_problem(lumen, sol.u, sol.dP, P, S).solve(5.0)
-        nmax = tr.diffusion_limited_problem(vm, P, S).solve().N_max
-        return full.N, flow.N, nmax
+        problems = (tr.full_problem(vm, lumen, sol.u, sol.dP, P, S), tr.flow_limited_problem(lumen, sol.u, sol.dP, P, S),
+                    tr.diffusion_limited_problem(vm, P, S))
+        out = problems[0].solve(5.0).N, problems[1].solve(5.0).N, problems[2].solve().N_max
+        for prob in problems:  # its options leave PETSc's database (PETSc lists those left at the end)
+            prob.destroy()
+        return out
     assert comm.size == 2
     two = run(comm)
     one = run(MPI.COMM_SELF)
