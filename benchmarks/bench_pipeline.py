@@ -320,9 +320,11 @@ def main(argv=None) -> int:
                 prev.write_text(f"{wall}\n")
             c["wall"] = wall if wall is not None else (float(prev.read_text()) if prev.exists() else None)
             row = summarise(c)
+            o2_key = extra.get("transport.solver", "iterative")  # resources.o2_solver_key's
+            if o2_key == "iterative" and extra.get("transport.preconditioner") == "amg-split":
+                o2_key = "amg-split"
             row.update({"h": h, "load": load,
-                        "memory": memory_rows(c, extra.get("flow.solver", "fieldsplit"),
-                                              extra.get("transport.solver", "iterative")),
+                        "memory": memory_rows(c, extra.get("flow.solver", "fieldsplit"), o2_key),
                         "disk": disk_rows(out)})
             rows.append(row)
             raw.append({"h": h, "ranks": k, "case": c})

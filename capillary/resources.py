@@ -203,6 +203,26 @@ MEMORY: dict[tuple[str, str], MemoryModel] = {
     ("o2_max", "iterative"): MemoryModel("O2 N_max (GMRES + ASM/ILU)", 3050.0, 3200.0, 1.1),
     ("o2_max", "mumps"): MemoryModel("O2 N_max (MUMPS)", 13500.0, 16100.0, 4.0 / 3.0),
 }
+# transport.preconditioner = "amg-split" (its whole-operator V-cycle without aggressive coarsening), fitted
+# 2026-12-22 to `capillary run` of the branched villus with HXT meshes, wall 0.496 and 0.351 um (7.2e5 and
+# 1.93e6 dofs of the full and flow-limited problems), 2 ranks, and 0.496 um on 1 rank: the first point
+# needs 1.6x ASM's (5473 against 3494 MB a rank at 1.93e6; 1994 at 7.2e5; 2888 on 1 rank), power 1.05 from
+# the two 2-rank points; a later point 525 / 214 / 379 MB; each coefficient 5 % above the largest increment.  N_max (GAMG alone) keeps ASM's model, which is above it
+# (1219 MB a rank measured at 9.7e5 dofs, the model 1650)
+MEMORY.update({
+    ("o2", "amg-split"): MemoryModel("O2 full + flow-limited (GMRES + amg-split)", 4150.0, 5640.0, 1.05),
+    ("o2_reuse", "amg-split"): MemoryModel("O2 full + flow-limited, reused (GMRES + amg-split)", 555.0, 630.0,
+                                           base=0.0),
+    ("o2_max", "amg-split"): MEMORY[("o2_max", "iterative")],
+})
+
+
+def o2_solver_key(transport) -> str:
+    """The :data:`MEMORY` key of the O2 solver of ``transport`` (TransportSettings):
+    ``mumps``, ``amg-split``, or ``iterative`` (the other preconditioners)."""
+    if transport.solver == "iterative" and transport.preconditioner == "amg-split":
+        return "amg-split"
+    return transport.solver
 
 
 def memory_problems(config, stage: str, point_id: str | None, dofs: DofCounts,
@@ -210,7 +230,7 @@ def memory_problems(config, stage: str, point_id: str | None, dofs: DofCounts,
     """[(name, model, dofs)] of the stage (point) about to run, first; at the
     flow stage the transport points' follow (for information).  ``reuse``: a
     dP point whose problems this process has built already."""
-    fs, ts = config.flow.solver, config.transport.solver
+    fs, ts = config.flow.solver, o2_solver_key(config.transport)
     o2 = ("transport dP points", MEMORY[("o2_reuse" if reuse else "o2", ts)], dofs.full + dofs.flow)
     o2_max = ("transport max", MEMORY[("o2_max", ts)], dofs.max)
     if stage == "flow":

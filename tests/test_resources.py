@@ -121,6 +121,31 @@ def test_memory_model_by_hand():
     assert abs(rs.size_factor(P, 8e6, 1, 1, 1100.0, 100.0) - 2.0) < ROUNDOFF
 
 
+def test_the_o2_estimate_follows_the_preconditioner():
+    """amg-split has its own O2 models (its V-cycle needs 1.6x ASM's memory at the first point);
+    the other preconditioners share ASM's, and MUMPS has its own whatever the preconditioner."""
+    import dataclasses
+
+    from capillary.config import RunConfig
+
+    dofs = rs.DofCounts(stokes=10**6, full=1386673, flow=548276, max=971597, villus_p2=1, lumen_p2=1, tissue_p2=1)
+    base = RunConfig()
+
+    def models(**transport):
+        cfg = dataclasses.replace(base, transport=dataclasses.replace(base.transport, **transport))
+        first = rs.memory_problems(cfg, "transport", "dP_0.5", dofs)[0][1]
+        later = rs.memory_problems(cfg, "transport", "dP_1", dofs, reuse=True)[0][1]
+        return first, later, rs.memory_problems(cfg, "transport", "max", dofs)[0][1]
+
+    assert models() == tuple(rs.MEMORY[(k, "iterative")] for k in ("o2", "o2_reuse", "o2_max"))
+    assert models(preconditioner="amg-split") == tuple(rs.MEMORY[(k, "amg-split")] for k in ("o2", "o2_reuse", "o2_max"))
+    assert models(preconditioner="bjacobi") == models()
+    assert models(preconditioner="amg-split", solver="mumps") == models(solver="mumps")
+    # the user's 1e6 case on 2 ranks: amg-split's first point measured 5473 MB a rank, ASM's 3494
+    amg, asm = (rs.rank_increment_mb(m[0], dofs.full + dofs.flow, 2) for m in (models(preconditioner="amg-split"), models()))
+    assert amg > 5473 and asm > 3494 and amg > asm  # not a tolerance: the fitted models lie above what was measured
+
+
 def test_worst_node_and_the_refusal_message():
     nodes = [rs.NodeMemory("a", 1, 300.0, 4000.0, "MemAvailable"), rs.NodeMemory("b", 3, 900.0, 2000.0, "x")]
     # 4e6 dofs on 4 ranks: 50 + 1500 MB more a rank; node a: 300 + 1550 of 4000, node b: 900 + 3 x 1550 of 2000
