@@ -207,8 +207,9 @@ MEMORY: dict[tuple[str, str], MemoryModel] = {
 # 2026-12-22 to `capillary run` of the branched villus with HXT meshes, wall 0.496 and 0.351 um (7.2e5 and
 # 1.93e6 dofs of the full and flow-limited problems), 2 ranks, and 0.496 um on 1 rank: the first point
 # needs 1.6x ASM's (5473 against 3494 MB a rank at 1.93e6; 1994 at 7.2e5; 2888 on 1 rank), power 1.05 from
-# the two 2-rank points; a later point 525 / 214 / 379 MB; each coefficient 5 % above the largest increment.  N_max (GAMG alone) keeps ASM's model, which is above it
-# (1219 MB a rank measured at 9.7e5 dofs, the model 1650)
+# the two 2-rank points; a later point 525 / 214 / 379 MB; each coefficient 5 % above the largest
+# increment.  N_max (GAMG alone) keeps ASM's model, which is above it (1219 MB a rank measured at 9.7e5
+# dofs, the model 1650)
 MEMORY.update({
     ("o2", "amg-split"): MemoryModel("O2 full + flow-limited (GMRES + amg-split)", 4150.0, 5640.0, 1.05),
     ("o2_reuse", "amg-split"): MemoryModel("O2 full + flow-limited, reused (GMRES + amg-split)", 555.0, 630.0,

@@ -138,11 +138,13 @@ def test_the_o2_estimate_follows_the_preconditioner():
         return first, later, rs.memory_problems(cfg, "transport", "max", dofs)[0][1]
 
     assert models() == tuple(rs.MEMORY[(k, "iterative")] for k in ("o2", "o2_reuse", "o2_max"))
-    assert models(preconditioner="amg-split") == tuple(rs.MEMORY[(k, "amg-split")] for k in ("o2", "o2_reuse", "o2_max"))
+    assert models(preconditioner="amg-split") == tuple(rs.MEMORY[(k, "amg-split")]
+                                                       for k in ("o2", "o2_reuse", "o2_max"))
     assert models(preconditioner="bjacobi") == models()
     assert models(preconditioner="amg-split", solver="mumps") == models(solver="mumps")
     # the user's 1e6 case on 2 ranks: amg-split's first point measured 5473 MB a rank, ASM's 3494
-    amg, asm = (rs.rank_increment_mb(m[0], dofs.full + dofs.flow, 2) for m in (models(preconditioner="amg-split"), models()))
+    amg, asm = (rs.rank_increment_mb(m[0], dofs.full + dofs.flow, 2)
+                for m in (models(preconditioner="amg-split"), models()))
     assert amg > 5473 and asm > 3494 and amg > asm  # not a tolerance: the fitted models lie above what was measured
 
 
