@@ -87,3 +87,16 @@ def test_config_error_under_mpirun_is_printed_once(tmp_path):
     expected = "physics.D: expected a finite number > 0 (um^2/s), got -1.0"
     assert r.stderr.count(expected) == 1, r.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--kind", "straight", "--seed", "-1"], "--seed must be >= 0, got -1"),
+    (["--kind", "straight", "--size", "-1"], "--size must be > 0, got -1.0"),
+])
+def test_geometry_error_under_mpirun_is_printed_once(tmp_path, args, expected):
+    """`mpirun -n 2 capillary geometry` with bad input: one message, exit 2, no output."""
+    out = tmp_path / "geo"
+    r = run("geometry", *args, "--out", str(out), mpi=2)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count(expected) == 1, r.stderr
+    assert not out.exists()

@@ -44,16 +44,13 @@ def _params(kind: str, base, items: list[str]):
     return villi.make_params(kind, **values)
 
 
-def run(args) -> int:
-    from mpi4py import MPI
-
-    from capillary import mesh as cmesh
+def _resolve(args):
+    """(kind, params, seed, mesh sizes) from the options and ``--config``;
+    GeometryError or ConfigError for bad input."""
     from capillary.config import load_config
-    from capillary import morphometry
     from capillary.geometry import villi
     from capillary.geometry.model import GeometryError
 
-    comm = MPI.COMM_WORLD
     cfg = load_config(args.config) if args.config else None
     kind = args.kind or (cfg.geometry.kind if cfg else "branched")
     if kind not in villi.GENERATORS:
@@ -74,6 +71,21 @@ def run(args) -> int:
     for k in ("size", "wall_size", "wall_distance"):
         if not sizes[k] > 0:
             raise GeometryError(f"--{k.replace('_', '-')} must be > 0, got {sizes[k]}")
+    return kind, params, seed, sizes
+
+
+def run(args) -> int:
+    from mpi4py import MPI
+
+    from capillary import mesh as cmesh
+    from capillary import morphometry
+    from capillary.geometry import villi
+    from capillary.geometry.model import GeometryError
+    from capillary.pipeline import mark_reported_by_root, on_root
+
+    comm = MPI.COMM_WORLD
+    # rank 0 checks the input (a bad one is printed once), every rank gets it
+    kind, params, seed, sizes = on_root(comm, _resolve, args)
     out = Path(args.out)
     tmp = comm.bcast(str(out.parent / f".{out.name}.tmp-{os.getpid()}") if comm.rank == 0 else None, root=0)
     tmp = Path(tmp)
@@ -86,8 +98,8 @@ def run(args) -> int:
             except (GeometryError, ValueError, OSError) as exc:
                 error = str(exc)
         error = comm.bcast(error, root=0)
-        if error is not None:
-            raise GeometryError(error)
+        if error is not None:  # the same on every rank: rank 0 prints it
+            raise GeometryError(error) if comm.rank == 0 else mark_reported_by_root(GeometryError(error))
         vm = cmesh.load_msh(tmp / "villus.msh", comm)
         morph = morphometry.measure(vm, voxel_size=args.voxel_size)
         measures = morphometry.tag_measures(vm)
