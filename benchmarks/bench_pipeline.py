@@ -158,9 +158,11 @@ def _increment(entry: dict) -> float | None:
     return max(p - s for p, s in zip(pk, st))
 
 
-def memory_rows(c: dict, flow_solver: str, o2_solver: str) -> list[dict]:
+def memory_rows(c: dict, flow_solver: str, o2_solver: str, o2_preconditioner: str = "asm") -> list[dict]:
     """Measured increment of each solve stage (point) against :data:`capillary.resources.MEMORY`'s estimate."""
     from capillary import resources as rs
+
+    o2_solver = rs.o2_solver_key(o2_solver, o2_preconditioner)
 
     ranks, out = c["ranks"], []
 
@@ -320,11 +322,10 @@ def main(argv=None) -> int:
                 prev.write_text(f"{wall}\n")
             c["wall"] = wall if wall is not None else (float(prev.read_text()) if prev.exists() else None)
             row = summarise(c)
-            o2_key = extra.get("transport.solver", "iterative")  # resources.o2_solver_key's
-            if o2_key == "iterative" and extra.get("transport.preconditioner") == "amg-split":
-                o2_key = "amg-split"
             row.update({"h": h, "load": load,
-                        "memory": memory_rows(c, extra.get("flow.solver", "fieldsplit"), o2_key),
+                        "memory": memory_rows(c, extra.get("flow.solver", "fieldsplit"),
+                                              extra.get("transport.solver", "iterative"),
+                                              extra.get("transport.preconditioner", "asm")),
                         "disk": disk_rows(out)})
             rows.append(row)
             raw.append({"h": h, "ranks": k, "case": c})

@@ -218,12 +218,11 @@ MEMORY.update({
 })
 
 
-def o2_solver_key(transport) -> str:
-    """The :data:`MEMORY` key of the O2 solver of ``transport`` (TransportSettings):
-    ``mumps``, ``amg-split``, or ``iterative`` (the other preconditioners)."""
-    if transport.solver == "iterative" and transport.preconditioner == "amg-split":
-        return "amg-split"
-    return transport.solver
+def o2_solver_key(solver: str, preconditioner: str) -> str:
+    """The :data:`MEMORY` key of the O2 solver (``transport.solver``,
+    ``transport.preconditioner``): ``mumps``, ``amg-split``, or ``iterative``
+    (the other preconditioners)."""
+    return "amg-split" if solver == "iterative" and preconditioner == "amg-split" else solver
 
 
 def memory_problems(config, stage: str, point_id: str | None, dofs: DofCounts,
@@ -231,7 +230,7 @@ def memory_problems(config, stage: str, point_id: str | None, dofs: DofCounts,
     """[(name, model, dofs)] of the stage (point) about to run, first; at the
     flow stage the transport points' follow (for information).  ``reuse``: a
     dP point whose problems this process has built already."""
-    fs, ts = config.flow.solver, o2_solver_key(config.transport)
+    fs, ts = config.flow.solver, o2_solver_key(config.transport.solver, config.transport.preconditioner)
     o2 = ("transport dP points", MEMORY[("o2_reuse" if reuse else "o2", ts)], dofs.full + dofs.flow)
     o2_max = ("transport max", MEMORY[("o2_max", ts)], dofs.max)
     if stage == "flow":

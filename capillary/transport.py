@@ -264,10 +264,9 @@ def amg_split_options(variant: str) -> dict:
     """PETSc options of ``preconditioner = "amg-split"`` for ``variant``.
 
     ``full``: a multiplicative composite of (0) a smoothed-aggregation GAMG
-    V-cycle on the whole operator (block Jacobi/ILU(0) smoothing, no
-    aggressive coarsening), for the
-    diffusive error and the coupling of lumen and tissue across the wall, and
-    (1) a fieldsplit of the lumen dofs (the wall's included) and the tissue's,
+    V-cycle on the whole operator (block Jacobi/ILU(0) smoothing, no aggressive
+    coarsening), for the diffusive error and the coupling of lumen and tissue
+    across the wall, and (1) a fieldsplit of the lumen dofs (the wall's included) and the tissue's,
     symmetric multiplicative (lumen, tissue, lumen): ILU(1) of the lumen rows
     in the order of the flow, which is nearly exact where advection dominates
     (the advective coupling is then lower triangular), and smoothed-aggregation

@@ -81,7 +81,7 @@ def run(args) -> int:
     from capillary import morphometry
     from capillary.geometry import villi
     from capillary.geometry.model import GeometryError
-    from capillary.pipeline import mark_reported_by_root, on_root
+    from capillary.pipeline import on_root
 
     comm = MPI.COMM_WORLD
     # rank 0 checks the input (a bad one is printed once), every rank gets it
@@ -89,17 +89,15 @@ def run(args) -> int:
     out = Path(args.out)
     tmp = comm.bcast(str(out.parent / f".{out.name}.tmp-{os.getpid()}") if comm.rank == 0 else None, root=0)
     tmp = Path(tmp)
+    def generate():
+        try:
+            tmp.mkdir(parents=True, exist_ok=False)
+            return villi.generate_msh(kind, tmp / "villus.msh", params, seed, **sizes)
+        except (GeometryError, ValueError, OSError) as exc:
+            raise GeometryError(str(exc)) from None
+
     try:
-        error, built, n = None, None, 0
-        if comm.rank == 0:
-            try:
-                tmp.mkdir(parents=True, exist_ok=False)
-                built, n = villi.generate_msh(kind, tmp / "villus.msh", params, seed, **sizes)
-            except (GeometryError, ValueError, OSError) as exc:
-                error = str(exc)
-        error = comm.bcast(error, root=0)
-        if error is not None:  # the same on every rank: rank 0 prints it
-            raise GeometryError(error) if comm.rank == 0 else mark_reported_by_root(GeometryError(error))
+        built, n = on_root(comm, generate)  # Gmsh on rank 0; its error raised on every rank, printed once
         vm = cmesh.load_msh(tmp / "villus.msh", comm)
         morph = morphometry.measure(vm, voxel_size=args.voxel_size)
         measures = morphometry.tag_measures(vm)
