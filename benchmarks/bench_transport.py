@@ -25,7 +25,9 @@ Run from the worktree root, each study under the CPU lock::
              and the variants of PC_VARIANTS; BENCH_REUSE_TISSUE=1 keeps the
              tissue block's preconditioner between points in the split variants;
              BENCH_COLD=1 starts every point from zero instead of the previous
-             point's solution (amg-split broke down so, docs/transport.md).
+             point's solution (amg-split broke down so, docs/transport.md);
+             BENCH_PC_REUSE_RATIO=r sets ``[transport] pc_reuse_ratio`` (a point
+             reuses the preconditioner of one within a dP ratio r).
 
 Meshes are cached in --cache (default /tmp/transport/bench).  The machine is
 shared: wall-clock times include other users' load.
@@ -467,7 +469,7 @@ def worker(args) -> None:
     base, extra = PC_VARIANTS.get(args.pc, (args.pc, {}))
     extra = dict(extra, **(json.loads(args.petsc_options) if args.petsc_options else {}))
     S = TransportSettings(degree=args.degree, solver=solver, preconditioner=base if solver != "mumps" else "asm",
-                          petsc_options=extra)
+                          petsc_options=extra, pc_reuse_ratio=float(os.environ.get("BENCH_PC_REUSE_RATIO", "1")))
     t0 = time.perf_counter()
     if args.problem == "full":
         prob = tr.full_problem(vm, lumen, sol.u, sol.dP, P, S)
@@ -509,7 +511,8 @@ def worker(args) -> None:
         try:
             t1 = time.perf_counter()
             res = prob.solve(dP, initial_guess=os.environ.get("BENCH_COLD") != "1")  # 1: from zero
-            row.update(its=res.iterations, time=comm.allreduce(time.perf_counter() - t1, op=MPI.MAX), N=res.N,
+            row.update(its=res.iterations, pc_reused=res.pc_reused,
+                       time=comm.allreduce(time.perf_counter() - t1, op=MPI.MAX), N=res.N,
                        assemble=comm.allreduce(res.assemble_seconds, op=MPI.MAX),
                        ksp=comm.allreduce(res.ksp_seconds, op=MPI.MAX),
                        pe=prob.peclet(dP, 5.0), balance=res.balance.error)

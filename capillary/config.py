@@ -255,9 +255,9 @@ class TransportSettings:
     preconditioner: str = _f("asm", "preconditioner of the iterative solver (asm: additive Schwarz with ILU "
                              "subdomain solves, the fastest up to 1e6 tetrahedra; amg-split: smoothed-aggregation "
                              "GAMG, then lumen and tissue as two fields, the lumen's ILU in the order of the flow: "
-                             "10-16 iterations from 3e4 to 1.4e6 dofs at Pe_eff 6-2050, 1.7x asm's time at 1e6 "
-                             "tetrahedra (docs/transport.md); bjacobi: block Jacobi + ILU; gamg: unsmoothed "
-                             "aggregation AMG; sor)", choices=("asm", "amg-split", "bjacobi", "gamg", "sor"))
+                             "11-17 iterations from 3e4 to 1.5e6 dofs at Pe_eff 6-2050, 1.17x asm's time and 1.5x "
+                             "its memory at 1e6 tetrahedra (docs/transport.md); bjacobi: block Jacobi + ILU; gamg: "
+                             "unsmoothed aggregation AMG; sor)", choices=("asm", "amg-split", "bjacobi", "gamg", "sor"))
     ilu_levels: int = _f(1, "ILU fill levels of the asm/bjacobi subdomain solves", check="nonnegative_int")
     ilu_ordering: str = _f("rcm", "ordering of the rows before the ILU factorisation of the asm/bjacobi "
                            "subdomains (PETSc MatOrderingType; rcm: reverse Cuthill-McKee, 6x fewer "

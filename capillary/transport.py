@@ -247,14 +247,19 @@ def ksp_options(settings: TransportSettings, variant: str = "full") -> dict:
 _SA_GAMG = {"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_graph_symmetrize": True, "pc_gamg_agg_nsmooths": 1,
             "pc_gamg_reuse_interpolation": False, "pc_gamg_aggressive_square_graph": False,
             "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 2, "mg_levels_pc_type": "sor"}
-#: the same on the whole advective operator, smoothed by block Jacobi/ILU(0) on every level: SOR's
+#: the same on the whole advective operator, smoothed by one block Jacobi/ILU(0) sweep a level: SOR's
 #: symmetric sweeps (the backward one against the flow) made the V-cycle unstable there (GMRES broke
 #: down from a zero initial guess at 25 Pa on 5.3e5 dofs; docs/transport.md, "amg-split").  No
 #: aggressive (MIS-2) first level: with it the iterations grew 1.27 per halving of h at Pe_eff 23 up
 #: to 1e6 tetrahedra (HXT meshes, 15 -> 19), without it at most 1.09 (12 -> 13), for 1.36x the time
-#: (docs/transport.md, "amg-split without aggressive coarsening")
+#: (docs/transport.md, "amg-split without aggressive coarsening").  With ILU smoothing the first
+#: point's prolongator serves the whole sweep (only the Galerkin coarse operators are redone): the
+#: iterations of a fresh set-up within 2 for 0.65x the time at 1.4e6 dofs, and one sweep a level
+#: instead of two 0.95x more (docs/transport.md, "amg-split keeps its prolongator"; the breakdowns
+#: that had made it rebuild the prolongator at every dP came with SOR smoothing)
 _SA_GAMG_ADVECTIVE = dict(_SA_GAMG, mg_levels_pc_type="bjacobi", mg_levels_sub_pc_type="ilu",
-                          mg_levels_sub_pc_factor_levels=0, pc_gamg_aggressive_coarsening=0)
+                          mg_levels_sub_pc_factor_levels=0, pc_gamg_aggressive_coarsening=0,
+                          pc_gamg_reuse_interpolation=True, mg_levels_ksp_max_it=1)
 #: ILU(1) of rows in the order they are given (upstream first: :func:`streamwise_key`)
 _ILU_GIVEN_ORDER = {"sub_ksp_type": "preonly", "sub_pc_type": "ilu", "sub_pc_factor_levels": 1,
                     "sub_pc_factor_mat_ordering_type": "natural"}
@@ -264,9 +269,10 @@ def amg_split_options(variant: str) -> dict:
     """PETSc options of ``preconditioner = "amg-split"`` for ``variant``.
 
     ``full``: a multiplicative composite of (0) a smoothed-aggregation GAMG
-    V-cycle on the whole operator (block Jacobi/ILU(0) smoothing, no aggressive
-    coarsening), for the diffusive error and the coupling of lumen and tissue
-    across the wall, and (1) a fieldsplit of the lumen dofs (the wall's included) and the tissue's,
+    V-cycle on the whole operator (one block Jacobi/ILU(0) sweep a level, no
+    aggressive coarsening, the first point's prolongator kept for the sweep),
+    for the diffusive error and the coupling of lumen and tissue across the
+    wall, and (1) a fieldsplit of the lumen dofs (the wall's included) and the tissue's,
     symmetric multiplicative (lumen, tissue, lumen): ILU(1) of the lumen rows
     in the order of the flow, which is nearly exact where advection dominates
     (the advective coupling is then lower triangular), and smoothed-aggregation

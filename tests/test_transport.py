@@ -349,6 +349,16 @@ def test_amg_split_solves_the_same_problems(straight):
     assert describe_pc(flow.ksp.getPC()) == "composite(gamg[bjacobi/ilu], asm/ilu)"
     assert describe_pc(nmax.ksp.getPC()) == "gamg[sor]"
     assert full.unused_options == [] and flow.unused_options == [] and nmax.unused_options == []
+    # the V-cycle keeps the first point's prolongator for the sweep (smoothed aggregation: a new one
+    # would depend on the operator, hence on dP) and smooths by one sweep a level
+    for prob in (full, flow):
+        g = prob.ksp.getPC().getCompositePC(0)
+        P1 = g.getMGInterpolation(1)
+        kept = (P1.handle, P1.norm())
+        prob.solve(2.0)
+        P1 = g.getMGInterpolation(1)
+        assert (P1.handle, P1.norm()) == kept
+        assert g.getMGSmoother(1).getTolerances()[3] == 1
     # the lumen split: this rank's dofs of the lumen cells, highest streamwise coordinate first
     lum, tis = full._split
     key = tr.streamwise_key(lumen, tags.INLET, lumen_outlets(lumen))
