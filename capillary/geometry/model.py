@@ -284,8 +284,7 @@ MEND_STEPS = (0.05, 0.1, 0.2)
 
 
 def mend_flat_cells(x: np.ndarray, cells: np.ndarray, interior: np.ndarray | None = None,
-                    flat: float = FLAT_QUALITY, steps=MEND_STEPS,
-                    passes: int = 3) -> tuple[np.ndarray, list[tuple[int, float, bool]]]:
+                    flat: float = FLAT_QUALITY, steps=MEND_STEPS) -> tuple[np.ndarray, list[tuple[int, float, bool]]]:
     """Mend the flat tetrahedra (:func:`tet_quality` < ``flat``) of the mesh
     with vertices ``x`` (n, 3) and cells ``cells`` (m, 4), worst first, each
     by moving one of its vertices along the normal of the cell's best-fitting
@@ -297,25 +296,14 @@ def mend_flat_cells(x: np.ndarray, cells: np.ndarray, interior: np.ndarray | Non
     in place) are tried first, the others (on a surface: the move shifts the
     surface there by that distance) only if no interior move mends the cell.
     A cell no step mends gets the move that raises that worst quality the
-    most, if any does, and the flat cells left are tried again, up to
-    ``passes`` times in all, while a pass moves something.
+    most, if any does.
 
     Returns the new vertices and the moves (vertex, distance, on a surface).
     Unchanged by rigid motions and scaling of ``x`` (the distances scale)."""
     x = np.array(x, dtype=float, copy=True)
     cells = np.asarray(cells)
-    moves: list[tuple[int, float, bool]] = []
-    for _ in range(passes):
-        n = len(moves)
-        _mend_pass(x, cells, interior, flat, steps, moves)
-        if len(moves) == n:
-            break
-    return x, moves
-
-
-def _mend_pass(x, cells, interior, flat, steps, moves) -> None:
-    """One pass of :func:`mend_flat_cells` over the flat cells of ``x`` (changed in place)."""
     q = tet_quality(x[cells])
+    moves: list[tuple[int, float, bool]] = []
     for k in np.argsort(q, kind="stable")[: int(np.count_nonzero(q < flat))]:
         p = x[cells[k]]
         if tet_quality(p[None])[0] >= flat:
@@ -355,6 +343,7 @@ def _mend_pass(x, cells, interior, flat, steps, moves) -> None:
         if chosen is not None:
             x[chosen[1]] = chosen[2]
             moves.append((chosen[1], float(chosen[3]), interior is not None and not bool(interior[chosen[1]])))
+    return x, moves
 
 
 def _mend_mesh() -> tuple[int, int, int, float]:
