@@ -259,42 +259,6 @@ def test_quality_summary_finds_flat_cells():
     _check_quality_summary(MPI.COMM_WORLD)
 
 
-def test_mend_flat_cells_moves_an_interior_vertex_first():
-    """mend_flat_cells on a box mesh whose vertex (0.25, 0.25, 0.25) was moved
-    almost onto the face z = 0 (flat cells): every flat cell mended by moving
-    that interior vertex only, no cell turned over; the same moves on a
-    rotated, moved and scaled copy (distances scaled); with every vertex
-    flagged as on a surface, the moves are reported as surface moves."""
-    from capillary.geometry import model as gm
-    from dolfinx import mesh as dmesh
-
-    msh = dmesh.create_box(MPI.COMM_SELF, [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], [4, 4, 4], dmesh.CellType.tetrahedron)
-    x0 = msh.geometry.x.copy()
-    cells = msh.geometry.dofmaps[0][:, :4].astype(np.int64)
-    v = int(np.flatnonzero(np.all(np.isclose(x0, [0.25, 0.25, 0.25]), axis=1))[0])
-    x0[v] = [0.25, 0.25, 1e-4]
-    interior = np.all((x0 > 1e-9) & (x0 < 1 - 1e-9), axis=1)
-    interior[v] = True
-    q0 = gm.tet_quality(x0[cells])
-    assert np.count_nonzero(q0 < gm.FLAT_QUALITY) > 0
-    x1, moves = gm.mend_flat_cells(x0, cells, interior)
-    q1 = gm.tet_quality(x1[cells])
-    assert np.count_nonzero(q1 < gm.FLAT_QUALITY) == 0 and q1.min() > q0.min()
-    assert {m[0] for m in moves} == {v} and not any(m[2] for m in moves)
-    assert np.all(np.sign(gm._signed_volumes(x1[cells])) == np.sign(gm._signed_volumes(x0[cells])))
-    assert np.array_equal(np.flatnonzero(np.any(x1 != x0, axis=1)), [v])
-    R, shift, scale = _rotation(3), np.array([5.0, -2.0, 7.0]), 3.5
-    x2, moves2 = gm.mend_flat_cells(scale * x0 @ R.T + shift, cells, interior)
-    assert [m[0] for m in moves2] == [m[0] for m in moves]
-    assert np.allclose([m[1] for m in moves2], [scale * m[1] for m in moves], rtol=ROUNDOFF, atol=0)
-    assert np.allclose(x2, scale * x1 @ R.T + shift, rtol=0, atol=scale * ROUNDOFF * 10)
-    _, on_surface = gm.mend_flat_cells(x0, cells, np.zeros(len(x0), dtype=bool))
-    assert on_surface and all(m[2] for m in on_surface)
-    # a mesh without flat cells is left as it is
-    good = msh.geometry.x
-    assert gm.mend_flat_cells(good, cells, interior)[1] == []
-
-
 @pytest.mark.mpi
 def test_quality_summary_the_same_on_two_ranks():
     """The same worst cell and count on 2 ranks as on one (owned cells counted once)."""

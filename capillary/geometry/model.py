@@ -27,9 +27,6 @@ import gmsh
 import numpy as np
 
 from capillary.geometry import tags
-from capillary.log import get_logger
-
-_log = get_logger(__name__)
 
 
 class GeometryError(ValueError):
@@ -248,127 +245,6 @@ def _count(dim: int) -> int:
     return int(sum(len(e) for e in elems))
 
 
-#: a tetrahedron of :func:`tet_quality` below this is flat (a sliver): its gradients are poorly
-#: resolved.  The Delaunay mesh of the branched villus at 1e6 tetrahedra (wall 0.37 um) had one, of
-#: quality 0.013, with its four vertices on the capillary wall; HXT's at the same size had none (worst
-#: 0.27), nor had Delaunay's at 0.36 um (worst 0.20) (docs/geometry.md, "Mesh quality"); that one
-#: cost amg-split 1-3 O2 iterations a point.  :func:`generate` mends them (:func:`mend_flat_cells`)
-FLAT_QUALITY = 0.05
-
-
-def tet_quality(x: np.ndarray) -> np.ndarray:
-    """Shape quality of tetrahedra given by their vertices ``x`` (n, 4, 3):
-    2 sqrt(6) r / l_max, the inradius r = 3 V / (area of the 4 faces) over the
-    longest edge, scaled to 1 for the regular tetrahedron; 0 for a flat one.
-    Unchanged by rigid motions and uniform scaling."""
-    x = np.asarray(x, dtype=float)
-    a, b, c, d = x[:, 0], x[:, 1], x[:, 2], x[:, 3]
-    vol = np.abs(np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))) / 6.0
-    faces = sum(0.5 * np.linalg.norm(np.cross(q - p, r - p), axis=1) for p, q, r in ((a, b, c), (a, b, d), (a, c, d),
-                                                                                     (b, c, d)))
-    longest = np.max([np.linalg.norm(p - q, axis=1) for p, q in ((a, b), (a, c), (a, d), (b, c), (b, d), (c, d))],
-                     axis=0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = 2.0 * np.sqrt(6.0) * (3.0 * vol / faces) / longest
-    return np.where(np.isfinite(q), q, 0.0)
-
-
-def _signed_volumes(p: np.ndarray) -> np.ndarray:
-    """6 x the signed volumes of the tetrahedra with vertices ``p`` (n, 4, 3)."""
-    a, b, c, d = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
-    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))
-
-
-#: how far :func:`mend_flat_cells` tries to move a vertex, in units of the flat cell's longest edge
-MEND_STEPS = (0.05, 0.1, 0.2)
-
-
-def mend_flat_cells(x: np.ndarray, cells: np.ndarray, interior: np.ndarray | None = None,
-                    flat: float = FLAT_QUALITY, steps=MEND_STEPS) -> tuple[np.ndarray, list[tuple[int, float, bool]]]:
-    """Mend the flat tetrahedra (:func:`tet_quality` < ``flat``) of the mesh
-    with vertices ``x`` (n, 3) and cells ``cells`` (m, 4), worst first, each
-    by moving one of its vertices along the normal of the cell's best-fitting
-    plane, either way, by the smallest of ``steps`` (fractions of the cell's
-    longest edge) that makes it not flat.  A move is allowed if every cell of
-    that vertex keeps its orientation; among the allowed moves of one step
-    the one that leaves the best worst quality among those cells is taken.
-    Vertices flagged ``interior`` (n bools; moving them leaves every surface
-    in place) are tried first, the others (on a surface: the move shifts the
-    surface there by that distance) only if no interior move mends the cell.
-    A cell no step mends gets the move that raises that worst quality the
-    most, if any does.
-
-    Returns the new vertices and the moves (vertex, distance, on a surface).
-    Unchanged by rigid motions and scaling of ``x`` (the distances scale)."""
-    x = np.array(x, dtype=float, copy=True)
-    cells = np.asarray(cells)
-    q = tet_quality(x[cells])
-    moves: list[tuple[int, float, bool]] = []
-    for k in np.argsort(q, kind="stable")[: int(np.count_nonzero(q < flat))]:
-        p = x[cells[k]]
-        if tet_quality(p[None])[0] >= flat:
-            continue  # an earlier move mended it
-        lmax = max(np.linalg.norm(p[i] - p[j]) for i in range(4) for j in range(i + 1, 4))
-        normal = np.linalg.svd(p - p.mean(axis=0))[2][2]
-        groups = ([[v for v in cells[k] if interior[v]], [v for v in cells[k] if not interior[v]]]
-                  if interior is not None else [list(cells[k])])
-        fallback = None  # the best improvement of any step: (worst incident quality, vertex, position, distance)
-        chosen = None
-        for group in groups:
-            incident = {v: cells[np.flatnonzero((cells == v).any(axis=1))] for v in group}
-            for t in steps:
-                best = None
-                for v, inc in incident.items():
-                    pts = x[inc]
-                    at = inc == v
-                    vol0 = np.sign(_signed_volumes(pts))
-                    q0 = tet_quality(pts).min()
-                    for sign in (1.0, -1.0):
-                        y = x[v] + sign * t * lmax * normal
-                        trial = pts.copy()
-                        trial[at] = y
-                        if not np.all(np.sign(_signed_volumes(trial)) == vol0):
-                            continue
-                        qi = tet_quality(trial).min()
-                        if qi > q0 and (best is None or qi > best[0]):
-                            best = (qi, int(v), y, t * lmax)
-                if best is not None and (fallback is None or best[0] > fallback[0]):
-                    fallback = best
-                if best is not None and best[0] >= flat:
-                    chosen = best
-                    break
-            if chosen is not None:
-                break
-        chosen = chosen or fallback
-        if chosen is not None:
-            x[chosen[1]] = chosen[2]
-            moves.append((chosen[1], float(chosen[3]), interior is not None and not bool(interior[chosen[1]])))
-    return x, moves
-
-
-def _mend_mesh() -> tuple[int, int, int, float]:
-    """:func:`mend_flat_cells` on Gmsh's current (linear) tetrahedra; returns
-    (flat cells before, after, vertices moved on a surface, largest move)."""
-    tags_, coords, _ = gmsh.model.mesh.getNodes()
-    x = np.zeros((int(tags_.max()) + 1, 3))
-    x[tags_] = coords.reshape(-1, 3)
-    cells = [gmsh.model.mesh.getElementsByType(4, t)[1].reshape(-1, 4).astype(np.int64)
-             for _, t in gmsh.model.getEntities(3)]
-    if not cells:
-        return 0, 0, 0, 0.0
-    cells = np.concatenate(cells)
-    interior = np.zeros(len(x), dtype=bool)
-    interior[gmsh.model.mesh.getNodes(3, -1, False, False)[0].astype(np.int64)] = True
-    before = int(np.count_nonzero(tet_quality(x[cells]) < FLAT_QUALITY))
-    if not before:
-        return 0, 0, 0, 0.0
-    y, moves = mend_flat_cells(x, cells, interior)
-    for v, _, _ in moves:
-        gmsh.model.mesh.setNode(v, y[v].tolist(), [])
-    after = int(np.count_nonzero(tet_quality(y[cells]) < FLAT_QUALITY))
-    return before, after, sum(m[2] for m in moves), max((m[1] for m in moves), default=0.0)
-
-
 #: Gmsh's Mesh.Algorithm3D of each ``mesh.algorithm``
 ALGORITHMS_3D = {"delaunay": 1, "hxt": 10}
 
@@ -390,10 +266,8 @@ def generate(order: int = 1, algorithm3d: int | str = 1, steps=None) -> int:
     (19-21 s).
 
     ``steps`` (a :class:`capillary.log.Steps`): mesh the surfaces, the
-    volumes, optimise the tetrahedra (Gmsh's ``Mesh.Optimize`` pass run
-    explicitly after the 3D mesh) and mend the flat ones as logged steps.
-    The flat tetrahedra Gmsh leaves are mended either way
-    (:func:`mend_flat_cells`)."""
+    volumes and optimise the tetrahedra as three logged steps (Gmsh's
+    ``Mesh.Optimize`` pass run explicitly after the 3D mesh)."""
     if isinstance(algorithm3d, str):
         algorithm3d = algorithm_3d(algorithm3d)
     gmsh.option.setNumber("Mesh.Algorithm3D", algorithm3d)
@@ -423,17 +297,6 @@ def generate(order: int = 1, algorithm3d: int | str = 1, steps=None) -> int:
             with steps("optimise the tetrahedra") as d:
                 gmsh.model.mesh.optimize("")
                 d.append(f"{_count(3)} tetrahedra")
-    # flat cells that Gmsh's optimiser left (it cannot move vertices on a surface): mended by moving a
-    # vertex, an interior one where that suffices (docs/geometry.md, "Mesh quality")
-    if steps is None:
-        mended = _mend_mesh()
-    else:
-        with steps("mend flat tetrahedra") as d:
-            mended = _mend_mesh()
-            d.append(f"{mended[0]} flat, {mended[1]} left")
-    if mended[0]:
-        _log.info("mesh: %d flat tetrahedra (quality < %g) mended, %d left; %d vertices moved on a surface, "
-                  "by at most %.3g um", mended[0] - mended[1], FLAT_QUALITY, mended[1], mended[2], mended[3])
     if order > 1:
         gmsh.model.mesh.setOrder(order)
     return _count(3)
