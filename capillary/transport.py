@@ -238,10 +238,12 @@ def ksp_options(settings: TransportSettings, variant: str = "full") -> dict:
     return opts
 
 
-#: smoothed-aggregation GAMG with fixed (linear) Richardson/SOR smoothers, set up afresh for every
-#: operator: PETSc's default here keeps the first operator's prolongator (pc_gamg_reuse_interpolation),
-#: and with it the sweep broke down at 25 Pa on the 3.9e5-tetrahedron villus (DIVERGED_BREAKDOWN; 927
-#: iterations instead of 16 at h = 1.05; docs/transport.md).  The first level is coarsened by MIS-2, not
+#: smoothed-aggregation GAMG with fixed (linear) Richardson/SOR smoothers, for pure diffusion (the
+#: tissue block, set up once a sweep, and N_max, one solve: keeping a prolongator is moot there).  On
+#: the whole advective operator SOR made the V-cycle unstable, and keeping the first dP's prolongator
+#: with it broke the sweep down at 25 Pa on the 3.9e5-tetrahedron villus (DIVERGED_BREAKDOWN; 927
+#: iterations instead of 16 at h = 1.05; docs/transport.md); the ILU-smoothed form below keeps it.
+#: The first level is coarsened by MIS-2, not
 #: by the square of the graph: the same iterations for 40 % of the set-up's time (MatTransposeMatMult's
 #: symbolic product took 12.3 of 26.2 s at 1.9e5 dofs)
 _SA_GAMG = {"pc_type": "gamg", "pc_gamg_type": "agg", "pc_gamg_graph_symmetrize": True, "pc_gamg_agg_nsmooths": 1,
