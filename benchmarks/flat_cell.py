@@ -1,8 +1,10 @@
 """What one flat tetrahedron costs the solvers: a copy of a .msh with its worst cell mended.
 
 The worst tetrahedron (``capillary.mesh.tet_quality``) of the bench_pipeline mesh
-at wall 0.37 um is flat with its four vertices on the WALL, where Gmsh's
-optimiser cannot move them (docs/geometry.md, "Mesh quality").  This script moves
+at wall 0.37 um, as Gmsh made it, is flat with its four vertices on the WALL,
+where Gmsh's optimiser cannot move them (docs/geometry.md, "Mesh quality"; the
+mesh stage now flips such cells away without moving a vertex, so this script is
+for a mesh made before that, or a .msh from elsewhere).  This script moves
 one of them (the one in the fewest cells) by ``--shift`` um along the normal of
 the cell's best-fitting plane, to the side that keeps every incident cell's
 orientation and gives the best worst incident cell, and writes the mesh with

@@ -23,6 +23,7 @@ from dolfinx import fem, mesh as dmesh
 from dolfinx.io import gmsh as dgmsh
 
 from capillary.geometry import tags
+from capillary.geometry.slivers import FLAT_QUALITY, tet_quality
 from capillary.log import get_logger
 
 _log = get_logger("mesh")
@@ -204,30 +205,6 @@ def area(msh: dmesh.Mesh, facet_tags: dmesh.MeshTags, tag: int | tuple[int, ...]
 
 def num_cells(msh: dmesh.Mesh) -> int:
     return msh.comm.allreduce(msh.topology.index_map(msh.topology.dim).size_local, op=MPI.SUM)
-
-
-#: a tetrahedron of :func:`tet_quality` below this is flat (a sliver): its gradients are poorly
-#: resolved.  The Delaunay mesh of the branched villus at 1e6 tetrahedra (wall 0.37 um) had one, of
-#: quality 0.013, with its four vertices on the capillary wall; HXT's at the same size had none (worst
-#: 0.27), nor had Delaunay's at 0.36 um (worst 0.20) (docs/geometry.md, "Mesh quality")
-FLAT_QUALITY = 0.05
-
-
-def tet_quality(x: np.ndarray) -> np.ndarray:
-    """Shape quality of tetrahedra given by their vertices ``x`` (n, 4, 3):
-    2 sqrt(6) r / l_max, the inradius r = 3 V / (area of the 4 faces) over the
-    longest edge, scaled to 1 for the regular tetrahedron; 0 for a flat one.
-    Unchanged by rigid motions and uniform scaling."""
-    x = np.asarray(x, dtype=float)
-    a, b, c, d = x[:, 0], x[:, 1], x[:, 2], x[:, 3]
-    vol = np.abs(np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))) / 6.0
-    faces = sum(0.5 * np.linalg.norm(np.cross(q - p, r - p), axis=1) for p, q, r in ((a, b, c), (a, b, d), (a, c, d),
-                                                                                     (b, c, d)))
-    longest = np.max([np.linalg.norm(p - q, axis=1) for p, q in ((a, b), (a, c), (a, d), (b, c), (b, d), (c, d))],
-                     axis=0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = 2.0 * np.sqrt(6.0) * (3.0 * vol / faces) / longest
-    return np.where(np.isfinite(q), q, 0.0)
 
 
 def quality_summary(msh: dmesh.Mesh, cell_tags: dmesh.MeshTags | None = None, flat: float = FLAT_QUALITY) -> dict:

@@ -328,9 +328,10 @@ def mesh_measures(vm) -> dict:
               res["quality_min"], res["flat_cells"], res["flat_below"])
     if res["flat_cells"]:
         where = ", ".join(f"{v:.4g}" for v in res["quality_min_at"])
-        _log.warning("mesh: %d flat tetrahedra (quality < %g; the worst %.3g at (%s) um, in the %s): their "
-                     "gradients are poorly resolved there, and one cost amg-split 1-3 more O2 iterations at 1e6 "
-                     "tetrahedra (docs/geometry.md, 'Mesh quality')", res["flat_cells"],
+        _log.warning("mesh: %d flat tetrahedra (quality < %g; the worst %.3g at (%s) um, in the %s) that no flip "
+                     "removed (a mesh capillary makes is flipped, a given .msh is not): their gradients are poorly "
+                     "resolved there, and one cost amg-split 1-3 more O2 iterations at 1e6 tetrahedra "
+                     "(docs/geometry.md, 'Mesh quality')", res["flat_cells"],
                      res["flat_below"], res["quality_min"], where, tags.VOLUME_NAMES.get(res["quality_min_tag"], "?"))
     bad = [k for k in ("lumen_volume", "tissue_volume", "wall_area", "villus_area", "inlet_area")
            if not res[k] > 0] + [k for k, v in res["outlet_areas"].items() if not v > 0]

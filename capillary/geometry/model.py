@@ -26,7 +26,10 @@ import math
 import gmsh
 import numpy as np
 
-from capillary.geometry import tags
+from capillary.geometry import slivers, tags
+from capillary.log import get_logger
+
+_log = get_logger(__name__)
 
 
 class GeometryError(ValueError):
@@ -245,6 +248,46 @@ def _count(dim: int) -> int:
     return int(sum(len(e) for e in elems))
 
 
+def flip_flat_cells() -> slivers.FlipResult | None:
+    """:func:`capillary.geometry.slivers.flip_flat_cells` on Gmsh's current
+    linear tetrahedra: the regions are the volume entities, the surfaces
+    the surface entities' triangles, the curves their lines.  The entities
+    whose elements changed get the new ones.  No node moves.  Returns what
+    was done, or None if there was no flat cell."""
+    node_tags, coords, _ = gmsh.model.mesh.getNodes()
+    if not len(node_tags):
+        return None
+    x = np.zeros((int(node_tags.max()) + 1, 3))
+    x[node_tags.astype(np.int64)] = coords.reshape(-1, 3)
+
+    def elements(dim, etype, n):
+        ents = [t for _, t in gmsh.model.getEntities(dim)]
+        per = [gmsh.model.mesh.getElementsByType(etype, t)[1].reshape(-1, n).astype(np.int64) for t in ents]
+        return ents, per
+
+    volumes, per = elements(3, 4, 4)
+    if not sum(len(c) for c in per):
+        return None
+    cells = np.concatenate(per)
+    if not np.count_nonzero(slivers.tet_quality(x[cells]) < slivers.FLAT_QUALITY):
+        return None
+    region = np.concatenate([np.full(len(c), t, dtype=np.int64) for c, t in zip(per, volumes)])
+    faces, tris = elements(2, 2, 3)
+    _, lines = elements(1, 1, 2)
+    res = slivers.flip_flat_cells(x, cells, region, np.concatenate(tris) if tris else (),
+                                  np.concatenate([np.full(len(t), f) for t, f in zip(tris, faces)]) if tris else None,
+                                  np.concatenate(lines) if lines else ())
+    if not res.flips:
+        return res
+    for dim, etype, ents, old, new in ((3, 4, volumes, per, [res.cells[res.region == t] for t in volumes]),
+                                       (2, 2, faces, tris, [res.surfaces[res.surface == f] for f in faces])):
+        for t, o, n in zip(ents, old, new):
+            if len(n) != len(o) or not np.array_equal(n, o):
+                gmsh.model.mesh.removeElements(dim, t)
+                gmsh.model.mesh.addElementsByType(t, etype, [], n.ravel().tolist())
+    return res
+
+
 #: Gmsh's Mesh.Algorithm3D of each ``mesh.algorithm``
 ALGORITHMS_3D = {"delaunay": 1, "hxt": 10}
 
@@ -297,6 +340,20 @@ def generate(order: int = 1, algorithm3d: int | str = 1, steps=None) -> int:
             with steps("optimise the tetrahedra") as d:
                 gmsh.model.mesh.optimize("")
                 d.append(f"{_count(3)} tetrahedra")
+    # flat cells Gmsh's optimiser left (their vertices on a surface, which it may not move): flipped away,
+    # no vertex moves (capillary.geometry.slivers; docs/geometry.md, "Mesh quality")
+    if steps is None:
+        res = flip_flat_cells()
+    else:
+        with steps("flip flat tetrahedra") as d:
+            res = flip_flat_cells()
+            d.append(f"{res.flat_before - res.flat_after if res else 0} removed, {res.flat_after if res else 0} left")
+    if res is not None:
+        kinds = {k: sum(f.kind == k for f in res.flips) for k in ("edge", "face", "surface")}
+        _log.info("mesh: %d flat tetrahedra (quality < %g): %d edge removals, %d 2-3 flips and %d surface "
+                  "re-triangulations left %d; worst quality %.3g -> %.3g; no vertex moved", res.flat_before,
+                  slivers.FLAT_QUALITY, kinds["edge"], kinds["face"], kinds["surface"], res.flat_after,
+                  res.worst_before, res.worst_after)
     if order > 1:
         gmsh.model.mesh.setOrder(order)
     return _count(3)
