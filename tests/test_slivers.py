@@ -264,3 +264,13 @@ def test_two_adjacent_flat_cells_go_by_surface_flips():
     moved = S.flip_flat_cells(_moved(x, 9, 3.0), cells, region, tris, surface)
     assert _cellset(moved.cells) == _cellset(res.cells)
     assert S.flip_flat_cells(x, cells, region, tris, surface, passes=1).flat_after == 1
+
+
+def test_cell_measures_in_blocks_equal_the_whole(patch):
+    """cell_measures, a few cells at a time, gives exactly tet_quality and
+    signed_volumes of x[cells] (blocks of 1, 7 and more than the mesh)."""
+    x, cells, *_ = patch
+    q, v = S.tet_quality(x[cells]), S.signed_volumes(x[cells])
+    for chunk in (1, 7, 10 ** 6):
+        qc, vc = S.cell_measures(x, cells, chunk)
+        assert np.array_equal(qc, q) and np.array_equal(vc, v)

@@ -269,7 +269,7 @@ def flip_flat_cells() -> slivers.FlipResult | None:
     if not sum(len(c) for c in per):
         return None
     cells = np.concatenate(per)
-    if not np.count_nonzero(slivers.tet_quality(x[cells]) < slivers.FLAT_QUALITY):
+    if not np.count_nonzero(slivers.cell_measures(x, cells)[0] < slivers.FLAT_QUALITY):
         return None
     region = np.concatenate([np.full(len(c), t, dtype=np.int64) for c, t in zip(per, volumes)])
     faces, tris = elements(2, 2, 3)

@@ -81,6 +81,24 @@ def signed_volumes(x: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))
 
 
+#: cells per block in :func:`cell_measures` (its temporaries stay near 30 MB at any mesh size)
+CHUNK = 1 << 16
+
+
+def cell_measures(x: np.ndarray, cells: np.ndarray, chunk: int = CHUNK) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`tet_quality` and :func:`signed_volumes` of the cells ``cells``
+    (m, 4) of vertices ``x`` (n, 3), ``chunk`` cells at a time: the same
+    values as on ``x[cells]`` at once, without its (m, 4, 3) copy and
+    temporaries (1e7 cells: about 4 GB on the rank that runs Gmsh)."""
+    q = np.empty(len(cells))
+    vol = np.empty(len(cells))
+    for i in range(0, len(cells), chunk):
+        p = x[cells[i:i + chunk]]
+        q[i:i + chunk] = tet_quality(p)
+        vol[i:i + chunk] = signed_volumes(p)
+    return q, vol
+
+
 @dataclass(frozen=True)
 class Flip:
     """One flip made by :func:`flip_flat_cells`."""
@@ -329,8 +347,7 @@ def flip_flat_cells(x: np.ndarray, cells: np.ndarray, region: np.ndarray | None 
     tris = np.asarray(surfaces, dtype=np.int64).reshape(-1, 3)
     surface = np.zeros(len(tris), dtype=np.int64) if surface is None else np.asarray(surface)
     surf = _Surfaces(list(tris), list(surface), {_key(*e) for e in np.asarray(curves, dtype=np.int64).reshape(-1, 2)})
-    q = tet_quality(x[cells])
-    vol = signed_volumes(x[cells])
+    q, vol = cell_measures(x, cells)
     sign = 1.0 if np.count_nonzero(vol > 0) >= np.count_nonzero(vol < 0) else -1.0
     flat_before, worst_before = int(np.count_nonzero(q < flat)), float(q.min()) if len(q) else 1.0
     flips: list[Flip] = []
@@ -380,12 +397,11 @@ def flip_flat_cells(x: np.ndarray, cells: np.ndarray, region: np.ndarray | None 
         keep = ~removed
         cells = np.concatenate([cells[keep]] + added_cells)
         region = np.concatenate([region[keep]] + added_region)
-        q = tet_quality(x[cells])
-        vol = signed_volumes(x[cells])
+        q, vol = cell_measures(x, cells)
     return FlipResult(cells, region, np.array(surf.tris, dtype=np.int64).reshape(-1, 3),
                       np.array(surf.surface, dtype=np.int64), tuple(flips), flat_before,
                       int(np.count_nonzero(q < flat)), worst_before, float(q.min()) if len(q) else 1.0)
 
 
-__all__ = ["FLAT_QUALITY", "MAX_RING", "tet_quality", "signed_volumes", "diagonals_cross", "Flip", "FlipResult",
-           "flip_flat_cells"]
+__all__ = ["FLAT_QUALITY", "MAX_RING", "CHUNK", "tet_quality", "signed_volumes", "cell_measures", "diagonals_cross",
+           "Flip", "FlipResult", "flip_flat_cells"]
