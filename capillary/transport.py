@@ -299,9 +299,9 @@ def amg_split_options(variant: str) -> dict:
 
 #: a new number for every PETSc options prefix of this module.  ``id()`` of an object is reused once
 #: it is collected, and a problem that was never closed leaves its options in PETSc's database under
-#: its prefix, where a new problem with the reused id would read them.  That is the likely cause of a
-#: fresh-clone test run (2026-12-25) in which an amg-split flow problem's composite came out as
-#: (ilu, ilu) instead of (gamg, asm); not reproduced
+#: its prefix, where a new problem with the reused id would read them.  A fresh-clone test run
+#: (2026-12-25) had an amg-split flow problem's composite come out as (ilu, ilu) instead of (gamg,
+#: asm) once; a reused prefix is one possible cause, not established (not reproduced)
 _PREFIX_NUMBERS = itertools.count()
 _PREFIX_NUMBERS = itertools.count()
 
