@@ -27,15 +27,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def _signed_volumes(x: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    a, b, c, d = (x[cells][:, j] for j in range(4))
-    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))
-
-
 def main(argv=None) -> None:
     import gmsh
 
-    from capillary.mesh import FLAT_QUALITY, tet_quality
+    from capillary.geometry.slivers import FLAT_QUALITY, signed_volumes, tet_quality
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("src", type=Path)
     ap.add_argument("dst", type=Path)
@@ -62,7 +57,7 @@ def main(argv=None) -> None:
         for sign in (1.0, -1.0):
             y = x.copy()
             y[v] = x[v] + sign * args.shift * normal
-            if np.all(np.sign(_signed_volumes(y, cells[inc])) == np.sign(_signed_volumes(x, cells[inc]))):
+            if np.all(np.sign(signed_volumes(y[cells[inc]])) == np.sign(signed_volumes(x[cells[inc]]))):
                 qi = tet_quality(y[cells[inc]]).min()
                 if best is None or qi > best[0]:
                     best = (qi, y)

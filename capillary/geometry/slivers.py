@@ -257,7 +257,7 @@ def _surface_flip(x, cells, region, inc, removed, k, sign, surf):
     other side, where it is flipped away (:func:`_edge_removal` of F's common
     edge, or a 2-3 flip of a face in F); on an outer surface k is simply
     dropped.  Returns (worst new quality, old cells, new cells, new region,
-    (the surface, its triangles F replaced by G)) or None."""
+    (the indices of F among the surface triangles, G)) or None."""
     c = cells[k]
     on = [f for f in _FACES if _key(*c[list(f)]) in surf.faces]
     if len(on) != 2:
@@ -280,7 +280,7 @@ def _surface_flip(x, cells, region, inc, removed, k, sign, surf):
     across = [np.setdiff1d(np.intersect1d(np.intersect1d(inc.of(t[0]), inc.of(t[1])), inc.of(t[2])), [k]) for t in F]
     if any(len(a) > 1 for a in across) or removed[np.concatenate(across)].any():
         return None
-    change = (s, [ids[0], ids[1]], G)
+    change = ([ids[0], ids[1]], G)
     if not len(across[0]) and not len(across[1]):
         return np.inf, np.array([k]), np.zeros((0, 4), dtype=np.int64), region[k], change  # an outer surface
     if not (len(across[0]) and len(across[1])) or region[across[0][0]] != region[across[1][0]] \
@@ -371,26 +371,25 @@ def flip_flat_cells(x: np.ndarray, cells: np.ndarray, region: np.ndarray | None 
                 if _key(*c[list(f)]) not in surf.faces:
                     t = _face_removal(x, cells, region, inc, removed, int(k), f, sign)
                     trials.append(("face", t + (region[k], None) if t else None))
+            # a flip must raise the worst quality among the cells it replaces
             trials = [(kind, t) for kind, t in trials if t is not None and t[0] > float(q[t[1]].min())]
-            if not trials or max(t[0] for _, t in trials) < flat:
+            if max((t[0] for _, t in trials), default=-1.0) < flat:
                 # no flip inside mends it: the surface may be re-triangulated across it
                 t = _surface_flip(x, cells, region, inc, removed, int(k), sign, surf)
-                if t is not None:
+                if t is not None and t[0] > float(q[t[1]].min()):
                     trials.append(("surface", t))
             if not trials:
                 continue
             kind, (after, old, new, reg, change) = max(trials, key=lambda kt: kt[1][0])
             before = float(q[old].min())
             total_old, total_new = np.abs(vol[old]).sum(), np.abs(signed_volumes(x[new])).sum()
-            if after <= before:
-                continue
             if len(new) and abs(total_new - total_old) > 1e-10 * (total_new + total_old):
                 continue
             removed[old] = True
             added_cells.append(new)
             added_region.append(np.full(len(new), reg, dtype=region.dtype))
             if change is not None:
-                surf.replace(change[1], change[2])
+                surf.replace(*change)
             flips.append(Flip(kind, len(old), len(new), before, after if len(new) else 1.0))
         if not added_cells:
             break
