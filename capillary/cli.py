@@ -33,8 +33,37 @@ COMMAND_MODULES = (
 EXIT_USER_ERROR = 2
 
 
+#: environment variables in which MPI launchers give a process its rank: MPICH's Hydra (PMI),
+#: Open MPI, PMIx, SLURM's srun
+RANK_VARIABLES = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK", "SLURM_PROCID")
+
+
+def launcher_rank() -> int:
+    """This process's rank as its MPI launcher gave it (0 if none did), read
+    from the environment without initialising MPI (``capillary --help`` does
+    not need it)."""
+    import os
+
+    for name in RANK_VARIABLES:
+        v = os.environ.get(name, "")
+        if v.isdigit():
+            return int(v)
+    return 0
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser that prints (usage errors, ``--help``,
+    ``--version``) on rank 0 only: under ``mpirun -n 8`` a misspelt option
+    is reported once, not 8 times.  Every rank still exits with argparse's
+    code."""
+
+    def _print_message(self, message, file=None):
+        if launcher_rank() == 0:
+            super()._print_message(message, file)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="capillary",
         description="Blood flow and oxygen transfer in feto-placental capillaries (Pearce et al. 2016) "
         "with FEniCSx. Units: um, s, Pa. Run under `mpirun -n N` for parallel runs.",

@@ -196,6 +196,9 @@ class MeshSettings:
     algorithm: str = _f("delaunay", "Gmsh 3D algorithm: delaunay, or hxt (2.6x faster at 1e6 tetrahedra, "
                         "better minimum quality, about 15 % fewer tetrahedra for the same sizes; "
                         "docs/geometry.md)", choices=("delaunay", "hxt"))
+    flip: bool = _f(True, "remove the flat tetrahedra (quality < 0.05) Gmsh's optimiser leaves by topological "
+                    "flips, no vertex moved (docs/geometry.md, 'Flat cells are flipped away'); false: Gmsh's "
+                    "mesh as it made it")
 
 
 @dataclass(frozen=True)

@@ -283,7 +283,7 @@ def geometry_stage(ctx: StageContext) -> dict:
         elif g.kind in villi.GENERATORS:
             built, n = villi.generate_msh(g.kind, target, g.generator_params(), seed=g.seed, size=m.size,
                                           wall_size=m.wall_size, wall_distance=m.wall_distance, order=m.order,
-                                          curvature=m.curvature, algorithm=m.algorithm)
+                                          curvature=m.curvature, algorithm=m.algorithm, flip=m.flip)
             rec = {"kind": g.kind, "seed": g.seed, "n_tets": int(n), "exact": _jsonable(built.exact),
                    "z_planes": list(built.z_planes), "inlet_point": list(built.inlet_point)}
         else:
@@ -329,7 +329,7 @@ def mesh_measures(vm) -> dict:
     if res["flat_cells"]:
         where = ", ".join(f"{v:.4g}" for v in res["quality_min_at"])
         _log.warning("mesh: %d flat tetrahedra (quality < %g; the worst %.3g at (%s) um, in the %s) that no flip "
-                     "removed (a mesh capillary makes is flipped, a given .msh is not): their gradients are poorly "
+                     "removed (a mesh capillary makes is flipped unless mesh.flip = false; a given .msh is not): their gradients are poorly "
                      "resolved there, and one cost amg-split 1-3 more O2 iterations at 1e6 tetrahedra "
                      "(docs/geometry.md, 'Mesh quality')", res["flat_cells"],
                      res["flat_below"], res["quality_min"], where, tags.VOLUME_NAMES.get(res["quality_min_tag"], "?"))

@@ -303,7 +303,6 @@ def amg_split_options(variant: str) -> dict:
 #: (2026-12-25) had an amg-split flow problem's composite come out as (ilu, ilu) instead of (gamg,
 #: asm) once; a reused prefix is one possible cause, not established (not reproduced)
 _PREFIX_NUMBERS = itertools.count()
-_PREFIX_NUMBERS = itertools.count()
 
 
 def streamwise_key(lumen: SubDomain, inlet: int, outlets: tuple[int, ...], rtol: float = 1e-8) -> fem.Function:

@@ -89,6 +89,19 @@ def test_config_error_under_mpirun_is_printed_once(tmp_path):
     assert not out.exists()
 
 
+def test_usage_error_under_mpirun_is_printed_once(tmp_path):
+    """A misspelt option under `mpirun -n 2`: argparse's usage and error once (rank 0), exit 2 on
+    every rank, nothing written; --help once too."""
+    out = tmp_path / "run"
+    r = run("run", "examples/demo.toml", "--out", str(out), "--untill", "mesh", mpi=2)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("unrecognized arguments: --untill mesh") == 1, r.stderr
+    assert r.stderr.count("usage: capillary") == 1, r.stderr
+    assert not out.exists()
+    h = run("run", "--help", mpi=2)
+    assert h.returncode == 0 and h.stdout.count("usage: capillary run") == 1, h.stdout
+
+
 @pytest.mark.parametrize("args, expected", [
     (["--kind", "straight", "--seed", "-1"], "--seed must be >= 0, got -1"),
     (["--kind", "straight", "--size", "-1"], "--size must be > 0, got -1.0"),

@@ -172,6 +172,46 @@ def test_hxt_algorithm_same_surfaces_reproducible(tmp_path):
     assert not (tmp_path / "x.msh").exists()
 
 
+def test_mesh_flip_switch(shared_tmp, comm, monkeypatch):
+    """mesh.flip: the flip step runs after Gmsh's optimiser unless flip = false, from the
+    configuration through the geometry stage; on a mesh with no flat cell it changes nothing (the
+    same file either way). The flips themselves are tested in test_slivers.py."""
+    from capillary.config import ConfigError, MeshSettings, load_config
+
+    real, calls = gm.flip_flat_cells, []
+
+    def spy():
+        calls.append(1)
+        return real()
+
+    monkeypatch.setattr(gm, "flip_flat_cells", spy)
+    root = comm.rank == 0
+    d = shared_tmp / f"flip-switch-{comm.size}"
+    if root:
+        d.mkdir()
+        paths = {flip: d / f"flip-{flip}.msh" for flip in (True, False)}
+        for flip, path in paths.items():
+            villi.generate_msh("straight", path, flip=flip, **COARSE)
+        assert calls == [1]
+        assert paths[True].read_bytes() == paths[False].read_bytes()
+    assert MeshSettings().flip is True
+    sizes = "\n".join(f"{k} = {v}" for k, v in COARSE.items())
+    for flip, n in (("false", 0), ("true", 1)):
+        cfg = d / f"run-{flip}.toml"
+        on_root(comm, lambda: cfg.write_text(f'[geometry]\nkind = "straight"\n[mesh]\n{sizes}\nflip = {flip}\n'
+                                             f'[output]\ndirectory = "{d / flip}"\n'))
+        comm.barrier()
+        assert load_config(cfg).mesh.flip is (flip == "true")
+        calls.clear()
+        assert main(["-q", "run", str(cfg), "--until", "geometry"]) == 0
+        assert calls == [1] * n if root else calls == []
+    comm.barrier()
+    bad = d / f"bad-{comm.rank}.toml"
+    bad.write_text(cfg.read_text().replace("flip = true", 'flip = "no"'))
+    with pytest.raises(ConfigError, match="mesh.flip"):
+        load_config(bad)
+
+
 @pytest.mark.parametrize("kind", ["straight", "branched"])
 def test_lumen_submesh_keeps_facet_tags(coarse, comm, kind):
     """The LUMEN submesh has the parent's LUMEN volume and its WALL (now exterior), INLET

@@ -597,7 +597,8 @@ class ImageSource:
 
 def image_to_msh(source: ImageSource, out_dir, settings: ImageSettings = ImageSettings(), planes=None,
                  inlet=None, size: float = 4.0, wall_size: float = 1.0, wall_distance: float = 6.0,
-                 order: int = 1, curvature: int = 30, mesh: bool = True, algorithm: str = "delaunay") -> dict:
+                 order: int = 1, curvature: int = 30, mesh: bool = True, algorithm: str = "delaunay",
+                 flip: bool = True) -> dict:
     """Image -> ``out_dir/villus.stl``, ``capillary.stl``, ``image.json`` and
     (``mesh``) ``villus.msh`` + ``surfaces.json`` through
     :func:`capillary.geometry.surfaces.surfaces_to_msh`.  Runs on one rank.
@@ -633,7 +634,7 @@ def image_to_msh(source: ImageSource, out_dir, settings: ImageSettings = ImageSe
             srec = su.surfaces_to_msh(villus, capillary, [su.Plane(tuple(p[:3]), tuple(p[3:])) for p in planes],
                                       tmp, inlet=inlet, size=size, wall_size=wall_size, wall_distance=wall_distance,
                                       order=order, curvature=curvature, steps=steps, remesh=None,
-                                      algorithm=algorithm)
+                                      algorithm=algorithm, flip=flip)
             record["mesh"] = srec["mesh"]
         record["times"] = dict(steps.times)
         (tmp / "image.json").write_text(json.dumps(record, indent=2, default=float) + "\n")
@@ -668,7 +669,8 @@ def pipeline_geometry(image_cfg, mesh_cfg, out_dir) -> dict:
     inlet = tuple(float(x) for x in image_cfg.inlet) if image_cfg.inlet else None
     rec = image_to_msh(src, out_dir, st, planes=image_cfg.planes or None, inlet=inlet, size=mesh_cfg.size,
                        wall_size=mesh_cfg.wall_size, wall_distance=mesh_cfg.wall_distance, order=mesh_cfg.order,
-                       curvature=mesh_cfg.curvature, algorithm=getattr(mesh_cfg, "algorithm", "delaunay"))
+                       curvature=mesh_cfg.curvature, algorithm=getattr(mesh_cfg, "algorithm", "delaunay"),
+                       flip=getattr(mesh_cfg, "flip", True))
     import json
 
     srec = json.loads((Path(out_dir) / "surfaces.json").read_text())

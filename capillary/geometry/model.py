@@ -269,14 +269,15 @@ def flip_flat_cells() -> slivers.FlipResult | None:
     if not sum(len(c) for c in per):
         return None
     cells = np.concatenate(per)
-    if not np.count_nonzero(slivers.cell_measures(x, cells)[0] < slivers.FLAT_QUALITY):
+    measures = slivers.cell_measures(x, cells)
+    if not np.count_nonzero(measures[0] < slivers.FLAT_QUALITY):
         return None
     region = np.concatenate([np.full(len(c), t, dtype=np.int64) for c, t in zip(per, volumes)])
     faces, tris = elements(2, 2, 3)
     _, lines = elements(1, 1, 2)
     res = slivers.flip_flat_cells(x, cells, region, np.concatenate(tris) if tris else (),
                                   np.concatenate([np.full(len(t), f) for t, f in zip(tris, faces)]) if tris else None,
-                                  np.concatenate(lines) if lines else ())
+                                  np.concatenate(lines) if lines else (), measures=measures)
     if not res.flips:
         return res
     for dim, etype, ents, old, new in ((3, 4, volumes, per, [res.cells[res.region == t] for t in volumes]),
@@ -300,8 +301,12 @@ def algorithm_3d(name: str) -> int:
         raise GeometryError(f"mesh algorithm must be one of {', '.join(ALGORITHMS_3D)}, got {name!r}") from None
 
 
-def generate(order: int = 1, algorithm3d: int | str = 1, steps=None) -> int:
+def generate(order: int = 1, algorithm3d: int | str = 1, steps=None, flip: bool = True) -> int:
     """Mesh the current model (dim 3); returns the number of tetrahedra.
+
+    ``flip``: remove the flat tetrahedra Gmsh's optimiser left by
+    topological flips (:func:`flip_flat_cells`; no vertex moves); False
+    keeps Gmsh's mesh exactly as it made it.
 
     ``algorithm3d``: Gmsh's number, or a name of :data:`ALGORITHMS_3D`.  HXT
     runs on one thread here too: measured at 1e6 tetrahedra, one thread gave
@@ -342,7 +347,9 @@ def generate(order: int = 1, algorithm3d: int | str = 1, steps=None) -> int:
                 d.append(f"{_count(3)} tetrahedra")
     # flat cells Gmsh's optimiser left (their vertices on a surface, which it may not move): flipped away,
     # no vertex moves (capillary.geometry.slivers; docs/geometry.md, "Mesh quality")
-    if steps is None:
+    if not flip:
+        res = None
+    elif steps is None:
         res = flip_flat_cells()
     else:
         with steps("flip flat tetrahedra") as d:

@@ -328,7 +328,8 @@ class _Surfaces:
 
 
 def flip_flat_cells(x: np.ndarray, cells: np.ndarray, region: np.ndarray | None = None, surfaces=(),
-                    surface=None, curves=(), flat: float = FLAT_QUALITY, passes: int = 3) -> FlipResult:
+                    surface=None, curves=(), flat: float = FLAT_QUALITY, passes: int = 3,
+                    measures: tuple[np.ndarray, np.ndarray] | None = None) -> FlipResult:
     """Remove the flat cells (:func:`tet_quality` < ``flat``) of the mesh with
     vertices ``x`` (n, 3), cells ``cells`` (m, 4) and regions ``region`` (m,),
     worst first, by the best edge removal or 2-3 flip around each (the module's
@@ -339,15 +340,17 @@ def flip_flat_cells(x: np.ndarray, cells: np.ndarray, region: np.ndarray | None 
     ``curves``: the edges (l, 2) of the curves bounding surfaces.  A flip
     removes no surface face or edge, except across a flat cell with two
     faces on one surface entity, whose four vertices' other diagonal the
-    surface then takes (:func:`_surface_flip`).  No vertex moves.  Returns
-    the new cells, regions and surface triangles and what was done."""
+    surface then takes (:func:`_surface_flip`).  No vertex moves.
+    ``measures``: :func:`cell_measures` of ``cells`` if the caller has them
+    (not computed again).  Returns the new cells, regions and surface
+    triangles and what was done."""
     x = np.asarray(x, dtype=float)
     cells = np.asarray(cells, dtype=np.int64)
     region = np.zeros(len(cells), dtype=np.int64) if region is None else np.asarray(region)
     tris = np.asarray(surfaces, dtype=np.int64).reshape(-1, 3)
     surface = np.zeros(len(tris), dtype=np.int64) if surface is None else np.asarray(surface)
     surf = _Surfaces(list(tris), list(surface), {_key(*e) for e in np.asarray(curves, dtype=np.int64).reshape(-1, 2)})
-    q, vol = cell_measures(x, cells)
+    q, vol = cell_measures(x, cells) if measures is None else (np.asarray(measures[0]), np.asarray(measures[1]))
     sign = 1.0 if np.count_nonzero(vol > 0) >= np.count_nonzero(vol < 0) else -1.0
     flat_before, worst_before = int(np.count_nonzero(q < flat)), float(q.min()) if len(q) else 1.0
     flips: list[Flip] = []

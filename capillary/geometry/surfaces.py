@@ -904,7 +904,7 @@ def _tag_pieces(lumen, tissue, patches, openings, inlet_index, of) -> tuple[dict
 def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, size: float = 4.0,
                     wall_size: float = 1.0, wall_distance: float = 6.0, order: int = 1, curvature: int = 30,
                     repair: bool = False, steps: Steps | None = None, remesh: float | str | None = "auto",
-                    algorithm: str = "delaunay") -> dict:
+                    algorithm: str = "delaunay", flip: bool = True) -> dict:
     """Build, mesh and write ``out_dir/villus.msh`` and ``out_dir/surfaces.json``.
 
     Every step (loading and checks, cut, caps, inlet, classification, mesh
@@ -916,6 +916,7 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
     ``remesh``: ``"auto"`` (default) smooths and remeshes a dense input surface
     (median edge < wall_size / 4, e.g. a marching-cubes isosurface) to
     wall_size / 2 first; a number: to that edge length; None or 0: never.
+    ``flip``: flat tetrahedra flipped away (:func:`capillary.geometry.model.generate`).
     The JSON record holds the transform (input -> model frame and back), the
     planes, the inlet rule and choice, every opening's tag and centre (both
     frames) and the physical groups.  Nothing is written unless everything
@@ -947,13 +948,14 @@ def surfaces_to_msh(villus, capillary, planes, out_dir: str | Path, inlet=None, 
                                        "about one element across")
             gm.set_mesh_size(size, wall_size, wall_distance, sm.groups["WALL"], curvature=curvature)
             gmsh.option.setNumber("Mesh.MeshSizeMin", min_size(wall_size))
-            n_tets = gm.generate(order=order, algorithm3d=algorithm, steps=steps)
+            n_tets = gm.generate(order=order, algorithm3d=algorithm, steps=steps, flip=flip)
             with steps("write the mesh"):
                 out_dir.mkdir(parents=True, exist_ok=True)
                 gm.write_msh(tmp)
         record = _record(sm, planes, inlet, villus, capillary, n_tets,
                          dict(size=size, wall_size=wall_size, wall_distance=wall_distance, order=order,
-                              curvature=curvature, algorithm=algorithm, min_size=min_size(wall_size), remesh=remesh or None,
+                              curvature=curvature, algorithm=algorithm, flip=bool(flip), min_size=min_size(wall_size),
+                              remesh=remesh or None,
                               repair=bool(repair), step_seconds=dict(steps.times)))
         jtmp.write_text(json.dumps(record, indent=2))
         tmp.replace(msh)
@@ -983,7 +985,7 @@ def pipeline_geometry(surfaces_cfg, mesh_cfg, out_dir: str | Path) -> dict:
     rec = surfaces_to_msh(surfaces_cfg.villus, surfaces_cfg.capillary, planes, out_dir, inlet=inlet,
                           size=mesh_cfg.size, wall_size=mesh_cfg.wall_size, wall_distance=mesh_cfg.wall_distance,
                           order=mesh_cfg.order, curvature=mesh_cfg.curvature,
-                          algorithm=getattr(mesh_cfg, "algorithm", "delaunay"))
+                          algorithm=getattr(mesh_cfg, "algorithm", "delaunay"), flip=getattr(mesh_cfg, "flip", True))
     sha = {k: hashlib.sha256(Path(getattr(surfaces_cfg, k)).read_bytes()).hexdigest() for k in ("villus", "capillary")}
     return {"kind": "surfaces", "n_tets": rec["mesh"]["tetrahedra"], "z_planes": rec["z_planes_model"],
             "inlet_point": rec["openings"][0]["centre_model"], "inlet_rule": rec["inlet_rule"],

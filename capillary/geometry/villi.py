@@ -868,13 +868,14 @@ def build_model(kind: str, params: GeneratorParams | None = None, seed: int = 0)
 def generate_msh(kind: str, path: str | Path, params: GeneratorParams | None = None, seed: int = 0,
                  size: float = 4.0, wall_size: float = 1.0, wall_distance: float = 6.0,
                  order: int = 1, scale: float = 1.0, curvature: int = 30,
-                 algorithm: str = "delaunay") -> tuple[BuiltVillus, int]:
+                 algorithm: str = "delaunay", flip: bool = True) -> tuple[BuiltVillus, int]:
     """Build, mesh and save villus ``kind`` as a .msh; returns (built, n_tets).
 
     Run on ONE rank (rank 0).  Sizes: ``size`` far from the wall,
     ``wall_size`` on it (growing over ``wall_distance``), and at most
     2 pi rho / ``curvature`` on every curved surface of radius of curvature rho
-    (0: off).  ``scale`` multiplies every length after meshing (a uniform
+    (0: off).  ``flip``: flat tetrahedra flipped away
+    (:func:`capillary.geometry.model.generate`).  ``scale`` multiplies every length after meshing (a uniform
     expansion by k = scale: the exact test of Q ~ k^3 at fixed dP).
     The file is written to a temporary name and renamed at the end.
     """
@@ -887,7 +888,7 @@ def generate_msh(kind: str, path: str | Path, params: GeneratorParams | None = N
     with gmsh_session():
         built, groups = build_model(kind, params, seed)
         gm.set_mesh_size(size, wall_size, wall_distance, groups["WALL"], curvature=curvature)
-        n = gm.generate(order=order, algorithm3d=algorithm)
+        n = gm.generate(order=order, algorithm3d=algorithm, flip=flip)
         if scale != 1.0:
             gmsh.model.mesh.affineTransform([scale, 0, 0, 0, 0, scale, 0, 0, 0, 0, scale, 0])
             built = dataclasses.replace(built, transform=built.transform.scaled(scale))
