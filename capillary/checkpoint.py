@@ -1,4 +1,5 @@
-"""Checkpoints (adios4dolfinx) and ParaView output (VTX) of a run's fields.
+"""Checkpoints (adios4dolfinx) and ParaView output (VTX) of a run's fields:
+how a run's fields are stored.
 
 A flow checkpoint is one ADIOS2 (BP4) file holding the *lumen submesh*, its
 facet tags (``INLET``, ``OUTLET_k``, ``WALL``), the Taylor-Hood velocity
@@ -10,6 +11,14 @@ file can be read on any number of ranks (N-to-M).
 
 Files are written under a temporary name and renamed at the end, so a failed
 write leaves no partial output.
+
+The pipeline's stages (:mod:`capillary.stages`) store the rest with
+:func:`write_checkpoint` (a mesh, its tags, functions and attributes in one
+self-contained file) and :func:`write_fields_on_input_mesh` (functions only,
+in the input ordering of a mesh read from another checkpoint), read back on
+any number of ranks by :func:`read_checkpoint` and
+:func:`read_fields_on_input_mesh`; a damaged file raises
+:class:`capillary.pipeline.PipelineError` on every rank.
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ from __future__ import annotations
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 import adios4dolfinx
 import numpy as np
@@ -27,6 +37,7 @@ from dolfinx import fem
 from dolfinx.io import VTXWriter
 
 from capillary import mesh as cmesh
+from capillary.pipeline import PipelineError
 
 FACET_TAGS = "facet_tags"
 FLOW_ATTRS = "flow"
@@ -132,4 +143,110 @@ def write_flow_vtx(directory: str | Path, sol, wss=None) -> list[Path]:
     return out
 
 
-__all__ = ["write_flow", "read_flow", "FlowCheckpoint", "write_vtx", "write_flow_vtx"]
+# ------------------------------------------------- a run's checkpoints (capillary.stages)
+
+
+def _write_attrs(path: Path, comm: MPI.Comm, attrs: dict) -> None:
+    adios4dolfinx.write_attributes(path, comm, "capillary",
+                                   {k: np.atleast_1d(np.asarray(v, dtype=np.float64)) for k, v in attrs.items()},
+                                   engine=ENGINE)
+
+
+def write_checkpoint(path: Path, mesh, meshtags: dict | None = None, functions: dict | None = None,
+                     attrs: dict | None = None) -> None:
+    """One self-contained adios4dolfinx checkpoint: the mesh, then named
+    meshtags, named functions and numeric attributes (collective)."""
+    path = Path(path)
+    adios4dolfinx.write_mesh(path, mesh, engine=ENGINE)
+    for name, mt in (meshtags or {}).items():
+        adios4dolfinx.write_meshtags(path, mesh, mt, engine=ENGINE, meshtag_name=name)
+    for name, f in (functions or {}).items():
+        adios4dolfinx.write_function(path, f, engine=ENGINE, name=name)
+    if attrs:
+        _write_attrs(path, mesh.comm, attrs)
+
+
+def write_fields_on_input_mesh(path: Path, msh, functions: dict, attrs: dict | None = None) -> None:
+    """Functions on ``msh`` (a mesh read from a checkpoint) without the mesh,
+    in that checkpoint's input ordering, plus numeric attributes
+    (collective).  Read back with :func:`read_fields_on_input_mesh` onto the
+    mesh read again from the same checkpoint, on any number of ranks."""
+    path = Path(path)
+    for name, f in functions.items():
+        if f.function_space.mesh is not msh:
+            raise ValueError(f"function {name!r} is not on the given mesh")
+        adios4dolfinx.write_function_on_input_mesh(path, f, engine=ENGINE, name=name)
+    if attrs:
+        _write_attrs(path, msh.comm, attrs)
+
+
+def _check_readable(path: Path, comm: MPI.Comm) -> None:
+    ok = comm.bcast(Path(path).is_dir() if comm.rank == 0 else None, root=0)
+    if not ok:
+        raise PipelineError(f"checkpoint not found: {path}")
+
+
+def _collective_read(path: Path, comm: MPI.Comm, read: Callable[[], dict]) -> dict:
+    """``read()`` on every rank; any rank's failure (ADIOS2 raises plain
+    RuntimeErrors/KeyErrors on damaged files) raises :class:`PipelineError`
+    on every rank."""
+    _check_readable(path, comm)
+    out, error = {}, None
+    try:
+        out = read()
+    except Exception as exc:
+        error = f"{type(exc).__name__}: {exc}"
+    errors = comm.allgather(error)
+    first = next((e for e in errors if e is not None), None)
+    if first is not None:
+        raise PipelineError(f"checkpoint {path} cannot be read ({first}); it is damaged: rerun with --force")
+    return out
+
+
+def _read_fields(path: Path, msh, functions: dict[str, tuple], attrs: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, element in functions.items():
+        f = fem.Function(fem.functionspace(msh, element), name=name)
+        adios4dolfinx.read_function(path, f, engine=ENGINE, name=name)
+        f.x.scatter_forward()
+        out[name] = f
+    if attrs:
+        out["attrs"] = {k: np.asarray(v) for k, v in
+                        adios4dolfinx.read_attributes(path, msh.comm, "capillary", engine=ENGINE).items()}
+    return out
+
+
+def read_checkpoint(path: Path, comm: MPI.Comm, meshtags: tuple[str, ...] = (),
+                    functions: dict[str, tuple] | None = None, attrs: bool = False) -> dict[str, Any]:
+    """Read a checkpoint of :func:`write_checkpoint` on ``comm`` (any size).
+
+    ``functions`` maps a name to its element (``("Lagrange", 1)``); returns
+    {"mesh", <meshtag names>, <function names>, "attrs"}.  An unreadable
+    (damaged) file raises :class:`PipelineError` on every rank."""
+    from dolfinx.mesh import GhostMode
+
+    path = Path(path)
+
+    def read():
+        msh = adios4dolfinx.read_mesh(path, comm, engine=ENGINE, ghost_mode=GhostMode.shared_facet)
+        tdim = msh.topology.dim
+        msh.topology.create_connectivity(tdim - 1, tdim)
+        out: dict[str, Any] = {"mesh": msh}
+        for name in meshtags:
+            out[name] = adios4dolfinx.read_meshtags(path, msh, meshtag_name=name, engine=ENGINE)
+        out.update(_read_fields(path, msh, functions or {}, attrs))
+        return out
+
+    return _collective_read(path, comm, read)
+
+
+def read_fields_on_input_mesh(path: Path, msh, functions: dict[str, tuple]) -> dict[str, Any]:
+    """Read :func:`write_fields_on_input_mesh` files onto ``msh`` (read from
+    the checkpoint they were written against); ``functions`` maps a name to
+    its element.  An unreadable file raises :class:`PipelineError` on every rank."""
+    path = Path(path)
+    return _collective_read(path, msh.comm, lambda: _read_fields(path, msh, functions, False))
+
+
+__all__ = ["write_flow", "read_flow", "FlowCheckpoint", "write_vtx", "write_flow_vtx", "write_checkpoint",
+           "write_fields_on_input_mesh", "read_checkpoint", "read_fields_on_input_mesh"]

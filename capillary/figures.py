@@ -412,7 +412,8 @@ class O2Fields:
 
 def read_o2_fields(run_dir: Path, comm: MPI.Comm, info: RunInfo, dP: float | None = None) -> O2Fields:
     """The villus mesh and ``c_full`` of the sweep point ``dP`` (default the largest), collective."""
-    from capillary.stages import POINT_FIELDS, VELOCITY_CHECKPOINT, _vm, read_checkpoint, read_fields_on_input_mesh
+    from capillary.checkpoint import read_checkpoint, read_fields_on_input_mesh
+    from capillary.stages import POINT_FIELDS, VELOCITY_CHECKPOINT, _vm
 
     chosen = _pick_dP(info, dP)
     deg = int(info.manifest["config"]["transport"]["degree"])

@@ -43,7 +43,7 @@ import math
 import shutil
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from mpi4py import MPI
@@ -64,7 +64,6 @@ POINT_FIELDS = "c.bp"
 #: older layout is recomputed, not misread)
 POINT_FORMAT = 2
 SUMMARY = "summary.json"
-ENGINE = "BP4"
 #: pressure drop of the stored flow solution (Pa): Table 3 gives u_max at 0.5 Pa
 FLOW_DP_REF = 0.5
 #: id of the diffusion-limited (N_max) point of the transport sweep
@@ -83,115 +82,10 @@ def _needs(module: str, stage: str):
                             f"run the earlier stages with --until") from None
 
 
-# ------------------------------------------------------------- checkpoints
-
-
-def _write_attrs(adios4dolfinx, path: Path, comm: MPI.Comm, attrs: dict) -> None:
-    adios4dolfinx.write_attributes(path, comm, "capillary",
-                                   {k: np.atleast_1d(np.asarray(v, dtype=np.float64)) for k, v in attrs.items()},
-                                   engine=ENGINE)
-
-
-def write_checkpoint(path: Path, mesh, meshtags: dict | None = None, functions: dict | None = None,
-                     attrs: dict | None = None) -> None:
-    """One self-contained adios4dolfinx checkpoint: the mesh, then named
-    meshtags, named functions and numeric attributes (collective)."""
-    adios4dolfinx = _needs("adios4dolfinx", "checkpoint")
-    path = Path(path)
-    adios4dolfinx.write_mesh(path, mesh, engine=ENGINE)
-    for name, mt in (meshtags or {}).items():
-        adios4dolfinx.write_meshtags(path, mesh, mt, engine=ENGINE, meshtag_name=name)
-    for name, f in (functions or {}).items():
-        adios4dolfinx.write_function(path, f, engine=ENGINE, name=name)
-    if attrs:
-        _write_attrs(adios4dolfinx, path, mesh.comm, attrs)
-
-
-def write_fields_on_input_mesh(path: Path, msh, functions: dict, attrs: dict | None = None) -> None:
-    """Functions on ``msh`` (a mesh read from a checkpoint) without the mesh,
-    in that checkpoint's input ordering, plus numeric attributes
-    (collective).  Read back with :func:`read_fields_on_input_mesh` onto the
-    mesh read again from the same checkpoint, on any number of ranks."""
-    adios4dolfinx = _needs("adios4dolfinx", "checkpoint")
-    path = Path(path)
-    for name, f in functions.items():
-        if f.function_space.mesh is not msh:
-            raise ValueError(f"function {name!r} is not on the given mesh")
-        adios4dolfinx.write_function_on_input_mesh(path, f, engine=ENGINE, name=name)
-    if attrs:
-        _write_attrs(adios4dolfinx, path, msh.comm, attrs)
-
-
-def _check_readable(path: Path, comm: MPI.Comm) -> None:
-    ok = comm.bcast(Path(path).is_dir() if comm.rank == 0 else None, root=0)
-    if not ok:
-        raise PipelineError(f"checkpoint not found: {path}")
-
-
-def _collective_read(path: Path, comm: MPI.Comm, read: Callable[[], dict]) -> dict:
-    """``read()`` on every rank; any rank's failure (ADIOS2 raises plain
-    RuntimeErrors/KeyErrors on damaged files) raises :class:`PipelineError`
-    on every rank."""
-    _check_readable(path, comm)
-    out, error = {}, None
-    try:
-        out = read()
-    except Exception as exc:
-        error = f"{type(exc).__name__}: {exc}"
-    errors = comm.allgather(error)
-    first = next((e for e in errors if e is not None), None)
-    if first is not None:
-        raise PipelineError(f"checkpoint {path} cannot be read ({first}); it is damaged: rerun with --force")
-    return out
-
-
-def _read_fields(adios4dolfinx, path: Path, msh, functions: dict[str, tuple], attrs: bool) -> dict[str, Any]:
-    from dolfinx import fem
-
-    out: dict[str, Any] = {}
-    for name, element in functions.items():
-        f = fem.Function(fem.functionspace(msh, element), name=name)
-        adios4dolfinx.read_function(path, f, engine=ENGINE, name=name)
-        f.x.scatter_forward()
-        out[name] = f
-    if attrs:
-        out["attrs"] = {k: np.asarray(v) for k, v in
-                        adios4dolfinx.read_attributes(path, msh.comm, "capillary", engine=ENGINE).items()}
-    return out
-
-
-def read_checkpoint(path: Path, comm: MPI.Comm, meshtags: tuple[str, ...] = (),
-                    functions: dict[str, tuple] | None = None, attrs: bool = False) -> dict[str, Any]:
-    """Read a checkpoint of :func:`write_checkpoint` on ``comm`` (any size).
-
-    ``functions`` maps a name to its element (``("Lagrange", 1)``); returns
-    {"mesh", <meshtag names>, <function names>, "attrs"}.  An unreadable
-    (damaged) file raises :class:`PipelineError` on every rank."""
-    from dolfinx.mesh import GhostMode
-
-    adios4dolfinx = _needs("adios4dolfinx", "reading a checkpoint")
-    path = Path(path)
-
-    def read():
-        msh = adios4dolfinx.read_mesh(path, comm, engine=ENGINE, ghost_mode=GhostMode.shared_facet)
-        tdim = msh.topology.dim
-        msh.topology.create_connectivity(tdim - 1, tdim)
-        out: dict[str, Any] = {"mesh": msh}
-        for name in meshtags:
-            out[name] = adios4dolfinx.read_meshtags(path, msh, meshtag_name=name, engine=ENGINE)
-        out.update(_read_fields(adios4dolfinx, path, msh, functions or {}, attrs))
-        return out
-
-    return _collective_read(path, comm, read)
-
-
-def read_fields_on_input_mesh(path: Path, msh, functions: dict[str, tuple]) -> dict[str, Any]:
-    """Read :func:`write_fields_on_input_mesh` files onto ``msh`` (read from
-    the checkpoint they were written against); ``functions`` maps a name to
-    its element.  An unreadable file raises :class:`PipelineError` on every rank."""
-    adios4dolfinx = _needs("adios4dolfinx", "reading a checkpoint")
-    path = Path(path)
-    return _collective_read(path, msh.comm, lambda: _read_fields(adios4dolfinx, path, msh, functions, False))
+def _checkpoint(stage: str):
+    """:mod:`capillary.checkpoint` (how a run's fields are stored: DOLFINx and
+    adios4dolfinx), or a :class:`PipelineError` naming ``stage``."""
+    return _needs("capillary.checkpoint", stage)
 
 
 def _vm(ck: dict):
@@ -328,8 +222,9 @@ def mesh_measures(vm) -> dict:
               res["quality_min"], res["flat_cells"], res["flat_below"])
     if res["flat_cells"]:
         where = ", ".join(f"{v:.4g}" for v in res["quality_min_at"])
-        _log.warning("mesh: %d flat tetrahedra (quality < %g; the worst %.3g at (%s) um, in the %s) that no flip "
-                     "removed (a mesh capillary makes is flipped unless mesh.flip = false; a given .msh is not): their gradients are poorly "
+        _log.warning("mesh: %d flat tetrahedra (quality < %g; the worst %.3g at (%s) um, in the %s) left "
+                     "(capillary flips them away when it makes the mesh, unless mesh.flip = false; a given .msh is "
+                     "not flipped): their gradients are poorly "
                      "resolved there, and one cost amg-split 1-3 more O2 iterations at 1e6 tetrahedra "
                      "(docs/geometry.md, 'Mesh quality')", res["flat_cells"],
                      res["flat_below"], res["quality_min"], where, tags.VOLUME_NAMES.get(res["quality_min_tag"], "?"))
@@ -349,7 +244,7 @@ def mesh_measures(vm) -> dict:
 
 def read_mesh_checkpoint(path: Path, comm: MPI.Comm = MPI.COMM_WORLD):
     """The :class:`capillary.mesh.VillusMesh` of a mesh checkpoint, on any number of ranks (collective)."""
-    return _vm(read_checkpoint(path, comm, ("cell_tags", "facet_tags")))
+    return _vm(_checkpoint("mesh").read_checkpoint(path, comm, ("cell_tags", "facet_tags")))
 
 
 def mesh_stage(ctx: StageContext) -> dict:
@@ -376,7 +271,8 @@ def mesh_stage(ctx: StageContext) -> dict:
     except MeshError as exc:  # raised on every rank: the lengths are reported as null
         _log.warning("morphometry failed (%s): capillary length, radius and villous distance are not reported", exc)
         md = {"error": str(exc)}
-    write_checkpoint(ctx.out / MESH_CHECKPOINT, vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags})
+    _checkpoint("mesh").write_checkpoint(ctx.out / MESH_CHECKPOINT, vm.mesh,
+                                         {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags})
     if ctx.comm.rank == 0:
         (ctx.out / "mesh.json").write_text(json.dumps(res, indent=2) + "\n")
         (ctx.out / "morphometry.json").write_text(json.dumps(md, indent=2) + "\n")
@@ -397,7 +293,7 @@ def flow_stage(ctx: StageContext) -> dict:
     from capillary import resources
     resources.preflight(ctx)  # refuses a run that would not fit in memory or on disk (docs/pipeline.md)
     flow = _needs("capillary.flow", "flow")
-    from capillary import checkpoint
+    checkpoint = _checkpoint("flow")
     from capillary.geometry import tags
     from capillary.mesh import extract
     from capillary.transport import velocity_on_parent
@@ -408,7 +304,7 @@ def flow_stage(ctx: StageContext) -> dict:
     sol = flow.solve_stokes(lumen, FLOW_DP_REF, cfg.physics.mu, cfg.flow)
     checkpoint.write_flow(ctx.out / FLOW_CHECKPOINT, sol)
     w = velocity_on_parent(vm, lumen, sol.u)
-    write_checkpoint(ctx.out / VELOCITY_CHECKPOINT, vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags},
+    checkpoint.write_checkpoint(ctx.out / VELOCITY_CHECKPOINT, vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags},
                      {"u": w}, {"dP": FLOW_DP_REF, "mu": cfg.physics.mu})
     q = flow.flow_rates(sol)
     if cfg.output.vtx:
@@ -486,8 +382,8 @@ def o2_problems(flow_dir: Path, comm: MPI.Comm, config):
     from capillary.geometry import tags
     from capillary.mesh import extract
 
-    ck = read_checkpoint(Path(flow_dir) / VELOCITY_CHECKPOINT, comm, ("cell_tags", "facet_tags"),
-                         {"u": _velocity_element()}, attrs=True)
+    ck = _checkpoint("transport").read_checkpoint(Path(flow_dir) / VELOCITY_CHECKPOINT, comm,
+                                                  ("cell_tags", "facet_tags"), {"u": _velocity_element()}, attrs=True)
     vm = _vm(ck)
     dP_ref = float(ck["attrs"]["dP"][0])
     lumen = extract(vm, tags.LUMEN)
@@ -526,7 +422,7 @@ def transport_stage(ctx: StageContext) -> dict:
     from capillary import resources
     resources.preflight(ctx)  # refuses a point that would not fit in memory or on disk (docs/pipeline.md)
     tr = _needs("capillary.transport", "transport")
-    from capillary import checkpoint
+    checkpoint = _checkpoint("transport")
     from capillary.geometry import tags
     from capillary.mesh import extract
 
@@ -538,7 +434,7 @@ def transport_stage(ctx: StageContext) -> dict:
         prob = tr.diffusion_limited_problem(tissue, cfg.physics, cfg.transport)
         setup = ctx.comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
         res = prob.solve()
-        write_checkpoint(ctx.out / "c_max.bp", tissue.mesh, {"facet_tags": tissue.facet_tags}, {"c": res.c})
+        checkpoint.write_checkpoint(ctx.out / "c_max.bp", tissue.mesh, {"facet_tags": tissue.facet_tags}, {"c": res.c})
         if cfg.output.vtx:
             checkpoint.write_vtx(ctx.out / "vtx" / "c_max.bp", res.c)
         prob.destroy()
@@ -553,7 +449,7 @@ def transport_stage(ctx: StageContext) -> dict:
     rl = flw.solve_point(dP, law)
     # only the two concentrations, against velocity.bp's mesh (vm was read from it); c_flow lives on the
     # lumen submesh, which adios4dolfinx cannot write "on input mesh": it goes as its exact DG copy on vm
-    write_fields_on_input_mesh(ctx.out / POINT_FIELDS, vm.mesh,
+    checkpoint.write_fields_on_input_mesh(ctx.out / POINT_FIELDS, vm.mesh,
                                {"c_full": rf.c, "c_flow": lumen.to_parent(vm.mesh, rl.c, name="c_flow")},
                                {"dP": dP})
     if cfg.output.vtx:
@@ -642,7 +538,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
     del wss_field
     R0 = scaling.equivalent_radius(V_lum, L) if L else math.sqrt(tm["INLET"] / math.pi)
     # N_max
-    mck = read_checkpoint(ctx.input("transport", MAX_POINT) / "c_max.bp", comm, ("facet_tags",),
+    mck = checkpoint.read_checkpoint(ctx.input("transport", MAX_POINT) / "c_max.bp", comm, ("facet_tags",),
                           {"c": ("Lagrange", deg)})
     pmax = tr.diffusion_limited_problem(_sub(mck), phys, cfg.transport)
     rmax = pmax.evaluate(mck["c"])
@@ -667,7 +563,7 @@ def postprocess_stage(ctx: StageContext) -> dict:
         for point, d in points:
             dP = float(point.params["dP"])
             s = dP / dP_ref
-            ck = read_fields_on_input_mesh(d / POINT_FIELDS, vm.mesh, {"c_full": ("Lagrange", deg),
+            ck = checkpoint.read_fields_on_input_mesh(d / POINT_FIELDS, vm.mesh, {"c_full": ("Lagrange", deg),
                                                                       "c_flow": ("Discontinuous Lagrange", deg)})
             rf = pf.evaluate(ck["c_full"], dP, law=law)
             rl = pl.evaluate(lumen.from_parent(ck["c_flow"], ("Lagrange", deg), name="c"), dP, law=law)
@@ -739,5 +635,5 @@ def default_stages() -> list[Stage]:
 
 
 __all__ = ["default_stages", "STAGE_NAMES", "geometry_stage", "mesh_stage", "flow_stage", "transport_stage",
-           "postprocess_stage", "transport_points", "write_checkpoint", "read_checkpoint", "read_mesh_checkpoint",
+           "postprocess_stage", "transport_points", "read_mesh_checkpoint",
            "velocity_on_lumen", "mesh_measures", "FLOW_DP_REF", "SUMMARY", "MAX_POINT"]

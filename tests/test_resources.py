@@ -375,11 +375,11 @@ ADIOS_ENOSPC = ("\x1b[1;36m[Wed Dec 16 11:02:03 2026]\x1b[1;34m [ADIOS2 EXCEPTIO
 
 def test_disk_full_in_the_flow_stage_is_one_line_and_the_run_resumes(meshed, shared_tmp, comm, monkeypatch,
                                                                      capsys):
-    from capillary import stages
+    from capillary import checkpoint, stages
 
     cfg, base = meshed
     run = copy_run(comm, base, shared_tmp / f"res-full-flow-{comm.size}")
-    real = stages.write_checkpoint
+    real = checkpoint.write_checkpoint
 
     def full(path, *args, **kw):
         if Path(path).name == stages.VELOCITY_CHECKPOINT:
@@ -387,7 +387,7 @@ def test_disk_full_in_the_flow_stage_is_one_line_and_the_run_resumes(meshed, sha
             raise RuntimeError(ADIOS_ENOSPC.format(path=Path(path) / "data.0"))
         return real(path, *args, **kw)
 
-    monkeypatch.setattr(stages, "write_checkpoint", full)
+    monkeypatch.setattr(checkpoint, "write_checkpoint", full)
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(run)]) == 2
     msg = the_error(capsys.readouterr().err, comm)[0]
@@ -404,7 +404,7 @@ def test_disk_full_in_the_flow_stage_is_one_line_and_the_run_resumes(meshed, sha
 
 def test_enospc_in_a_transport_point_is_one_line_and_only_that_point_reruns(meshed, shared_tmp, comm,
                                                                            monkeypatch, capsys):
-    from capillary import stages
+    from capillary import checkpoint
 
     cfg, base = meshed
     run = copy_run(comm, base, shared_tmp / f"res-full-o2-{comm.size}")
@@ -412,7 +412,7 @@ def test_enospc_in_a_transport_point_is_one_line_and_only_that_point_reruns(mesh
     def full(path, *args, **kw):
         raise OSError(errno.ENOSPC, "No space left on device", str(Path(path) / "data.0"))
 
-    monkeypatch.setattr(stages, "write_fields_on_input_mesh", full)
+    monkeypatch.setattr(checkpoint, "write_fields_on_input_mesh", full)
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(run)]) == 2
     msg = the_error(capsys.readouterr().err, comm)[0]
@@ -436,11 +436,11 @@ from pathlib import Path
 
 from mpi4py import MPI
 
-from capillary import pipeline, stages
+from capillary import checkpoint, pipeline, stages
 from capillary.cli import main
 
 pipeline.STUCK_AFTER = 1.0
-real = stages.write_checkpoint
+real = checkpoint.write_checkpoint
 
 
 def full(path, *args, **kw):
@@ -454,7 +454,7 @@ def full(path, *args, **kw):
     return real(path, *args, **kw)
 
 
-stages.write_checkpoint = full
+checkpoint.write_checkpoint = full
 sys.exit(main(sys.argv[1:]))
 """
 
