@@ -311,6 +311,162 @@ def vector_laplacian(V, mu: float, bcs: list[fem.DirichletBC]) -> PETSc.Mat:
 _COUNTER = [0]
 
 
+@dataclass
+class _StokesSystem:
+    """A Stokes system ready for ``ksp.solve(b, x)``: the configured KSP, the
+    operator, the right-hand side and solution vectors, the options put in
+    PETSc's database, the sub-PC types PETSc set up, and what must be
+    destroyed after the solve (the fieldsplit PC's handle before the KSP)."""
+
+    ksp: PETSc.KSP
+    A: PETSc.Mat
+    b: PETSc.Vec
+    x: PETSc.Vec
+    options: dict
+    sub_types: dict
+    pc: PETSc.PC | None = None
+    keep: list = dataclasses.field(default_factory=list)
+
+
+def _fieldsplit_system(ksp, prefix: str, a, L, a_pp, bcs, V, u, p, mu: float, settings: FlowSettings) -> _StokesSystem:
+    """MINRES (or FGMRES) with the block preconditioner diag(A_uu, (1/mu) M_p)
+    (``settings.preconditioner = "diagonal"``) or its upper-triangular Schur
+    variant: the nest operator, its preconditioner matrix, the right-hand side
+    with Eq 7's lifting, and the fieldsplit set up (and checked) here, so that
+    its cost counts as set-up.  ``x`` wraps ``u`` and ``p``."""
+    comm = V.mesh.comm
+    keep = []
+    gradient = settings.viscous_form == "gradient"
+    laplacian = settings.velocity_operator == "laplacian"
+    options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type,
+                                                settings.preconditioner, settings.velocity_sweeps,
+                                                settings.velocity_operator, settings.velocity_smoother)
+    options.update(settings.petsc_options)
+    if gradient:
+        # the velocity block mu grad(u):grad(v) is kron(L, I_3): stored without the zero couplings
+        # between components (vector_laplacian), once, as the operator's block and as the AMG's
+        P00 = vector_laplacian(V, mu, bcs)
+        P00.setOption(PETSc.Mat.Option.SPD, True)
+        A01, A10 = (fpetsc.assemble_matrix(a[i][j], bcs=bcs) for i, j in ((0, 1), (1, 0)))
+        for m in (A01, A10):
+            m.assemble()
+        A = PETSc.Mat().createNest([[P00, A01], [A10, None]], comm=comm)
+        A.assemble()
+        keep += [P00, A01, A10]
+    else:
+        # the velocity block in 3x3-block storage (BAIJ: one column index per block, a faster
+        # MINRES mat-vec and less memory) when the AMG is built on a separate matrix; GAMG itself
+        # needs AIJ ("No method creategraph for Mat of type seqbaij")
+        kind = [["baij", "aij"], ["aij", "aij"]] if laplacian else "nest"
+        A = fpetsc.assemble_matrix(a, bcs=bcs, kind=kind)
+        A.assemble()
+    # (1/mu) M_p: spectrally equivalent to the Schur complement B A^-1 B^T (SPD in both variants:
+    # MINRES's block-diagonal preconditioner must be SPD; with s = -1 the Schur complement is +B A^-1 B^T)
+    Mp = fpetsc.assemble_matrix(forms.form(a_pp), bcs=[])
+    Mp.assemble()
+    Mp.setOption(PETSc.Mat.Option.SPD, True)
+    # the strain form's AMG matrix (with the gradient form, P00 above is the operator's own block)
+    if not gradient:
+        A.getNestSubMatrix(0, 0).setOption(PETSc.Mat.Option.SPD, True)
+    if not gradient and laplacian:
+        # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
+        # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros
+        # (PCHMG coarsens its scalar component problem, whose near-nullspace is the constant)
+        P00 = vector_laplacian(V, mu, bcs)
+        P00.setOption(PETSc.Mat.Option.SPD, True)
+        keep.append(P00)
+    elif not gradient:
+        P00 = A.getNestSubMatrix(0, 0)
+        nsp, held = rigid_body_modes(V)
+        P00.setNearNullSpace(nsp)
+        keep += [nsp, *held[1]]
+    P = PETSc.Mat().createNest([[P00, None], [None, Mp]], comm=comm)  # comm: petsc4py defaults to WORLD
+    P.assemble()
+    b = fpetsc.assemble_vector(L, kind="nest")
+    fpetsc.apply_lifting(b, a, bcs=fem.bcs_by_block(fem.extract_function_spaces(a, 1), bcs))
+    for b_sub in b.getNestSubVecs():
+        b_sub.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+    fpetsc.set_bc(b, fem.bcs_by_block(fem.extract_function_spaces(L), bcs))
+    x = PETSc.Vec().createNest([la.petsc.create_vector_wrap(u.x), la.petsc.create_vector_wrap(p.x)], comm=comm)
+    ksp.setOperators(A, P)
+    solvers.set_options(prefix, options)
+    pc = ksp.getPC()
+    pc.setType("fieldsplit")
+    is_u, is_p = P.getNestISs()[0]
+    pc.setFieldSplitIS(("u", is_u), ("p", is_p))
+    ksp.setFromOptions()
+    solvers.attach_monitor(ksp, "stokes")
+    # set up the PC and its blocks here (timed as set-up); KSPSetUp on a
+    # MINRES/nest KSP would create work vectors that are not set up
+    pc.setUp()
+    for sub in pc.getFieldSplitSubKSP():
+        sub.setUp()
+        sub.destroy()  # this Python handle only; the PC keeps its sub-KSPs
+    expected = {"u": str(options["fieldsplit_u_pc_type"]),
+                "p": str(options.get("fieldsplit_p_pc_type", "jacobi"))}
+    sub_types = solvers.check_pc_types(ksp, expected, "Stokes (fieldsplit)")
+    return _StokesSystem(ksp, A, b, x, options, sub_types, pc, keep + [A, P, Mp, b, x])
+
+
+def _direct_system(ksp, prefix: str, a, L, bcs, settings: FlowSettings) -> _StokesSystem:
+    """The monolithic system, factorised by MUMPS (the comparison solver)."""
+    A = fpetsc.assemble_matrix(a, bcs=bcs)
+    A.assemble()
+    b = fpetsc.assemble_vector(L, kind=PETSc.Vec.Type.MPI)
+    fpetsc.apply_lifting(b, a, bcs=fem.bcs_by_block(fem.extract_function_spaces(a, 1), bcs))
+    b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+    fpetsc.set_bc(b, fem.bcs_by_block(fem.extract_function_spaces(L), bcs))
+    x = A.createVecRight()
+    ksp.setOperators(A)
+    options = solvers.mumps_options()
+    options.update(settings.petsc_options)
+    solvers.set_options(prefix, options)
+    ksp.setFromOptions()
+    solvers.attach_monitor(ksp, "stokes")
+    ksp.setUp()
+    sub_types = {"pc": ksp.getPC().getType(), "factor": ksp.getPC().getFactorSolverType()}
+    return _StokesSystem(ksp, A, b, x, options, sub_types, None, [A, b, x])
+
+
+def _solve_system(system: _StokesSystem, prefix: str, label: str, u, p, V) -> tuple[float, str, list, int, float]:
+    """``ksp.solve``; then u and p from ``x``, the PETSc objects released (also
+    on failure) and the options cleared.  Returns (solve time, converged
+    reason, unused options, iterations, true relative residual |b - K x| / |b|).
+    Raises :class:`capillary.solvers.SolverError` if PETSc does not converge."""
+    ksp, A, b, x = system.ksp, system.A, system.b, system.x
+    comm = V.mesh.comm
+    t1 = time.perf_counter()
+    try:
+        ksp.solve(b, x)
+        solve_time = comm.allreduce(time.perf_counter() - t1, op=MPI.MAX)
+        reason = solvers.ksp_reason_name(ksp.getConvergedReason())
+        unused = solvers.unused_options(prefix, system.options)
+        its = solvers.check_converged(ksp, label)
+        # the true residual of the assembled system (one extra mat-vec)
+        r = b.duplicate()
+        A.mult(x, r)
+        r.aypx(-1.0, b)
+        true_res = r.norm() / b.norm()
+        r.destroy()
+    finally:
+        solvers.clear_options(prefix, system.options)
+        if system.pc is None:  # x is not a wrap of u and p
+            nu = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+            u.x.array[:nu] = x.array_r[:nu]
+            p.x.array[: x.getLocalSize() - nu] = x.array_r[nu:]
+        u.x.scatter_forward()
+        p.x.scatter_forward()
+        if system.pc is not None:
+            # the Python handle of the fieldsplit PC goes first: released after the KSP, the PC
+            # and its blocks stayed allocated (docs/flow.md, "Repeated solves")
+            system.pc.destroy()
+        ksp.destroy()
+        for obj in system.keep:
+            if hasattr(obj, "destroy"):
+                obj.destroy()
+    return solve_time, reason, unused, its, true_res
+
+
 def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSettings | None = None,
                  inlet: int = tags.INLET) -> StokesSolution:
     """Solve Eq 1 + Eq 7 on the lumen submesh for the pressure drop ``dP`` (Pa).
@@ -318,6 +474,10 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     ``inlet`` names the opening that carries n.sigma.n = -dP (default
     ``INLET``); every other opening (``INLET`` included, if another tag is
     chosen) is an outlet with n.sigma.n = 0.  ``mu`` in Pa s.  Collective.
+    The steps: the forms (:func:`stokes_forms`) and no-slip / zero tangential
+    velocity conditions (:func:`dirichlet_bcs`), the system and its solver
+    (:func:`_fieldsplit_system`, or :func:`_direct_system` for MUMPS), the
+    solve (:func:`_solve_system`).
     Raises :class:`capillary.solvers.SolverError` if PETSc does not converge.
     """
     settings = settings or FlowSettings()
@@ -342,7 +502,6 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     dP_c = fem.Constant(msh, PETSc.ScalarType(dP))
     block = settings.solver == "fieldsplit"
     triangular = block and settings.preconditioner == "triangular"
-    gradient = settings.viscous_form == "gradient"
     a_ufl, L_ufl, a_pp_ufl = stokes_forms(V, Q, mu, dP_c, ds, inlet, symmetric=not triangular,
                                           viscous=settings.viscous_form)
     a, L = forms.form(a_ufl), forms.form(L_ufl)
@@ -353,134 +512,14 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     prefix = f"capillary_flow_{_COUNTER[0]}_"
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
-    keep = []  # PETSc objects that must outlive the solve
-
-    if block:
-        options = solvers.stokes_fieldsplit_options(settings.ksp_rtol, settings.ksp_max_it, settings.ksp_type,
-                                                    settings.preconditioner, settings.velocity_sweeps,
-                                                    settings.velocity_operator, settings.velocity_smoother)
-        options.update(settings.petsc_options)
-        laplacian = settings.velocity_operator == "laplacian"
-        if gradient:
-            # the velocity block mu grad(u):grad(v) is kron(L, I_3): stored without the zero couplings
-            # between components (vector_laplacian), once, as the operator's block and as the AMG's
-            P00 = vector_laplacian(V, mu, bcs)
-            P00.setOption(PETSc.Mat.Option.SPD, True)
-            A01, A10 = (fpetsc.assemble_matrix(a[i][j], bcs=bcs) for i, j in ((0, 1), (1, 0)))
-            for m in (A01, A10):
-                m.assemble()
-            A = PETSc.Mat().createNest([[P00, A01], [A10, None]], comm=comm)
-            A.assemble()
-            keep += [P00, A01, A10]
-        else:
-            # the velocity block in 3x3-block storage (BAIJ: one column index per block, a faster
-            # MINRES mat-vec and less memory) when the AMG is built on a separate matrix; GAMG itself
-            # needs AIJ ("No method creategraph for Mat of type seqbaij")
-            kind = [["baij", "aij"], ["aij", "aij"]] if laplacian else "nest"
-            A = fpetsc.assemble_matrix(a, bcs=bcs, kind=kind)
-            A.assemble()
-        # (1/mu) M_p: spectrally equivalent to the Schur complement B A^-1 B^T (SPD in both variants:
-        # MINRES's block-diagonal preconditioner must be SPD; with s = -1 the Schur complement is +B A^-1 B^T)
-        Mp = fpetsc.assemble_matrix(forms.form(a_pp_ufl), bcs=[])
-        Mp.assemble()
-        Mp.setOption(PETSc.Mat.Option.SPD, True)
-        # the strain form's AMG matrix (with the gradient form, P00 above is the operator's own block)
-        if not gradient:
-            A.getNestSubMatrix(0, 0).setOption(PETSc.Mat.Option.SPD, True)
-        if not gradient and laplacian:
-            # precondition the velocity block with the vector Laplacian mu grad u : grad v (same
-            # Dirichlet rows): spectrally equivalent to 2 mu eps:eps (Korn), 1/3 of the non-zeros
-            # (PCHMG coarsens its scalar component problem, whose near-nullspace is the constant)
-            P00 = vector_laplacian(V, mu, bcs)
-            P00.setOption(PETSc.Mat.Option.SPD, True)
-            keep.append(P00)
-        elif not gradient:
-            P00 = A.getNestSubMatrix(0, 0)
-            nsp, held = rigid_body_modes(V)
-            P00.setNearNullSpace(nsp)
-            keep += [nsp, *held[1]]
-        P = PETSc.Mat().createNest([[P00, None], [None, Mp]], comm=comm)  # comm: petsc4py defaults to WORLD
-        P.assemble()
-        b = fpetsc.assemble_vector(L, kind="nest")
-        fpetsc.apply_lifting(b, a, bcs=fem.bcs_by_block(fem.extract_function_spaces(a, 1), bcs))
-        for b_sub in b.getNestSubVecs():
-            b_sub.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-        fpetsc.set_bc(b, fem.bcs_by_block(fem.extract_function_spaces(L), bcs))
-        x = PETSc.Vec().createNest([la.petsc.create_vector_wrap(u.x), la.petsc.create_vector_wrap(p.x)], comm=comm)
-        ksp.setOperators(A, P)
-        solvers.set_options(prefix, options)
-        pc = ksp.getPC()
-        pc.setType("fieldsplit")
-        is_u, is_p = P.getNestISs()[0]
-        pc.setFieldSplitIS(("u", is_u), ("p", is_p))
-        ksp.setFromOptions()
-        solvers.attach_monitor(ksp, "stokes")
-        # set up the PC and its blocks here (timed as set-up); KSPSetUp on a
-        # MINRES/nest KSP would create work vectors that are not set up
-        pc.setUp()
-        for sub in pc.getFieldSplitSubKSP():
-            sub.setUp()
-            sub.destroy()  # this Python handle only; the PC keeps its sub-KSPs
-        expected = {"u": str(options["fieldsplit_u_pc_type"]),
-                    "p": str(options.get("fieldsplit_p_pc_type", "jacobi"))}
-        sub_types = solvers.check_pc_types(ksp, expected, "Stokes (fieldsplit)")
-        keep += [A, P, Mp, b, x]
-    else:
-        A = fpetsc.assemble_matrix(a, bcs=bcs)
-        A.assemble()
-        b = fpetsc.assemble_vector(L, kind=PETSc.Vec.Type.MPI)
-        fpetsc.apply_lifting(b, a, bcs=fem.bcs_by_block(fem.extract_function_spaces(a, 1), bcs))
-        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-        fpetsc.set_bc(b, fem.bcs_by_block(fem.extract_function_spaces(L), bcs))
-        x = A.createVecRight()
-        ksp.setOperators(A)
-        options = solvers.mumps_options()
-        options.update(settings.petsc_options)
-        solvers.set_options(prefix, options)
-        ksp.setFromOptions()
-        solvers.attach_monitor(ksp, "stokes")
-        ksp.setUp()
-        sub_types = {"pc": ksp.getPC().getType(),
-                     "factor": ksp.getPC().getFactorSolverType()}
-        keep += [A, b, x]
+    system = (_fieldsplit_system(ksp, prefix, a, L, a_pp_ufl, bcs, V, u, p, mu, settings) if block
+              else _direct_system(ksp, prefix, a, L, bcs, settings))
     setup_time = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
-
-    t1 = time.perf_counter()
-    try:
-        ksp.solve(b, x)
-        solve_time = comm.allreduce(time.perf_counter() - t1, op=MPI.MAX)
-        reason = solvers.ksp_reason_name(ksp.getConvergedReason())
-        unused = solvers.unused_options(prefix, options)
-        its = solvers.check_converged(ksp, f"Stokes ({settings.solver})")
-        # true relative residual |b - K x| / |b| of the assembled system (one extra mat-vec)
-        r = b.duplicate()
-        A.mult(x, r)
-        r.aypx(-1.0, b)
-        true_res = r.norm() / b.norm()
-        r.destroy()
-    finally:
-        solvers.clear_options(prefix, options)
-        if block:
-            u.x.scatter_forward()
-            p.x.scatter_forward()
-        else:
-            nu = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
-            u.x.array[:nu] = x.array_r[:nu]
-            p.x.array[: x.getLocalSize() - nu] = x.array_r[nu:]
-            u.x.scatter_forward()
-            p.x.scatter_forward()
-        if block:
-            # the Python handle of the fieldsplit PC goes first: released after the KSP, the PC
-            # and its blocks stayed allocated (docs/flow.md, "Repeated solves")
-            pc.destroy()
-        ksp.destroy()
-        for obj in keep:
-            if hasattr(obj, "destroy"):
-                obj.destroy()
+    solve_time, reason, unused, its, true_res = _solve_system(system, prefix, f"Stokes ({settings.solver})", u, p, V)
     if unused:
         _log.warning("Stokes: PETSc options not used (misspelt or not applicable): %s", ", ".join(unused))
     ndofs = V.dofmap.index_map.size_global * 3 + Q.dofmap.index_map.size_global
-    info = {"dofs": ndofs, "cells": cmesh.num_cells(msh), "ranks": comm.size, "sub_pc": sub_types,
+    info = {"dofs": ndofs, "cells": cmesh.num_cells(msh), "ranks": comm.size, "sub_pc": system.sub_types,
             "true_residual": true_res, "unused_options": unused, "preconditioner":
             settings.preconditioner if block else "lu"}
     _log.info("Stokes (%s): %d dofs, %s in %d iterations (true residual %.1e), setup %.2f s, solve %.2f s",

@@ -304,8 +304,9 @@ def flow_stage(ctx: StageContext) -> dict:
     sol = flow.solve_stokes(lumen, FLOW_DP_REF, cfg.physics.mu, cfg.flow)
     checkpoint.write_flow(ctx.out / FLOW_CHECKPOINT, sol)
     w = velocity_on_parent(vm, lumen, sol.u)
-    checkpoint.write_checkpoint(ctx.out / VELOCITY_CHECKPOINT, vm.mesh, {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags},
-                     {"u": w}, {"dP": FLOW_DP_REF, "mu": cfg.physics.mu})
+    checkpoint.write_checkpoint(ctx.out / VELOCITY_CHECKPOINT, vm.mesh,
+                                {"cell_tags": vm.cell_tags, "facet_tags": vm.facet_tags},
+                                {"u": w}, {"dP": FLOW_DP_REF, "mu": cfg.physics.mu})
     q = flow.flow_rates(sol)
     if cfg.output.vtx:
         wss, _ = flow.wall_shear_stress(sol)
@@ -450,8 +451,8 @@ def transport_stage(ctx: StageContext) -> dict:
     # only the two concentrations, against velocity.bp's mesh (vm was read from it); c_flow lives on the
     # lumen submesh, which adios4dolfinx cannot write "on input mesh": it goes as its exact DG copy on vm
     checkpoint.write_fields_on_input_mesh(ctx.out / POINT_FIELDS, vm.mesh,
-                               {"c_full": rf.c, "c_flow": lumen.to_parent(vm.mesh, rl.c, name="c_flow")},
-                               {"dP": dP})
+                                          {"c_full": rf.c, "c_flow": lumen.to_parent(vm.mesh, rl.c, name="c_flow")},
+                                          {"dP": dP})
     if cfg.output.vtx:
         checkpoint.write_vtx(ctx.out / "vtx" / "c_full.bp", rf.c)
         checkpoint.write_vtx(ctx.out / "vtx" / "c_flow.bp", rl.c)
