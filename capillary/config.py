@@ -197,8 +197,9 @@ class MeshSettings:
                         "better minimum quality, about 15 % fewer tetrahedra for the same sizes; "
                         "docs/geometry.md)", choices=("delaunay", "hxt"))
     flip: bool = _f(True, "remove the flat tetrahedra (quality < 0.05) Gmsh's optimiser leaves by topological "
-                    "flips, no vertex moved (docs/geometry.md, 'Flat cells are flipped away'); false: Gmsh's "
-                    "mesh as it made it")
+                    "flips, and where no flip mends one by moving its vertex that lies on no surface; no surface "
+                    "vertex moves (docs/geometry.md, 'Flat cells are flipped away'); false: Gmsh's mesh as it "
+                    "made it")
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ wall 0.37 um (tests/data/sliver_patch.npz: the 64 cells touching its one flat
 cell, quality 0.0126, four vertices on the capillary wall, two faces on it).
 """
 
+import dataclasses
 from collections import Counter
 from pathlib import Path
 
@@ -274,3 +275,85 @@ def test_cell_measures_in_blocks_equal_the_whole(patch):
     for chunk in (1, 7, 10 ** 6):
         qc, vc = S.cell_measures(x, cells, chunk)
         assert np.array_equal(qc, q) and np.array_equal(vc, v)
+
+
+# ------------------------------------------------- flat cells mended by moving an interior vertex
+
+IDATA = Path(__file__).parent / "data" / "interior_sliver_patch.npz"
+
+
+@pytest.fixture(scope="module")
+def interior_patch():
+    """The star (48 cells) of an interior vertex of a noisy phantom's mesh (dilated loop, its image
+    surfaces meshed at wall 0.8 um): one cell of it, quality 0.0398, has its three other vertices
+    on the wall, and no flip mends it; ``fixed`` are the star's vertices on a surface."""
+    d = np.load(IDATA)
+    return d["x"], d["cells"], d["region"], d["fixed"], int(d["free"])
+
+
+def _boundary(cells):
+    count = Counter(_faces(cells))
+    return np.array([f for f, n in count.items() if n == 1])
+
+
+def _check_relocation(x, cells, fixed, free):
+    res = S.flip_flat_cells(x, cells, None, _boundary(cells))
+    assert res.flips == () and res.flat_after == 1
+    y, moves = S.relocate_interior_vertices(x, cells, fixed)
+    assert [m.vertex for m in moves] == [free]
+    moved = np.flatnonzero(np.any(y != x, axis=1))
+    assert moved.tolist() == [free]
+    q, vol = S.cell_measures(y, cells)
+    q0, vol0 = S.cell_measures(x, cells)
+    assert q.min() >= S.FLAT_QUALITY and q.min() == moves[0].after > moves[0].before == q0.min()
+    assert np.all(np.sign(vol) == np.sign(vol0))  # no cell turned over
+    assert abs(np.abs(vol).sum() / np.abs(vol0).sum() - 1) < ROUNDOFF  # the star fills the same polyhedron
+    h = np.linalg.norm(x[np.unique(cells)] - x[free], axis=1)
+    h = h[h > 0].mean()
+    assert moves[0].distance == pytest.approx(np.linalg.norm(y[free] - x[free]), rel=ROUNDOFF)
+    assert moves[0].distance <= 0.5 * h
+    return moves[0]
+
+
+def test_a_flat_cell_no_flip_mends_goes_by_moving_its_interior_vertex(interior_patch):
+    """relocate_interior_vertices: the free vertex, and only it, moves (by at most half the local
+    size); every cell of its star keeps its orientation and is then above the flat threshold; the
+    star's volume is the same. The same verdict on a rotated, moved and scaled copy (Nelder-Mead's
+    path differs there, so the position is not compared); a cell whose vertices are all fixed stays."""
+    x, cells, region, fixed, free = interior_patch
+    _check_relocation(x, cells, fixed, free)
+    _check_relocation(_moved(x), cells, fixed, free)
+    y, moves = S.relocate_interior_vertices(x, cells, np.arange(len(x)))
+    assert moves == () and np.array_equal(y, x)
+
+
+def test_gmsh_model_moves_the_interior_vertex_after_the_flips(interior_patch):
+    """model.flip_flat_cells on a discrete Gmsh model of the interior patch (its outer faces a
+    surface): no flip, the free vertex's node moves to the pure function's position, no other node
+    and no element changes, and the result says so."""
+    import gmsh
+    from capillary.geometry import model
+    x, cells, region, fixed, free = interior_patch
+    tris = _boundary(cells)
+    fixed_b = np.unique(tris)  # the glue fixes every surface vertex: here the star's outer ones
+    expect, moves = S.relocate_interior_vertices(x, cells, fixed_b)
+    gmsh.initialize()
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("interior")
+        gmsh.model.addDiscreteEntity(2, 1)
+        gmsh.model.addDiscreteEntity(3, 1, [1])
+        gmsh.model.mesh.addNodes(3, 1, list(range(1, len(x) + 1)), x.ravel().tolist())
+        gmsh.model.mesh.addElementsByType(1, 4, [], (cells + 1).ravel().tolist())
+        gmsh.model.mesh.addElementsByType(1, 2, [], (tris + 1).ravel().tolist())
+        res = model.flip_flat_cells()
+        assert res.flips == () and res.flat_after == 0 and res.worst_after == moves[0].after
+        assert [dataclasses.replace(m, vertex=m.vertex - 1) for m in res.moves] == list(moves)  # (node tags)
+        got = gmsh.model.mesh.getElementsByType(4, 1)[1].reshape(-1, 4).astype(int) - 1
+        assert np.array_equal(got, cells)
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        y = np.zeros_like(x)
+        y[tags.astype(int) - 1] = coords.reshape(-1, 3)
+        assert np.array_equal(y, expect) and np.flatnonzero(np.any(y != x, axis=1)).tolist() == [free]
+    finally:
+        gmsh.finalize()

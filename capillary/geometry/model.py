@@ -19,9 +19,9 @@ is then distributed by :mod:`capillary.mesh`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
+import dataclasses
 import math
+from dataclasses import dataclass, field
 
 import gmsh
 import numpy as np
@@ -252,8 +252,11 @@ def flip_flat_cells() -> slivers.FlipResult | None:
     """:func:`capillary.geometry.slivers.flip_flat_cells` on Gmsh's current
     linear tetrahedra: the regions are the volume entities, the surfaces
     the surface entities' triangles, the curves their lines.  The entities
-    whose elements changed get the new ones.  No node moves.  Returns what
-    was done, or None if there was no flat cell."""
+    whose elements changed get the new ones.  A flat cell no flip mends is
+    then mended by moving a vertex of it that lies on no surface
+    (:func:`capillary.geometry.slivers.relocate_interior_vertices`); no
+    surface node moves.  Returns what was done, or None if there was no
+    flat cell."""
     node_tags, coords, _ = gmsh.model.mesh.getNodes()
     if not len(node_tags):
         return None
@@ -278,14 +281,22 @@ def flip_flat_cells() -> slivers.FlipResult | None:
     res = slivers.flip_flat_cells(x, cells, region, np.concatenate(tris) if tris else (),
                                   np.concatenate([np.full(len(t), f) for t, f in zip(tris, faces)]) if tris else None,
                                   np.concatenate(lines) if lines else (), measures=measures)
-    if not res.flips:
-        return res
-    for dim, etype, ents, old, new in ((3, 4, volumes, per, [res.cells[res.region == t] for t in volumes]),
-                                       (2, 2, faces, tris, [res.surfaces[res.surface == f] for f in faces])):
-        for t, o, n in zip(ents, old, new):
-            if len(n) != len(o) or not np.array_equal(n, o):
-                gmsh.model.mesh.removeElements(dim, t)
-                gmsh.model.mesh.addElementsByType(t, etype, [], n.ravel().tolist())
+    if res.flips:
+        for dim, etype, ents, old, new in ((3, 4, volumes, per, [res.cells[res.region == t] for t in volumes]),
+                                           (2, 2, faces, tris, [res.surfaces[res.surface == f] for f in faces])):
+            for t, o, n in zip(ents, old, new):
+                if len(n) != len(o) or not np.array_equal(n, o):
+                    gmsh.model.mesh.removeElements(dim, t)
+                    gmsh.model.mesh.addElementsByType(t, etype, [], n.ravel().tolist())
+    if res.flat_after:
+        fixed = np.unique(np.concatenate([res.surfaces.ravel()] + [c.ravel() for c in lines]))
+        y, moves = slivers.relocate_interior_vertices(x, res.cells, fixed)
+        if moves:
+            for v in sorted({m.vertex for m in moves}):
+                gmsh.model.mesh.setNode(v, y[v].tolist(), [])
+            q = slivers.cell_measures(y, res.cells)[0]
+            res = dataclasses.replace(res, moves=moves, flat_after=int(np.count_nonzero(q < slivers.FLAT_QUALITY)),
+                                      worst_after=float(q.min()))
     return res
 
 
@@ -305,7 +316,8 @@ def generate(order: int = 1, algorithm3d: int | str = 1, steps=None, flip: bool 
     """Mesh the current model (dim 3); returns the number of tetrahedra.
 
     ``flip``: remove the flat tetrahedra Gmsh's optimiser left by
-    topological flips (:func:`flip_flat_cells`; no vertex moves); False
+    topological flips, or by moving a vertex of theirs on no surface
+    (:func:`flip_flat_cells`; no surface vertex moves); False
     keeps Gmsh's mesh exactly as it made it.
 
     ``algorithm3d``: Gmsh's number, or a name of :data:`ALGORITHMS_3D`.  HXT
@@ -346,7 +358,7 @@ def generate(order: int = 1, algorithm3d: int | str = 1, steps=None, flip: bool 
                 gmsh.model.mesh.optimize("")
                 d.append(f"{_count(3)} tetrahedra")
     # flat cells Gmsh's optimiser left (their vertices on a surface, which it may not move): flipped away,
-    # no vertex moves (capillary.geometry.slivers; docs/geometry.md, "Mesh quality")
+    # no surface vertex moves (capillary.geometry.slivers; docs/geometry.md, "Mesh quality")
     if not flip:
         res = None
     elif steps is None:
@@ -357,10 +369,11 @@ def generate(order: int = 1, algorithm3d: int | str = 1, steps=None, flip: bool 
             d.append(f"{res.flat_before - res.flat_after if res else 0} removed, {res.flat_after if res else 0} left")
     if res is not None:
         kinds = {k: sum(f.kind == k for f in res.flips) for k in ("edge", "face", "surface")}
-        _log.info("mesh: %d flat tetrahedra (quality < %g): %d edge removals, %d 2-3 flips and %d surface "
-                  "re-triangulations left %d; worst quality %.3g -> %.3g; no vertex moved", res.flat_before,
-                  slivers.FLAT_QUALITY, kinds["edge"], kinds["face"], kinds["surface"], res.flat_after,
-                  res.worst_before, res.worst_after)
+        _log.info("mesh: %d flat tetrahedra (quality < %g): %d edge removals, %d 2-3 flips, %d surface "
+                  "re-triangulations and %d interior vertices moved (by at most %.3g um) left %d; worst quality "
+                  "%.3g -> %.3g; no surface vertex moved", res.flat_before, slivers.FLAT_QUALITY, kinds["edge"],
+                  kinds["face"], kinds["surface"], len(res.moves), max((m.distance for m in res.moves), default=0.0),
+                  res.flat_after, res.worst_before, res.worst_after)
     if order > 1:
         gmsh.model.mesh.setOrder(order)
     return _count(3)
