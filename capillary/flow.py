@@ -308,8 +308,6 @@ def vector_laplacian(V, mu: float, bcs: list[fem.DirichletBC]) -> PETSc.Mat:
 
 # ------------------------------------------------------------------ solve
 
-_COUNTER = [0]
-
 
 @dataclass
 class _StokesSystem:
@@ -508,8 +506,7 @@ def solve_stokes(lumen: cmesh.SubDomain, dP: float, mu: float, settings: FlowSet
     bcs = dirichlet_bcs(V, lumen, openings)
     u, p = fem.Function(V, name="u"), fem.Function(Q, name="p")
 
-    _COUNTER[0] += 1
-    prefix = f"capillary_flow_{_COUNTER[0]}_"
+    prefix = solvers.options_prefix("capillary_flow")
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     system = (_fieldsplit_system(ksp, prefix, a, L, a_pp_ufl, bcs, V, u, p, mu, settings) if block

@@ -5,6 +5,8 @@ their problems but go through :func:`check_converged` here.
 
 from __future__ import annotations
 
+import itertools
+
 from petsc4py import PETSc
 
 from capillary.log import get_logger, verbose
@@ -288,6 +290,22 @@ def describe_pc(pc: PETSc.PC) -> str:
     if t in ("gamg", "mg"):  # and the finest level's smoother
         return f"{t}[{describe_pc(pc.getMGSmoother(pc.getMGLevels() - 1).getPC())}]"
     return t
+
+
+#: the numbers of :func:`options_prefix`
+_PREFIX_NUMBERS = itertools.count()
+
+
+def options_prefix(stem: str) -> str:
+    """A PETSc options prefix no earlier problem of this process has had:
+    ``stem``, a new number and ``_`` (``o2_full_7_``).  Not ``id()`` of an
+    object: it is reused once the object is collected, and a problem that was
+    never cleaned up leaves its options in PETSc's database under its prefix,
+    where a new problem with the reused id would read them.  (A fresh-clone
+    test run of 2026-12-24 had an amg-split flow problem's composite come out
+    as (ilu, ilu) instead of (gamg, asm) once; a reused prefix is one
+    possible cause, not established.)"""
+    return f"{stem}_{next(_PREFIX_NUMBERS)}_"
 
 
 def set_options(prefix: str, options: dict) -> None:

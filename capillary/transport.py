@@ -98,7 +98,6 @@ SNES Newton with the UFL Jacobian (:meth:`TransportProblem.solve_nonlinear`).
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import os
 import time
 from dataclasses import dataclass, field
@@ -122,7 +121,7 @@ from capillary.mesh import SubDomain, VillusMesh, extract
 from capillary.params import PhysicalParams
 from capillary.scaling import peclet_eff
 from capillary.solvers import (attach_monitor, check_converged, check_snes_converged, clear_options,
-                               ksp_reason_name, prefixed, set_options, unused_options)
+                               ksp_reason_name, options_prefix, prefixed, set_options, unused_options)
 
 _log = get_logger("transport")
 
@@ -297,14 +296,6 @@ def amg_split_options(variant: str) -> dict:
             **prefixed("sub_0_", g), **prefixed("sub_1_", second)}
 
 
-#: a new number for every PETSc options prefix of this module.  ``id()`` of an object is reused once
-#: it is collected, and a problem that was never closed leaves its options in PETSc's database under
-#: its prefix, where a new problem with the reused id would read them.  A fresh-clone test run
-#: (2026-12-25) had an amg-split flow problem's composite come out as (ilu, ilu) instead of (gamg,
-#: asm) once; a reused prefix is one possible cause, not established (not reproduced)
-_PREFIX_NUMBERS = itertools.count()
-
-
 def streamwise_key(lumen: SubDomain, inlet: int, outlets: tuple[int, ...], rtol: float = 1e-8) -> fem.Function:
     r"""A coordinate along the flow in the lumen: the harmonic function phi
     (P1 on the lumen submesh) with phi = 1 on INLET, 0 on every OUTLET_k and
@@ -324,7 +315,7 @@ def streamwise_key(lumen: SubDomain, inlet: int, outlets: tuple[int, ...], rtol:
     msh.topology.create_connectivity(fdim, msh.topology.dim)
     bcs = [fem.dirichletbc(PETSc.ScalarType(value), fem.locate_dofs_topological(V, fdim, lumen.facet_tags.find(t)), V)
            for t, value in [(inlet, 1.0)] + [(t, 0.0) for t in outlets]]
-    prefix = f"o2_streamwise_{next(_PREFIX_NUMBERS)}_"
+    prefix = options_prefix("o2_streamwise")
     opts = {"ksp_type": "cg", "ksp_rtol": rtol, "ksp_atol": 0.0, "pc_type": "gamg"}
     problem = fem_petsc.LinearProblem(a, L, bcs=bcs, petsc_options_prefix=prefix, petsc_options=opts,
                                       jit_options=forms.JIT_OPTIONS)
@@ -451,7 +442,7 @@ class TransportProblem:
         self.g.x.scatter_forward()
         owned = np.concatenate(list(self.groups.values())) if self.groups else np.zeros(0, np.int32)
         self._bc_rows = V.dofmap.index_map.local_to_global(owned).astype(PETSc.IntType)
-        self._prefix = f"o2_{variant}_{next(_PREFIX_NUMBERS)}_"
+        self._prefix = options_prefix(f"o2_{variant}")
         self._lumen = lumen
         self._split = None  # amg-split's rows (lumen, upstream first; tissue), from the first build_operators
         # the matrices and the Krylov solver, built by build_operators (or the first solve)
@@ -825,7 +816,7 @@ class TransportProblem:
             atol = 1e-12 * self.params.D * self.params.c_mat_ug_um3 * vol ** (1.0 / 3.0)
             opts.update({"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
                          "snes_atol": atol, "snes_stol": 0.0, "snes_max_it": 50})
-            prefix = f"o2nl_{self.variant}_{next(_PREFIX_NUMBERS)}_"
+            prefix = options_prefix(f"o2nl_{self.variant}")
             self._snes_problem = fem_petsc.NonlinearProblem(F, self.c, bcs=bcs, petsc_options_prefix=prefix,
                                                             petsc_options=opts, jit_options=forms.JIT_OPTIONS)
         return self._snes_problem

@@ -299,11 +299,12 @@ def _boundary(cells):
 def _check_relocation(x, cells, fixed, free):
     res = S.flip_flat_cells(x, cells, None, _boundary(cells))
     assert res.flips == () and res.flat_after == 1
-    y, moves = S.relocate_interior_vertices(x, cells, fixed)
+    y, moves, q_kept = S.relocate_interior_vertices(x, cells, fixed)
     assert [m.vertex for m in moves] == [free]
     moved = np.flatnonzero(np.any(y != x, axis=1))
     assert moved.tolist() == [free]
     q, vol = S.cell_measures(y, cells)
+    assert np.array_equal(q_kept, q)  # the qualities it returns are the moved mesh's
     q0, vol0 = S.cell_measures(x, cells)
     assert q.min() >= S.FLAT_QUALITY and q.min() == moves[0].after > moves[0].before == q0.min()
     assert np.all(np.sign(vol) == np.sign(vol0))  # no cell turned over
@@ -323,7 +324,7 @@ def test_a_flat_cell_no_flip_mends_goes_by_moving_its_interior_vertex(interior_p
     x, cells, region, fixed, free = interior_patch
     _check_relocation(x, cells, fixed, free)
     _check_relocation(_moved(x), cells, fixed, free)
-    y, moves = S.relocate_interior_vertices(x, cells, np.arange(len(x)))
+    y, moves, _ = S.relocate_interior_vertices(x, cells, np.arange(len(x)))
     assert moves == () and np.array_equal(y, x)
 
 
@@ -336,7 +337,7 @@ def test_gmsh_model_moves_the_interior_vertex_after_the_flips(interior_patch):
     x, cells, region, fixed, free = interior_patch
     tris = _boundary(cells)
     fixed_b = np.unique(tris)  # the glue fixes every surface vertex: here the star's outer ones
-    expect, moves = S.relocate_interior_vertices(x, cells, fixed_b)
+    expect, moves, _ = S.relocate_interior_vertices(x, cells, fixed_b)
     gmsh.initialize()
     try:
         gmsh.option.setNumber("General.Terminal", 0)

@@ -290,13 +290,12 @@ def flip_flat_cells() -> slivers.FlipResult | None:
                     gmsh.model.mesh.addElementsByType(t, etype, [], n.ravel().tolist())
     if res.flat_after:
         fixed = np.unique(np.concatenate([res.surfaces.ravel()] + [c.ravel() for c in lines]))
-        y, moves = slivers.relocate_interior_vertices(x, res.cells, fixed)
+        y, moves, q = slivers.relocate_interior_vertices(x, res.cells, fixed, quality=res.quality)
         if moves:
             for v in sorted({m.vertex for m in moves}):
                 gmsh.model.mesh.setNode(v, y[v].tolist(), [])
-            q = slivers.cell_measures(y, res.cells)[0]
             res = dataclasses.replace(res, moves=moves, flat_after=int(np.count_nonzero(q < slivers.FLAT_QUALITY)),
-                                      worst_after=float(q.min()))
+                                      worst_after=float(q.min()), quality=q)
     return res
 
 

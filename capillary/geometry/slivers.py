@@ -128,6 +128,7 @@ class FlipResult:
     worst_before: float
     worst_after: float
     moves: tuple = ()    #: the :class:`Move` s of :func:`relocate_interior_vertices` after the flips, if any
+    quality: np.ndarray | None = None  #: (m',) :func:`tet_quality` of the cells (vertices moved included)
 
 
 @dataclass(frozen=True)
@@ -419,60 +420,59 @@ def flip_flat_cells(x: np.ndarray, cells: np.ndarray, region: np.ndarray | None 
         q, vol = cell_measures(x, cells)
     return FlipResult(cells, region, np.array(surf.tris, dtype=np.int64).reshape(-1, 3),
                       np.array(surf.surface, dtype=np.int64), tuple(flips), flat_before,
-                      int(np.count_nonzero(q < flat)), worst_before, float(q.min()) if len(q) else 1.0)
+                      int(np.count_nonzero(q < flat)), worst_before, float(q.min()) if len(q) else 1.0, quality=q)
 
 
 def relocate_interior_vertices(x: np.ndarray, cells: np.ndarray, fixed, flat: float = FLAT_QUALITY,
-                               measures: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, tuple]:
+                               quality: np.ndarray | None = None) -> tuple[np.ndarray, tuple, np.ndarray]:
     """Mend flat cells (:func:`tet_quality` < ``flat``) by moving one of their
     vertices that is not in ``fixed`` (the surface and curve vertices): for
     each such cell, worst first, its free vertex whose star (the cells that
     hold it) has the most to gain moves to the position that maximises the
     star's worst quality (Nelder-Mead from where it is), at most half the
-    local size away (the mean length of the vertex's edges).  A move is kept only if every cell
-    of the star keeps its orientation and the star's worst quality rises.
-    The star's outer faces stay, so the cells still fill the same polyhedron.
+    local size away (the mean length of the vertex's edges).  A move is kept
+    only if every cell of the star keeps its orientation and the star's
+    worst quality rises.  The star's outer faces stay, so the cells still
+    fill the same polyhedron.
 
-    Returns the new vertices (a copy; ``x`` is not changed) and the
-    :class:`Move` s made."""
+    ``quality``: the cells' :func:`tet_quality` if the caller has it.
+    Returns the new vertices (a copy; ``x`` is not changed), the
+    :class:`Move` s made and the cells' qualities after them."""
     from scipy.optimize import minimize
 
     x = np.array(x, dtype=float)
     cells = np.asarray(cells, dtype=np.int64)
-    q, vol = cell_measures(x, cells) if measures is None else (np.array(measures[0]), np.array(measures[1]))
-    sign = 1.0 if np.count_nonzero(vol > 0) >= np.count_nonzero(vol < 0) else -1.0
-    fixed = np.zeros(len(x), dtype=bool) if fixed is None else np.isin(np.arange(len(x)), np.asarray(fixed))
-    bad = np.argsort(q, kind="stable")[: int(np.count_nonzero(q < flat))]
-    if not len(bad):
-        return x, ()
-    inc = _Incidence(cells, len(x))
+    q = cell_measures(x, cells)[0] if quality is None else np.array(quality, dtype=float)
+    free = np.ones(len(x), dtype=bool)
+    free[np.asarray(fixed, dtype=np.int64)] = False
     moves: list[Move] = []
+    bad = np.argsort(q, kind="stable")[: int(np.count_nonzero(q < flat))]
+    inc = _Incidence(cells, len(x)) if len(bad) else None
     for k in bad:
         if q[k] >= flat:  # mended by an earlier move
             continue
         best = None
-        for v in (int(w) for w in cells[k] if not fixed[w]):
+        for v in (int(w) for w in cells[k] if free[w]):
             star = inc.of(v)
             pts = x[cells[star]]
             at = cells[star] == v
-            before = float(q[star].min())
+            side = np.sign(signed_volumes(pts))
             # the local size: the mean length of the edges at v
             h = float(np.linalg.norm(pts[~at] - x[v], axis=1).mean())
 
-            def worst(y, pts=pts, at=at, x0=x[v], reach=0.5 * h):
+            def worst(y, pts=pts, at=at, side=side, x0=x[v], reach=0.5 * h):
                 if np.linalg.norm(y - x0) > reach:
                     return 1.0  # at most half the local size away: the sizes stay as Gmsh made them
                 t = pts.copy()
                 t[at] = y
-                if np.any(sign * signed_volumes(t) <= 0):
+                if np.any(np.sign(signed_volumes(t)) != side):
                     return 1.0  # a cell would turn over: not a candidate
                 return -float(tet_quality(t).min())
 
-            x0 = x[v]
-            res = minimize(worst, x0, method="Nelder-Mead",
-                           options={"initial_simplex": np.vstack([x0, x0 + 0.05 * h * np.eye(3)]),
+            res = minimize(worst, x[v], method="Nelder-Mead",
+                           options={"initial_simplex": np.vstack([x[v], x[v] + 0.05 * h * np.eye(3)]),
                                     "xatol": 1e-6 * h, "fatol": 1e-9, "maxiter": 600})
-            after = -float(res.fun)
+            before, after = float(q[star].min()), -float(res.fun)
             if after > before and (best is None or after - before > best[3] - best[2]):
                 best = (v, res.x, before, after, star)
         if best is None:
@@ -480,8 +480,8 @@ def relocate_interior_vertices(x: np.ndarray, cells: np.ndarray, fixed, flat: fl
         v, y, before, after, star = best
         moves.append(Move(v, float(np.linalg.norm(y - x[v])), before, after))
         x[v] = y
-        q[star], vol[star] = tet_quality(x[cells[star]]), signed_volumes(x[cells[star]])
-    return x, tuple(moves)
+        q[star] = tet_quality(x[cells[star]])
+    return x, tuple(moves), q
 
 
 __all__ = ["FLAT_QUALITY", "MAX_RING", "CHUNK", "tet_quality", "signed_volumes", "cell_measures", "diagonals_cross",
